@@ -1,0 +1,46 @@
+"""ament_python build of spherevlad_ros (colcon / ros2 run) and a plain pip install (the Makefile's .venv)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "spherevlad_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*", "bench", "bench.*"]),
+    package_data={PACKAGE: ["models/*.pt", "models/*.json"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
+    ],
+    python_requires=">=3.10",
+    install_requires=[
+        "numpy",
+        "torch>=2.4",
+        "kiss-icp>=1.3.0",
+        "rosbags>=0.10",
+        "scipy",
+        "tqdm",
+        "matplotlib",
+    ],
+    extras_require={
+        "sim": ["trimesh", "embreex"],
+        "index": ["faiss-cpu"],
+        "slam": ["gtsam"],
+    },
+    zip_safe=False,
+    maintainer="spherevlad_ros maintainers",
+    maintainer_email="maintainers@spherevlad-ros.invalid",
+    description="SphereVLAD++ LiDAR place recognition and loop-closure detection for ROS 2",
+    license="MIT",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [
+            "place_node = spherevlad_ros.node.place_node:main",
+            "spherevlad = spherevlad_ros.cli:main",
+        ],
+    },
+)
