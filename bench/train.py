@@ -1,0 +1,63 @@
+"""Training throughput of SphereVLAD++ / SphereVLAD on CPU (2 threads): tuples per second and peak memory.
+
+Tuples are the paper's (1 anchor, 2 positives, 18 negatives, 1 other) on stand-in panoramas (the network's
+cost does not depend on the content), batches of 2 tuples, measured for the default "max" loss with the
+hard-subset backward and for the full backward ("mean" / plain "max").
+
+    .venv/bin/python bench/train.py [--steps 6] [--threads 2] [--bandwidth 32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from spherevlad_ros.model import build_model
+from spherevlad_ros.training.augment import AugmentConfig, Augmenter
+from spherevlad_ros.training.trainer import TrainConfig, Trainer, TupleDataset
+from spherevlad_ros.training.tuples import TupleMiner
+
+
+def dataset(bandwidth: int, n: int = 200) -> TupleDataset:
+    rng = np.random.default_rng(0)
+    angle = np.linspace(0, 4 * np.pi, n)
+    pos = np.stack([np.cos(angle) * 100, np.sin(angle) * 100, np.zeros(n)], 1)
+    pano = torch.from_numpy(rng.uniform(-1, 1, (n, 2 * bandwidth, 2 * bandwidth)).astype(np.float32))
+    return TupleDataset(pano, TupleMiner(pos), Augmenter(AugmentConfig(reproject_probability=0.0)))
+
+
+def measure(name: str, bandwidth: int, steps: int, reduction: str, hard: bool) -> float:
+    torch.manual_seed(0)
+    cfg = TrainConfig(batch_tuples=2, max_steps=steps + 1, reduction=reduction, hard_subset=hard, checkpoint_every=0)
+    trainer = Trainer(build_model(name, bandwidth), dataset(bandwidth), cfg)
+    trainer.train()
+    seconds = [h["seconds"] for h in trainer.history[1:]]  # the first step warms up caches
+    return 2 * len(seconds) / sum(seconds)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=6)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--bandwidth", type=int, default=32)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {args.threads} threads, bandwidth {args.bandwidth}, batch 2 tuples x 22")
+    for name in ("spherevlad++", "spherevlad"):
+        for reduction, hard in (("max", True), ("mean", False)):
+            tps = measure(name, args.bandwidth, args.steps, reduction, hard)
+            label = "max, hard-subset backward" if hard else f"{reduction}, full backward"
+            print(f"{name:13s} {label:27s} {tps:6.2f} tuples/s  ({22 * tps:6.1f} panoramas/s)")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak resident memory: {peak:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,16 @@
+# Ouster OS1-128 (128 beams x 1024/2048 columns, up to 262k points at 10 Hz, ~120 m): overrides of
+# config/place_node.yaml. Ouster drivers publish per-point time as `t` (uint32 ns), read automatically.
+# place_node --ros-args --params-file config/place_node.yaml --params-file config/os1_128.yaml -r points:=/ouster/points
+/**:
+  ros__parameters:
+    odometry:
+      max_range: 120.0
+      # Ouster clouds are organized and contain zero points for missing returns; drop those and the robot body.
+      min_range: 0.8
+    submap:
+      # Dense scans: fewer scans per submap keep memory and encoding time in check.
+      window: 20.0
+      max_scans: 30
+    input:
+      # 2048-column mode produces 262144 points per cloud.
+      max_points: 300000

@@ -1,0 +1,13 @@
+# Velodyne VLP-16 / Puck (16 beams, ~29k points at 10 Hz, 100 m): overrides of config/place_node.yaml.
+# place_node --ros-args --params-file config/place_node.yaml --params-file config/vlp16.yaml -r points:=/velodyne_points
+/**:
+  ros__parameters:
+    odometry:
+      # The sensor's rated range; farther returns are rare and noisy.
+      max_range: 100.0
+      # Returns from the robot body within 0.5 m are dropped.
+      min_range: 0.5
+    submap:
+      # 16 beams are sparse: accumulate more trajectory per submap so the panorama is filled.
+      window: 30.0
+      max_scans: 60

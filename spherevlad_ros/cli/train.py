@@ -1,0 +1,120 @@
+"""`spherevlad train`, `spherevlad export` and `spherevlad train-default` (the `make model` recipe)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+LOG = logging.getLogger("spherevlad.train")
+
+
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    out: dict = {}
+    if getattr(args, "max_time", None) is not None:
+        out["max_time_s"] = float(args.max_time)
+    if getattr(args, "max_steps", None) is not None:
+        out["max_steps"] = int(args.max_steps)
+    if getattr(args, "device", None):
+        out["device"] = args.device
+    return out
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train one network on a config's data and export it as a TorchScript model file."""
+    from spherevlad_ros.model import export_model
+    from spherevlad_ros.training.recipe import load_recipe
+    from spherevlad_ros.training.run import load_data, projection_of, train_model, training_metadata
+
+    recipe = load_recipe(args.config)
+    data = load_data(recipe, "data", log=_log)
+    if data is None:
+        print(f"error: {args.config} yields no training submaps", file=sys.stderr)
+        return 2
+    val = load_data(recipe, "validation", log=_log) if recipe.get("validation") else None
+    net, record = train_model(
+        args.model, recipe, data, val, resume=not args.restart, log=_log, overrides=_overrides(args)
+    )
+    output = Path(args.output or f"runs/{args.model}.pt")
+    command = (
+        "spherevlad train " + " ".join(sys.argv[2:])
+        if len(sys.argv) > 2
+        else f"spherevlad train --config {args.config}"
+    )
+    meta = export_model(
+        net,
+        output,
+        name=args.model,
+        projection=projection_of(recipe),
+        training=training_metadata(recipe, data, record, command),
+    )
+    _log(f"wrote {output} (weights {meta['weights_sha256'][:12]})")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Export a training checkpoint (last.pt) as a TorchScript model file with metadata."""
+    import torch
+
+    from spherevlad_ros.model import ProjectionConfig, build_model, export_model
+
+    state = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
+    projection = ProjectionConfig(bandwidth=args.bandwidth, radius=args.radius)
+    net = build_model(args.model, projection.bandwidth)
+    net.load_state_dict(state["model"] if "model" in state else state)
+    training = {
+        "command": f"spherevlad export --checkpoint {args.checkpoint} --model {args.model}",
+        "checkpoint": str(args.checkpoint),
+        "steps": int(state.get("step", 0)) if isinstance(state, dict) else 0,
+        "config": state.get("config", {}) if isinstance(state, dict) else {},
+    }
+    meta = export_model(net.eval(), args.output, name=args.model, projection=projection, training=training)
+    _log(f"wrote {args.output} (weights {meta['weights_sha256'][:12]})")
+    return 0
+
+
+def cmd_train_default(args: argparse.Namespace) -> int:
+    """Train, evaluate and ship the default models described by the committed recipe."""
+    from spherevlad_ros.training.default_model import train_default
+
+    summary = train_default(args.config, models=args.models, resume=not args.restart, log=_log,
+                            overrides=_overrides(args), evaluate=not args.no_eval)  # fmt: skip
+    _log(json.dumps(summary, indent=2))
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the train, export and train-default subcommands."""
+    p = subparsers.add_parser("train", help="train SphereVLAD(++) on the data of a config file")
+    p.add_argument("--config", required=True, help="YAML recipe (see config/default_model.yaml)")
+    p.add_argument("--model", default="spherevlad++", choices=["spherevlad++", "spherevlad"])
+    p.add_argument("--output", help="model file to write (default runs/<model>.pt)")
+    p.add_argument("--max-time", type=float, help="training time budget in seconds")
+    p.add_argument("--max-steps", type=int, help="stop after this many optimiser steps")
+    p.add_argument("--device", help="auto (default), cpu, cuda, cuda:N")
+    p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint instead of resuming")
+    p.set_defaults(func=cmd_train)
+
+    e = subparsers.add_parser("export", help="export a training checkpoint as a TorchScript model file")
+    e.add_argument("--checkpoint", required=True, help="checkpoint written by training (last.pt)")
+    e.add_argument("--model", default="spherevlad++", choices=["spherevlad++", "spherevlad"])
+    e.add_argument("--output", required=True, help="model file to write")
+    e.add_argument("--bandwidth", type=int, default=32)
+    e.add_argument("--radius", type=float, default=50.0)
+    e.set_defaults(func=cmd_export)
+
+    d = subparsers.add_parser("train-default", help="train, evaluate and ship the default models (make model)")
+    d.add_argument("--config", default="config/default_model.yaml")
+    d.add_argument("--models", nargs="+", choices=["spherevlad++", "spherevlad"], help="default: the recipe's")
+    d.add_argument("--max-time", type=float, help="override the per-model training time budget (s)")
+    d.add_argument("--max-steps", type=int)
+    d.add_argument("--device")
+    d.add_argument("--restart", action="store_true", help="ignore existing checkpoints")
+    d.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
+    d.set_defaults(func=cmd_train_default)

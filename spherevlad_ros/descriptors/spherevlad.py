@@ -1,0 +1,52 @@
+"""SphereVLAD(++) back end of the `Descriptor` interface, on a verified TorchScript model file."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from spherevlad_ros.errors import ModelFileError
+from spherevlad_ros.model.model_file import LoadedModel, default_model_path, load_model
+
+
+class SphereVladDescriptor:
+    """512-D unit descriptors of submaps compared by L2 distance; identity = the weights' sha256.
+
+    `model` is a LoadedModel, a model file path, or None for the shipped ``spherevlad++`` file.
+    """
+
+    def __init__(self, model: LoadedModel | str | Path | None = None, device: str = "auto"):
+        if model is None:
+            path = default_model_path("spherevlad++")
+            if not path.is_file():
+                raise ModelFileError(f"the default model file {path} is not installed; pass a model file path")
+            model = path
+        if not isinstance(model, LoadedModel):
+            model = load_model(model, device=device)
+        self.model = model
+        self.name: str = model.name
+        self.dim: int = model.dim
+        self.identity: str = model.sha256
+
+    def __repr__(self) -> str:
+        return f"SphereVladDescriptor({self.model!r})"
+
+    def compute(self, points: np.ndarray) -> np.ndarray:
+        """Descriptor float32 (512,) of one submap, points (N, 3) in its gravity-aligned frame."""
+        return self.model.encode_points(points)
+
+    def compute_batch(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
+        """Descriptors float32 (B, 512) of several submaps, encoded as one batch."""
+        return self.model.encode_batch(clouds)
+
+    def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
+        """L2 distance float64 (M,) from query (512,) to each row of database (M, 512)."""
+        query = np.asarray(query, dtype=np.float64).reshape(-1)
+        database = np.asarray(database, dtype=np.float64)
+        if database.ndim != 2 or database.shape[1] != query.shape[0] or query.shape[0] != self.dim:
+            raise ValueError(
+                f"expected query ({self.dim},) and database (M, {self.dim}); got {query.shape}, {database.shape}"
+            )
+        return np.linalg.norm(database - query, axis=1)

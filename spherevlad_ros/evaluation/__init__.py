@@ -1,0 +1,1 @@
+"""Place-recognition evaluation: recall metrics, the SphereVLAD++ paper's protocol, plots."""

@@ -1,0 +1,505 @@
+"""The SphereVLAD++ paper's evaluation protocol, run for several descriptors on the same data.
+
+Database: submaps every `database_spacing` (~5 m) metres of a drive, built by the shared `SubmapBuilder`.
+Query sets, each scored with Recall@1..25 and Recall@1% (`metrics.py`):
+
+- "perturbed": one query per database submap, seen from a perturbed pose: translation uniform in
+  [-3, 3] m along x and y of the submap frame, yaw uniform in [-30, 30] deg;
+- "sweep_<yaw>": the viewpoint sweep, yaw fixed at 0, 30, ..., 180 deg, translation uniform in [-1, 1] m;
+- "revisits_same" / "revisits_reverse": natural revisits of the drive itself. Each database submap is a
+  query against the submaps of its past (more than `revisit_exclude_m` metres of travel and
+  `revisit_exclude_s` seconds before it); it is a revisit when one of them lies within the success radius,
+  in the same direction when the headings differ by less than 45 deg, reverse when by more than 135 deg.
+
+Where perturbed queries come from (`query_source`):
+
+- "map" (default; any data): the map around the key pose, accumulated from the same scans as the database
+  submap but over a radius larger by the largest offset, is re-cropped around the perturbed pose, rotated
+  into its frame and voxel-downsampled again. This is "re-rendering from the map" for real data, which has
+  no renderer.
+- "render" (simulated drives only): the submap's scans are ray cast again by the simulator from poses moved
+  by the same offset and yaw (`render_scans` of them per query, evenly spaced), then accumulated into the
+  perturbed frame. Closer to a real second visit (new beam pattern and occlusions) and much slower.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from spherevlad_ros.descriptors.base import Descriptor
+from spherevlad_ros.evaluation.metrics import MAX_N, horizontal_distances, recall_from_distances
+from spherevlad_ros.submaps import (
+    Submap,
+    SubmapCache,
+    SubmapConfig,
+    accumulate,
+    build_submaps,
+    crop_radius,
+    transform_points,
+    voxel_downsample,
+)
+
+LOG = logging.getLogger(__name__)
+
+QUERY_SOURCES = ("map", "render")
+QUERY_SETS = ("perturbed", "sweep", "revisits")
+
+
+@dataclass
+class ProtocolConfig:
+    """Settings of the protocol (defaults: the paper's)."""
+
+    database_spacing: float = 5.0
+    window: float = 20.0
+    radius: float = 50.0
+    voxel_size: float = 0.4
+    max_scans: int = 40
+    success_radius: float = 5.0
+    """A retrieved submap is correct within this horizontal distance (m); the paper uses 3 m on its Campus set."""
+    perturb_translation: float = 3.0
+    perturb_yaw_deg: float = 30.0
+    sweep_yaws_deg: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0, 120.0, 150.0, 180.0)
+    sweep_translation: float = 1.0
+    max_queries: int | None = None
+    """At most this many queries per perturbed / sweep set (evenly spaced source submaps); None = all."""
+    query_source: str = "map"
+    render_scans: int = 5
+    revisit_exclude_m: float = 50.0
+    revisit_exclude_s: float = 0.0
+    same_direction_deg: float = 45.0
+    reverse_direction_deg: float = 135.0
+    max_n: int = MAX_N
+    sets: tuple[str, ...] = QUERY_SETS
+    seed: int = 0
+    batch_size: int = 16
+    snr_submaps: int = 64
+    """Submaps used for the SNR diagnostic of SphereVLAD models (0 disables it)."""
+
+    def __post_init__(self) -> None:
+        if self.query_source not in QUERY_SOURCES:
+            raise ValueError(f"query_source must be one of {QUERY_SOURCES}, got {self.query_source!r}")
+        unknown = set(self.sets) - set(QUERY_SETS)
+        if unknown:
+            raise ValueError(f"unknown query sets {sorted(unknown)}; choose from {QUERY_SETS}")
+        if not self.success_radius > 0:
+            raise ValueError("success_radius must be > 0")
+        self.sweep_yaws_deg = tuple(float(y) for y in self.sweep_yaws_deg)
+        self.sets = tuple(self.sets)
+
+    def submap_config(self, extra_radius: float = 0.0) -> SubmapConfig:
+        return SubmapConfig(
+            spacing=self.database_spacing,
+            window=self.window,
+            radius=self.radius + extra_radius,
+            voxel_size=self.voxel_size,
+            max_scans=self.max_scans,
+        )
+
+    @property
+    def map_margin(self) -> float:
+        """Extra radius of the source maps: the largest horizontal offset of a query, plus a voxel."""
+        t = max(self.perturb_translation, self.sweep_translation)
+        return float(np.sqrt(2.0) * t + self.voxel_size)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class QuerySet:
+    """Queries of one kind: points in each query's own frame, its world pose, and which entries it may match."""
+
+    name: str
+    points: list[np.ndarray]
+    poses: np.ndarray
+    source: np.ndarray
+    """(Q,) index of the database submap a query was made from (its own index for revisits)."""
+    allowed: np.ndarray | None = None
+    """(Q, M) bool: database entries the query may match (None = all)."""
+    yaw: np.ndarray | None = None
+    """(Q,) yaw perturbation (rad) of the query frame relative to its source submap."""
+    reuse_database_descriptors: bool = False
+    """Revisit queries are database submaps: their descriptors are the database rows `source`."""
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def perturbation(dx: float, dy: float, yaw: float) -> np.ndarray:
+    """T_submap_query of a query displaced by (dx, dy) m and rotated by yaw (rad) in the submap frame."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = [dx, dy]
+    return T
+
+
+def _pick(n: int, limit: int | None) -> np.ndarray:
+    if limit is None or limit >= n:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max(1, limit)).round().astype(np.int64))
+
+
+def _draw_perturbations(
+    n: int, translation: float, yaw_deg: float | None, fixed_yaw_deg: float | None, rng: np.random.Generator
+) -> np.ndarray:
+    dxy = rng.uniform(-translation, translation, (n, 2))
+    if fixed_yaw_deg is not None:
+        yaw = np.full(n, np.deg2rad(fixed_yaw_deg))
+    else:
+        yaw = np.deg2rad(rng.uniform(-yaw_deg, yaw_deg, n))
+    return np.stack([perturbation(dx, dy, y) for (dx, dy), y in zip(dxy, yaw, strict=True)]).reshape(n, 4, 4)
+
+
+def requery_from_map(source_points: np.ndarray, T_submap_query: np.ndarray, radius: float, voxel: float) -> np.ndarray:
+    """A query re-cropped from a source map (points in the submap frame) at a perturbed pose, in its frame."""
+    pts = transform_points(source_points, np.linalg.inv(T_submap_query))
+    pts = crop_radius(pts, radius)
+    return voxel_downsample(pts, voxel) if voxel > 0 else pts
+
+
+@dataclass
+class Renderer:
+    """Re-renders a submap's scans from perturbed poses with the simulator (query_source "render")."""
+
+    world: Any
+    sensor: Any
+    scan_poses: Mapping[float, np.ndarray]
+    """T_world_lidar of every scan by its stamp."""
+    scans: int = 5
+    seed: int = 0
+
+    def query(self, submap: Submap, T_submap_query: np.ndarray, config: SubmapConfig) -> np.ndarray:
+        from spherevlad_ros.sim.render import render_scan
+
+        stamps = submap.scan_stamps[_pick(len(submap.scan_stamps), self.scans)]
+        T_world_query = submap.pose @ T_submap_query
+        delta = T_world_query[:3, 3] - submap.pose[:3, 3]
+        Rz = np.eye(4)
+        Rz[:3, :3] = T_submap_query[:3, :3]
+        scans = []
+        for k, stamp in enumerate(stamps):
+            T = np.array(self.scan_poses[float(stamp)], dtype=np.float64)
+            moved = T @ Rz
+            moved[:3, 3] = T[:3, 3] + delta
+            pts = render_scan(self.world, self.sensor, moved, rng=self.seed * 100003 + submap.id * 101 + k)
+            scans.append((np.asarray(pts)[:, :3], moved))
+        return accumulate(scans, T_world_query, config)
+
+
+def perturbed_set(
+    name: str,
+    database: Sequence[Submap],
+    sources: Sequence[Submap],
+    config: ProtocolConfig,
+    *,
+    translation: float,
+    yaw_deg: float | None = None,
+    fixed_yaw_deg: float | None = None,
+    rng: np.random.Generator,
+    renderer: Renderer | None = None,
+) -> QuerySet:
+    """Queries made from database submaps at random perturbed poses (see the module docstring)."""
+    index = _pick(len(database), config.max_queries)
+    T_pert = _draw_perturbations(len(index), translation, yaw_deg, fixed_yaw_deg, rng)
+    cfg = config.submap_config()
+    points, poses = [], []
+    for i, T in zip(index, T_pert, strict=True):
+        if renderer is not None:
+            points.append(renderer.query(database[i], T, cfg))
+        else:
+            points.append(requery_from_map(sources[i].points, T, config.radius, config.voxel_size))
+        poses.append(database[i].pose @ T)
+    return QuerySet(
+        name,
+        points,
+        np.array(poses).reshape(-1, 4, 4),
+        index,
+        yaw=np.arctan2(T_pert[:, 1, 0], T_pert[:, 0, 0]),
+    )
+
+
+def heading_difference(yaw_a: np.ndarray, yaw_b: np.ndarray) -> np.ndarray:
+    """Absolute heading difference in [0, pi]."""
+    d = np.mod(np.asarray(yaw_a) - np.asarray(yaw_b) + np.pi, 2 * np.pi) - np.pi
+    return np.abs(d)
+
+
+@dataclass
+class Revisits:
+    """Natural revisits of a drive: which submaps revisit an earlier place, and in which direction."""
+
+    queries: np.ndarray
+    """Indices of the submaps that revisit an earlier place."""
+    direction: np.ndarray
+    """"same", "reverse" or "oblique" per query."""
+    allowed: np.ndarray
+    """(Q, M) bool: the earlier submaps each query may match."""
+    heading_diff_deg: np.ndarray
+
+
+def find_revisits(submaps: Sequence[Submap], config: ProtocolConfig) -> Revisits:
+    """Submaps within the success radius of an earlier one (beyond the exclusion), classified by direction.
+
+    The direction is that of the nearest earlier match: heading difference below `same_direction_deg` is
+    "same", above `reverse_direction_deg` is "reverse", in between "oblique".
+    """
+    m = len(submaps)
+    if m == 0:
+        return Revisits(np.zeros(0, np.int64), np.zeros(0, "<U7"), np.zeros((0, 0), bool), np.zeros(0))
+    pos = np.array([s.position for s in submaps])
+    dist = np.array([s.distance for s in submaps])
+    stamp = np.array([s.stamp for s in submaps])
+    yaw = np.array([s.yaw for s in submaps])
+    allowed = (dist[None, :] < dist[:, None] - config.revisit_exclude_m) & (
+        stamp[None, :] <= stamp[:, None] - config.revisit_exclude_s
+    )
+    gap = horizontal_distances(pos, pos)
+    match = allowed & (gap <= config.success_radius)
+    queries = np.flatnonzero(match.any(axis=1))
+    nearest = np.argmin(np.where(match[queries], gap[queries], np.inf), axis=1)
+    diff = np.rad2deg(heading_difference(yaw[queries], yaw[nearest]))
+    direction = np.where(
+        diff < config.same_direction_deg, "same", np.where(diff > config.reverse_direction_deg, "reverse", "oblique")
+    )
+    return Revisits(queries, direction, allowed[queries], diff)
+
+
+def revisit_sets(submaps: Sequence[Submap], config: ProtocolConfig) -> tuple[list[QuerySet], Revisits]:
+    """One query set per revisit direction present ("revisits_same", "revisits_reverse", "revisits_oblique")."""
+    rev = find_revisits(submaps, config)
+    sets = []
+    for direction in ("same", "reverse", "oblique"):
+        sel = rev.direction == direction
+        if not sel.any():
+            continue
+        idx = rev.queries[sel]
+        sets.append(
+            QuerySet(
+                f"revisits_{direction}",
+                [submaps[i].points for i in idx],
+                np.array([submaps[i].pose for i in idx]).reshape(-1, 4, 4),
+                idx,
+                allowed=rev.allowed[sel],
+                reuse_database_descriptors=True,
+            )
+        )
+    return sets, rev
+
+
+def encode(descriptor: Descriptor, clouds: Sequence[np.ndarray], batch_size: int, desc: str = "") -> np.ndarray:
+    """Descriptors (B, dim) of clouds, in batches, with a progress bar for long runs."""
+    from tqdm import tqdm
+
+    out = []
+    starts = range(0, len(clouds), batch_size)
+    for start in tqdm(starts, desc=desc or f"encode {descriptor.name}", unit="batch", disable=len(starts) < 4):
+        out.append(np.asarray(descriptor.compute_batch(list(clouds[start : start + batch_size])), np.float32))
+    return np.concatenate(out) if out else np.zeros((0, descriptor.dim), np.float32)
+
+
+def distance_matrix(descriptor: Descriptor, queries: np.ndarray, database: np.ndarray) -> np.ndarray:
+    """(Q, M) descriptor distances (the descriptor's own distance, e.g. Scan Context's column-shift one;
+    its `distance_matrix(queries, database)` when it has one)."""
+    if len(queries) == 0:
+        return np.zeros((0, len(database)))
+    batched = getattr(descriptor, "distance_matrix", None)
+    if callable(batched):
+        return np.asarray(batched(queries, database), np.float64)
+    return np.stack([np.asarray(descriptor.distance(q, database), np.float64) for q in queries])
+
+
+def score(
+    distances: np.ndarray, queries: QuerySet, database: Sequence[Submap] | np.ndarray, config: ProtocolConfig
+) -> dict[str, Any]:
+    """Recall figures of one query set from its (Q, M) distances."""
+    db_pos = np.array([s.position for s in database]) if not isinstance(database, np.ndarray) else database
+    d = np.array(distances, dtype=np.float64)
+    if queries.allowed is not None:
+        d[~queries.allowed] = np.inf
+    positives = horizontal_distances(queries.poses[:, :3, 3], db_pos) <= config.success_radius
+    return recall_from_distances(d, positives, config.max_n).to_dict()
+
+
+@dataclass
+class ProtocolData:
+    """Everything the protocol evaluates on: database submaps and the query sets (descriptor independent)."""
+
+    database: list[Submap]
+    query_sets: list[QuerySet]
+    revisits: Revisits | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def prepare(
+    frames: Iterable[Any] | Callable[[], Iterable[Any]],
+    config: ProtocolConfig,
+    *,
+    cache_dir: str | Path | None = None,
+    fingerprint: str | None = None,
+    renderer_factory: Callable[[], Renderer] | None = None,
+    progress: bool = True,
+) -> ProtocolData:
+    """Database submaps and query sets of a drive (frames: (stamp, points, pose) tuples or Frame objects).
+
+    With `cache_dir` the submaps are cached (see `SubmapCache`); `frames` may then be a callable so a cache
+    hit reads no scan. `renderer_factory` is required for query_source "render".
+    """
+    if config.query_source == "render" and renderer_factory is None and ({"perturbed", "sweep"} & set(config.sets)):
+        raise ValueError('query_source "render" needs a simulated drive (its world and sensor)')
+    t0 = time.perf_counter()
+    need_sources = config.query_source == "map" and ({"perturbed", "sweep"} & set(config.sets))
+    cfg_db, cfg_src = config.submap_config(), config.submap_config(config.map_margin)
+    if cache_dir is not None:
+        cache = SubmapCache(Path(cache_dir))
+        database = cache.get_or_build(frames, cfg_db, fingerprint=fingerprint, progress=progress)
+        sources = (
+            cache.get_or_build(frames, cfg_src, fingerprint=fingerprint, progress=progress) if need_sources else []
+        )
+    else:
+        frame_list = list(frames() if callable(frames) else frames)
+        database = build_submaps(frame_list, cfg_db, progress=progress)
+        sources = build_submaps(frame_list, cfg_src, progress=progress) if need_sources else []
+    if need_sources and [s.stamp for s in sources] != [s.stamp for s in database]:
+        raise RuntimeError("source maps and database submaps have different key poses")
+    t_submaps = time.perf_counter() - t0
+    if not database:
+        raise ValueError("the drive produced no submap")
+    renderer = None
+    if config.query_source == "render" and ({"perturbed", "sweep"} & set(config.sets)):
+        renderer = renderer_factory()  # type: ignore[misc]
+    rng = np.random.default_rng(config.seed)
+    sets: list[QuerySet] = []
+    if "perturbed" in config.sets:
+        sets.append(
+            perturbed_set(
+                "perturbed",
+                database,
+                sources,
+                config,
+                translation=config.perturb_translation,
+                yaw_deg=config.perturb_yaw_deg,
+                rng=rng,
+                renderer=renderer,
+            )
+        )
+    if "sweep" in config.sets:
+        for yaw in config.sweep_yaws_deg:
+            sets.append(
+                perturbed_set(
+                    f"sweep_{yaw:g}",
+                    database,
+                    sources,
+                    config,
+                    translation=config.sweep_translation,
+                    fixed_yaw_deg=yaw,
+                    rng=rng,
+                    renderer=renderer,
+                )
+            )
+    revisits = None
+    if "revisits" in config.sets:
+        rev_sets, revisits = revisit_sets(database, config)
+        sets.extend(rev_sets)
+    info = {
+        "database_submaps": len(database),
+        "drive_length_m": float(database[-1].distance),
+        "mean_points_per_submap": float(np.mean([len(s.points) for s in database])),
+        "submap_seconds": t_submaps,
+        "query_sets": {qs.name: len(qs) for qs in sets},
+        "query_source": config.query_source,
+    }
+    if revisits is not None:
+        info["revisits"] = {d: int((revisits.direction == d).sum()) for d in ("same", "reverse", "oblique")}
+    return ProtocolData(database, sets, revisits, info)
+
+
+def snr_report(descriptor: Descriptor, database: Sequence[Submap], config: ProtocolConfig) -> Any:
+    """The MODEL helper's SNR diagnostic for SphereVLAD descriptors (None for others)."""
+    model = getattr(descriptor, "model", None)
+    if config.snr_submaps <= 0 or model is None or not hasattr(model, "soft_assignments"):
+        return None
+    from spherevlad_ros.model.snr import model_statistics
+
+    idx = _pick(len(database), config.snr_submaps)
+    return model_statistics(model, [database[i].points for i in idx], batch_size=config.batch_size)
+
+
+def evaluate_descriptor(descriptor: Descriptor, data: ProtocolData, config: ProtocolConfig) -> dict[str, Any]:
+    """All query sets of `data` scored for one descriptor, with encode and search timings."""
+    t0 = time.perf_counter()
+    db = encode(descriptor, [s.points for s in data.database], config.batch_size, f"{descriptor.name} database")
+    encode_s, encoded = time.perf_counter() - t0, len(db)
+    search_s, searched = 0.0, 0
+    db_pos = np.array([s.position for s in data.database])
+    results: dict[str, Any] = {}
+    for qs in data.query_sets:
+        if len(qs) == 0:
+            continue
+        if qs.reuse_database_descriptors:
+            q = db[qs.source]
+        else:
+            t = time.perf_counter()
+            q = encode(descriptor, qs.points, config.batch_size, f"{descriptor.name} {qs.name}")
+            encode_s += time.perf_counter() - t
+            encoded += len(q)
+        t = time.perf_counter()
+        d = distance_matrix(descriptor, q, db)
+        search_s += time.perf_counter() - t
+        searched += len(q)
+        results[qs.name] = score(d, qs, db_pos, config)
+    out: dict[str, Any] = {
+        "name": descriptor.name,
+        "identity": descriptor.identity,
+        "dim": int(descriptor.dim),
+        "sets": results,
+        "encode_ms_per_submap": 1000.0 * encode_s / max(encoded, 1),
+        "search_ms_per_query": 1000.0 * search_s / max(searched, 1),
+    }
+    sweep = {name[len("sweep_") :]: r["recall_at_1"] for name, r in results.items() if name.startswith("sweep_")}
+    if sweep:
+        out["recall_at_1_vs_yaw"] = sweep
+    report = snr_report(descriptor, data.database, config)
+    if report is not None:
+        out["snr"] = report.summary()
+        out["cluster_hard_fraction"] = [float(v) for v in report.hard_fraction]
+        out["_snr_report"] = report
+    return out
+
+
+def run_protocol(
+    descriptors: Mapping[str, Descriptor] | Sequence[Descriptor],
+    frames: Iterable[Any] | Callable[[], Iterable[Any]] | ProtocolData,
+    config: ProtocolConfig | None = None,
+    **prepare_kwargs: Any,
+) -> dict[str, Any]:
+    """The whole protocol for several descriptors on the same database and queries; a JSON-ready report.
+
+    The report's "descriptors" map each label to its figures; SNR reports (objects, for plotting) are kept
+    under the private key "_snr_report" of each entry and are dropped by `strip_private`.
+    """
+    config = config or ProtocolConfig()
+    data = frames if isinstance(frames, ProtocolData) else prepare(frames, config, **prepare_kwargs)
+    if not isinstance(descriptors, Mapping):
+        descriptors = {d.name: d for d in descriptors}
+    report: dict[str, Any] = {"config": config.to_dict(), "data": data.info, "descriptors": {}}
+    for label, descriptor in descriptors.items():
+        LOG.info("evaluating %s", label)
+        report["descriptors"][label] = evaluate_descriptor(descriptor, data, config)
+    return report
+
+
+def strip_private(report: Any) -> Any:
+    """A copy of the report without keys starting with "_" (non-JSON objects)."""
+    if isinstance(report, dict):
+        return {k: strip_private(v) for k, v in report.items() if not str(k).startswith("_")}
+    if isinstance(report, list | tuple):
+        return [strip_private(v) for v in report]
+    return report

@@ -1,0 +1,46 @@
+"""Spatial self-attention of SphereVLAD++ (SAGAN style, as the official `Spatial_Attn`).
+
+F' = F + gamma * V softmax(Q^T K)^T with 1x1 convolutions Q, K, V; no 1/sqrt(d) scaling; gamma starts at 0
+so an untrained block is the identity.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def attention_channels(in_dim: int) -> int:
+    """Query/key width the official code picks: in_dim/2 for 16, 2*in_dim for 64, else in_dim/8."""
+    if in_dim == 16:
+        return in_dim // 2
+    if in_dim == 64:
+        return in_dim * 2
+    return max(in_dim // 8, 1)
+
+
+class SpatialAttention(nn.Module):
+    """Self-attention over the H*W positions of [B, C, H, W] features; parameters as the official layer."""
+
+    def __init__(self, in_dim: int = 16):
+        super().__init__()
+        qk = attention_channels(in_dim)
+        self.query_conv = nn.Conv2d(in_dim, qk, kernel_size=1)
+        self.key_conv = nn.Conv2d(in_dim, qk, kernel_size=1)
+        self.value_conv = nn.Conv2d(in_dim, in_dim, kernel_size=1)
+        self.gamma = nn.Parameter(torch.zeros(1))
+
+    def attention_map(self, x: torch.Tensor) -> torch.Tensor:
+        """Attention weights [B, N, N] (row i: how position i attends to every position j)."""
+        b, _, h, w = x.shape
+        query = self.query_conv(x).view(b, -1, h * w).permute(0, 2, 1)
+        key = self.key_conv(x).view(b, -1, h * w)
+        return torch.softmax(torch.bmm(query, key), dim=-1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """[B, C, H, W] -> [B, C, H, W] (the official layer also returns the map; use `attention_map` for it)."""
+        b, c, h, w = x.shape
+        attention = self.attention_map(x)
+        value = self.value_conv(x).view(b, -1, h * w)
+        out = torch.bmm(value, attention.permute(0, 2, 1)).view(b, c, h, w)
+        return self.gamma * out + x

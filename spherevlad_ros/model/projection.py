@@ -1,0 +1,132 @@
+"""Spherical range projection of a submap onto the 2b x 2b S2 grid of the first spherical convolution.
+
+Rows are the grid's beta (colatitude) samples, row 0 at the zenith, the field of view [-90, 90] degrees of
+elevation spread over 2b rows; columns are its alpha samples with the official SphereVLAD azimuth formula
+``col = floor(0.5 * (-atan2(y, x) / pi + 1) * 2b)``. Each pixel holds the range of the NEAREST point that falls
+in it (an explicit scatter-min, so the result never depends on point order). Points beyond ``radius``, at the
+origin or with non-finite coordinates are dropped.
+
+Normalisations:
+
+- ``"official"`` (default, what the official weights were trained on): empty pixels hold 0, the image is
+  min-max normalised to [0, 1] over all pixels (so with any empty pixel the minimum is 0 and a pixel holds
+  range / max range), then mapped by (x - 0.5) / 0.5, so empty pixels become -1 and the farthest pixel +1.
+- ``"none"``: raw range in metres, 0 for empty pixels (for inspection).
+
+Defined degenerate results: an empty cloud, or one with no point inside the radius, gives an image of all -1
+(``"official"``) or all 0 (``"none"``); if every pixel holds the same range (max == min) the official image is
+all -1 too, instead of the NaN the official code would produce.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from spherevlad_ros.errors import PointCloudError
+
+NORMALISATIONS = ("official", "none")
+
+
+@dataclass
+class ProjectionConfig:
+    """How points become a panorama: grid bandwidth (image is 2b x 2b), cut radius (m), normalisation."""
+
+    bandwidth: int = 32
+    radius: float = 50.0
+    normalisation: str = "official"
+
+    def __post_init__(self) -> None:
+        if int(self.bandwidth) != self.bandwidth or self.bandwidth < 1:
+            raise ValueError(f"bandwidth must be a positive integer, got {self.bandwidth!r}")
+        self.bandwidth = int(self.bandwidth)
+        self.radius = float(self.radius)
+        if not math.isfinite(self.radius) or self.radius <= 0.0:
+            raise ValueError(f"radius must be a positive finite number of metres, got {self.radius!r}")
+        if self.normalisation not in NORMALISATIONS:
+            raise ValueError(f"normalisation must be one of {NORMALISATIONS}, got {self.normalisation!r}")
+
+    def to_dict(self) -> dict:
+        """Plain dict (for model file metadata)."""
+        return asdict(self)
+
+
+def _columns(points: torch.Tensor) -> torch.Tensor:
+    """x, y, z as one contiguous [3, N] tensor (strided column kernels are several times slower on CPU)."""
+    if points.device.type == "cpu":
+        # I @ P^T is exact on CPU (1*x + 0*y + 0*z); on CUDA TF32 matmul could round, so copy there instead.
+        eye = torch.eye(3, dtype=points.dtype, device=points.device)
+        return torch.mm(eye, points[:, :3].t())
+    return points[:, :3].t().contiguous()
+
+
+def project_tensor(points: torch.Tensor, bandwidth: int, radius: float, normalisation: str) -> torch.Tensor:
+    """TorchScript-friendly core of `project_points`: (N, >=3) float tensor -> (2b, 2b) tensor, same device.
+
+    Written with float arithmetic only (no boolean masks, `where` or compaction), because those kernels are
+    10-30x slower than float ones on CPU; points to drop are routed to a spare pixel that is discarded.
+    """
+    size = 2 * bandwidth
+    if points.dim() != 2 or points.size(1) < 3:
+        raise ValueError("points must be an (N, 3) tensor")
+    if not points.is_floating_point():
+        points = points.to(torch.float32)
+    xyz = _columns(points)
+    x = xyz[0] + 0.0  # -0.0 -> +0.0, so the quadrant term below treats x = 0 as non-negative
+    y = xyz[1]
+    z = xyz[2]
+    sq = x * x + y * y + z * z
+    # 1.0 for 0 < range <= radius, 0.0 beyond (inf too); NaN for NaN ranges (caught below)
+    valid = torch.sign(sq) * torch.sign(torch.relu(radius * radius - sq))
+    depth = torch.sqrt(sq)
+    # atan2(y, x) = atan(y / x) + pi * [x < 0] * sign(y); atan(0 / 0) -> 0 as atan2(0, 0) = 0
+    signed_pi = torch.copysign(torch.full([1], math.pi, dtype=y.dtype, device=y.device), y)
+    azimuth = torch.nan_to_num(torch.atan(y / x), nan=0.0) + torch.relu(-torch.sign(x)) * signed_pi
+    colatitude = torch.acos(torch.clamp(z / depth, -1.0, 1.0))
+    # official: col = floor(0.5 * (-atan2(y, x) / pi + 1) * 2b), row = floor((1 - (asin(z / r) + pi/2) / pi) * 2b)
+    col = torch.clamp(torch.floor(azimuth * (-0.5 * size / math.pi) + 0.5 * size), 0.0, float(size - 1))
+    row = torch.clamp(torch.floor(colatitude * (size / math.pi)), 0.0, float(size - 1))
+    # dropped points (and any NaN) go to the spare pixel size * size
+    spare = float(size * size)
+    index = torch.nan_to_num(valid * (row * size + col - spare) + spare, nan=spare).to(torch.int64)
+    grid = torch.full([size * size + 1], math.inf, dtype=depth.dtype, device=depth.device)
+    grid = grid.scatter_reduce(0, index, depth, reduce="amin", include_self=True)[: size * size]
+    image = torch.where(torch.isinf(grid), torch.zeros_like(grid), grid).view(size, size)
+    if normalisation == "none":
+        return image
+    low = image.min()
+    span = image.max() - low
+    positive = span > 0.0
+    scaled = (image - low) / torch.where(positive, span, torch.ones_like(span))
+    image = torch.where(positive, scaled, torch.zeros_like(image))
+    return (image - 0.5) / 0.5
+
+
+def project_points(points: torch.Tensor, config: ProjectionConfig | None = None) -> torch.Tensor:
+    """Panorama (2b, 2b) of points (N, 3) in the submap frame, computed with torch on the points' device."""
+    config = config or ProjectionConfig()
+    if not isinstance(points, torch.Tensor):
+        raise PointCloudError(f"points must be a torch.Tensor, got {type(points).__name__}")
+    if points.dim() != 2 or points.size(1) < 3:
+        raise PointCloudError(f"points must have shape (N, 3), got {tuple(points.shape)}")
+    return project_tensor(points, config.bandwidth, config.radius, config.normalisation)
+
+
+def as_points_array(points: np.ndarray) -> np.ndarray:
+    """Validate an (N, >=3) numeric array and return its xyz columns as float32 (extra columns are ignored)."""
+    if not isinstance(points, np.ndarray):
+        raise PointCloudError(f"points must be a numpy array, got {type(points).__name__}")
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise PointCloudError(f"points must have shape (N, 3), got {points.shape}")
+    if not np.issubdtype(points.dtype, np.number) or np.issubdtype(points.dtype, np.complexfloating):
+        raise PointCloudError(f"points must be real numbers, got dtype {points.dtype}")
+    return np.ascontiguousarray(points[:, :3], dtype=np.float32)
+
+
+def project_numpy(points: np.ndarray, config: ProjectionConfig | None = None) -> np.ndarray:
+    """Convenience wrapper of `project_points` for numpy arrays: float32 (2b, 2b) panorama."""
+    tensor = torch.from_numpy(as_points_array(points))
+    return project_points(tensor, config).numpy()

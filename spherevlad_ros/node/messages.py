@@ -1,0 +1,172 @@
+"""ROS messages the node publishes, built from pipeline objects (pure functions, unit-tested).
+
+`~/loop_candidates` is a std_msgs/String holding one JSON object per accepted candidate (an ament_python package
+cannot define messages; JSON keeps the fields named and lets new ones be added without breaking readers):
+
+    {"version": 1, "query_id": int, "match_id": int, "query_stamp": float s, "match_stamp": float s,
+     "descriptor_distance": float, "fitness": float, "rmse": float m, "yaw": float rad,
+     "relative_pose": [16 floats, row-major 4x4 T_match_query], "covariance": [36 floats, row-major 6x6]}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, Pose, PoseArray
+from nav_msgs.msg import Odometry
+from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimension, String
+from visualization_msgs.msg import Marker, MarkerArray
+
+from spherevlad_ros.pointcloud import sec_to_stamp
+
+CANDIDATE_FORMAT_VERSION = 1
+
+
+def quaternion_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) unit quaternion of a 3x3 rotation matrix (Shepperd's method, robust for every angle)."""
+    R = np.asarray(R, dtype=np.float64)
+    trace = R[0, 0] + R[1, 1] + R[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        w, x, y, z = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        w, x, y, z = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        w, x, y, z = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        w, x, y, z = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
+    norm = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
+    return x / norm, y / norm, z / norm, w / norm
+
+
+def pose_msg(T: np.ndarray) -> Pose:
+    """geometry_msgs/Pose of a 4x4 homogeneous transform."""
+    T = np.asarray(T, dtype=np.float64)
+    pose = Pose()
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in T[:3, 3])
+    q = quaternion_from_matrix(T[:3, :3])
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = q
+    return pose
+
+
+def header(stamp: float, frame_id: str) -> Header:
+    return Header(stamp=sec_to_stamp(stamp, "rclpy"), frame_id=frame_id)
+
+
+def loop_closure_msg(candidate: Any) -> Float64MultiArray:
+    """LIO-SAM's `lio_loop/loop_closure_detection`: exactly [t_query, t_match] in seconds."""
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label="stamps", size=2, stride=2)]
+    msg.data = [float(candidate.query_stamp), float(candidate.match_stamp)]
+    return msg
+
+
+def candidate_dict(candidate: Any) -> dict[str, Any]:
+    """The JSON-ready fields of a LoopCandidate (layout in the module docstring)."""
+    return {
+        "version": CANDIDATE_FORMAT_VERSION,
+        "query_id": int(candidate.query_id),
+        "match_id": int(candidate.match_id),
+        "query_stamp": float(candidate.query_stamp),
+        "match_stamp": float(candidate.match_stamp),
+        "descriptor_distance": float(candidate.descriptor_distance),
+        "fitness": float(candidate.fitness),
+        "rmse": float(candidate.rmse),
+        "yaw": float(candidate.yaw),
+        "relative_pose": [float(v) for v in np.asarray(candidate.relative_pose, dtype=np.float64).reshape(-1)],
+        "covariance": [float(v) for v in np.asarray(candidate.covariance, dtype=np.float64).reshape(-1)],
+    }
+
+
+def candidate_msg(candidate: Any) -> String:
+    """`~/loop_candidates`: one candidate as JSON (non-finite numbers become null so any JSON parser reads it)."""
+    data = candidate_dict(candidate)
+    return String(data=json.dumps(_finite_or_none(data), allow_nan=False))
+
+
+def _finite_or_none(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, list):
+        return [_finite_or_none(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    return value
+
+
+def constraint_msg(candidate: Any, submap_prefix: str) -> Odometry:
+    """`~/loop_constraint`: relative pose T_match_query with its 6x6 covariance (x, y, z, rot x, rot y, rot z).
+
+    header.frame_id is the match submap frame, child_frame_id the query submap frame, header.stamp the query stamp.
+    """
+    msg = Odometry()
+    msg.header = header(candidate.query_stamp, f"{submap_prefix}{int(candidate.match_id)}")
+    msg.child_frame_id = f"{submap_prefix}{int(candidate.query_id)}"
+    msg.pose.pose = pose_msg(candidate.relative_pose)
+    cov = np.asarray(candidate.covariance, dtype=np.float64).reshape(6, 6)
+    msg.pose.covariance = [float(v) for v in cov.reshape(-1)]
+    msg.twist.covariance = [-1.0] + [0.0] * 35  # twist unknown (REP 145 style)
+    return msg
+
+
+def odometry_msg(stamp: float, T_world_sensor: np.ndarray, frame_id: str, child_frame_id: str) -> Odometry:
+    msg = Odometry()
+    msg.header = header(stamp, frame_id)
+    msg.child_frame_id = child_frame_id
+    msg.pose.pose = pose_msg(T_world_sensor)
+    return msg
+
+
+def submap_poses_msg(poses: Sequence[tuple[int, float, np.ndarray]], frame_id: str, stamp: float) -> PoseArray:
+    """`~/submap_poses`: every submap's gravity-aligned pose in the odometry frame, in id order."""
+    msg = PoseArray()
+    msg.header = header(stamp, frame_id)
+    msg.poses = [pose_msg(T) for _, _, T in sorted(poses, key=lambda p: p[0])]
+    return msg
+
+
+def loop_markers_msg(
+    poses: Sequence[tuple[int, float, np.ndarray]], loops: Sequence[tuple[np.ndarray, np.ndarray]], frame_id: str
+) -> MarkerArray:
+    """RViz markers: submap positions (spheres, blue) and loop closures (lines, red), replacing earlier ones."""
+    stamp = header(0.0, frame_id)
+    clear = Marker(header=stamp, action=Marker.DELETEALL)
+    nodes = Marker(header=stamp, ns="submaps", id=0, type=Marker.SPHERE_LIST, action=Marker.ADD)
+    nodes.scale.x = nodes.scale.y = nodes.scale.z = 1.0
+    nodes.color = ColorRGBA(r=0.2, g=0.4, b=1.0, a=0.9)
+    nodes.pose.orientation.w = 1.0
+    nodes.points = [_point(T) for _, _, T in poses]
+    edges = Marker(header=stamp, ns="loops", id=1, type=Marker.LINE_LIST, action=Marker.ADD)
+    edges.scale.x = 0.3
+    edges.color = ColorRGBA(r=1.0, g=0.1, b=0.1, a=1.0)
+    edges.pose.orientation.w = 1.0
+    edges.points = [p for a, b in loops for p in (_point(a), _point(b))]
+    return MarkerArray(markers=[clear, nodes, edges])
+
+
+def _point(T: np.ndarray) -> Point:
+    x, y, z = (float(v) for v in np.asarray(T)[:3, 3])
+    return Point(x=x, y=y, z=z)
+
+
+def diagnostics_msg(name: str, hardware_id: str, level: int, message: str, values: dict[str, Any]) -> DiagnosticArray:
+    """/diagnostics with one status carrying `values` as key/value strings."""
+    status = DiagnosticStatus(level=bytes([level]), name=name, message=message, hardware_id=hardware_id)
+    status.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
+    msg = DiagnosticArray()
+    msg.status = [status]
+    return msg
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.3f}" if math.isfinite(v) else str(v)
+    return str(v)

@@ -1,0 +1,561 @@
+"""`place_node`: SphereVLAD++ loop-closure detection as a ROS 2 node around the ROS-free pipeline.
+
+Threads: the executor thread runs the subscription callback (checks + conversion, then a bounded intake queue),
+the services and the diagnostics timer; one processing thread feeds the pipeline (KISS-ICP odometry, submaps);
+the pipeline's own worker encodes submaps and reports candidates, which are published from that thread. A lock
+serialises the pipeline between the processing thread and the services. Nothing that a message contains can
+raise out of a callback: bad input becomes a counted, rate-limited warning (see docs/node.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+NODE_NAME = "place_node"
+
+
+def _parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, list[str]]:
+    """Split our own options from ROS arguments (`--ros-args ...`), which go to rclpy untouched."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--ros-args" in args:
+        i = args.index("--ros-args")
+        own, ros = args[:i], args[i:]
+    else:
+        own, ros = args, []
+    parser = argparse.ArgumentParser(
+        prog=NODE_NAME,
+        description="SphereVLAD++ LiDAR loop-closure node: subscribes to `points` (sensor_msgs/PointCloud2), "
+        "publishes `lio_loop/loop_closure_detection` ([t_query, t_match]) and ~/loop_candidates, "
+        "~/loop_constraint, ~/odometry, ~/submap_poses, ~/loop_markers, /diagnostics. Parameters and topics: "
+        "docs/node.md and config/place_node.yaml.",
+        epilog="Example: place_node --ros-args --params-file config/place_node.yaml --params-file config/hdl64.yaml "
+        "-r points:=/velodyne_points. For large clouds across processes set FASTRTPS_DEFAULT_PROFILES_FILE to "
+        "config/fastdds_shm.xml.",
+    )
+    parser.add_argument("--list-parameters", action="store_true", help="print every parameter and its default")
+    parser.add_argument("ros_args", nargs="*", help=argparse.SUPPRESS)
+    return parser.parse_args(own), ros
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console-script entry: parse, start ROS, spin until Ctrl-C / SIGTERM, shut down cleanly. Returns exit code."""
+    try:
+        options, ros_args = _parse_args(argv)
+    except SystemExit as exc:  # --help / bad option: argparse already printed
+        return int(exc.code or 0)
+    if options.list_parameters:
+        from spherevlad_ros.node.params import all_params
+
+        for spec in all_params():
+            print(f"{spec.name} = {spec.default!r}  # {spec.description} {spec.constraints}".rstrip())
+        return 0
+
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    from spherevlad_ros.errors import SphereVladError
+
+    rclpy.init(args=[sys.argv[0], *ros_args])
+    node = None
+    code = 0
+    try:
+        node = PlaceNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (
+        SphereVladError,
+        ValueError,
+        OSError,
+        RuntimeError,
+    ) as exc:  # configuration / model file: a clear line, no traceback
+        print(f"[{NODE_NAME}] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+# The ROS part is imported lazily so `place_node --help` works without a ROS environment.
+try:
+    from rclpy.node import Node as _NodeBase
+except ImportError:  # pragma: no cover - rclpy is present wherever the node runs
+    _NodeBase = object  # type: ignore[assignment,misc]
+
+
+class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
+    """The loop-closure node. `pipeline_factory(config, on_candidate, on_submap, logger)` is for tests."""
+
+    def __init__(
+        self,
+        node_name: str = NODE_NAME,
+        *,
+        pipeline_factory: Callable[..., Any] | None = None,
+        **kwargs: Any,
+    ):
+        super().__init__(node_name, **kwargs)
+        from spherevlad_ros.node import messages, params
+        from spherevlad_ros.node.intake import FrameGuard, IntakeQueue, StampGuard
+        from spherevlad_ros.node.ratelimit import WarningCounter
+        from spherevlad_ros.pipeline.config import PipelineConfig
+
+        self._messages = messages
+        self._closed = False
+        self._lock = threading.RLock()  # the pipeline: processing thread vs services
+        self._values = self._declare_parameters(params)
+        node_cfg = {k: v for k, v in self._values.items() if not params_is_pipeline(params, k)}
+        self._cfg = node_cfg
+        pipeline_cfg = PipelineConfig.from_dict(
+            {k: v for k, v in self._values.items() if params_is_pipeline(params, k)}
+        )
+        self._pipeline_config = pipeline_cfg
+        self._log_effective_values(params)
+
+        log = self.get_logger()
+        self.warnings = WarningCounter(log.warning, period=node_cfg["warnings.period"])
+        self._stamps = StampGuard(node_cfg["input.gap_factor"])
+        self._frames = FrameGuard(node_cfg["input.frame_id_change"])
+        self._intake = IntakeQueue(node_cfg["input.queue_size"])
+        self.messages_in = 0
+        self.rejected = 0
+        self.scans_processed = 0
+        self.candidates_published = 0
+        self.callback_ms = 0.0
+        self.process_ms = 0.0
+        self._poses_cache: list[tuple[int, float, Any]] = []
+        self._loops: deque[tuple[Any, Any]] = deque(maxlen=max(1, node_cfg["markers.max_loops"]))
+        self._last_stamp = 0.0
+        self._last_diag_totals: tuple[int, int, int] = (0, 0, 0)
+
+        self._create_publishers()
+        factory = pipeline_factory or _default_pipeline
+        self.pipeline = factory(
+            pipeline_cfg,
+            on_candidate=self._on_candidate,
+            on_submap=self._on_submap,
+            logger=_python_logger(log, self.get_name()),
+        )
+        if node_cfg["database.load_on_start"]:
+            path = self.database_path()
+            if path.exists():
+                self.pipeline.load_database(str(path), localisation_only=pipeline_cfg.matching.localisation_only)
+                log.info(f"loaded database {path} ({self.pipeline.stats().get('database_size', '?')} submaps)")
+                self._publish_submap_poses()
+            else:
+                log.warning(f"database.load_on_start: {path} does not exist; starting with an empty database")
+
+        self._create_services()
+        self._subscription = self._create_subscription()
+        self._diag_timer = self.create_timer(node_cfg["diagnostics.period"], self._publish_diagnostics)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._process_loop, name="place_node_processing", daemon=True)
+        self._thread.start()
+        log.info(
+            f"ready: listening on {self._subscription.topic_name} "
+            f"({'reliable' if node_cfg['input.reliable'] else 'sensor-data'} QoS), "
+            f"descriptor {self.pipeline.stats().get('descriptor', pipeline_cfg.descriptor.backend)}, "
+            f"device {self.pipeline.stats().get('device', '?')}"
+        )
+
+    # ----------------------------------------------------------------------------------------------- parameters
+
+    def _declare_parameters(self, params: Any) -> dict[str, Any]:
+        from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+        values: dict[str, Any] = {}
+        for spec in params.all_params():
+            descriptor = ParameterDescriptor(
+                name=spec.name,
+                description=spec.description,
+                additional_constraints=spec.constraints,
+                read_only=True,
+            )
+            if spec.low is not None and spec.high is not None:
+                if isinstance(spec.default, int) and not isinstance(spec.default, bool):
+                    descriptor.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
+                elif isinstance(spec.default, float):
+                    descriptor.floating_point_range = [
+                        FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high), step=0.0)
+                    ]
+            try:
+                value = self.declare_parameter(spec.name, spec.default, descriptor).value
+            except Exception as exc:  # rclpy's InvalidParameterValue/TypeException: name the parameter
+                allowed = spec.constraints or spec.type_name
+                raise ValueError(f"parameter {spec.name!r}: {exc} (allowed: {allowed})") from exc
+            problem = params.check_value(spec, value)
+            if problem:
+                raise ValueError(problem)
+            values[spec.name] = value
+        return values
+
+    def _log_effective_values(self, params: Any) -> None:
+        lines = []
+        for spec in params.all_params():
+            value = self._values[spec.name]
+            mark = "" if value == spec.default else "   (default " + repr(spec.default) + ")"
+            lines.append(f"  {spec.name} = {value!r}{mark}")
+        self.get_logger().info("effective parameters:\n" + "\n".join(lines))
+
+    def database_path(self) -> Path:
+        """database.path, or $ROS_HOME/spherevlad_database."""
+        path = self._cfg["database.path"]
+        if path:
+            return Path(path).expanduser()
+        return Path(os.environ.get("ROS_HOME", "~/.ros")).expanduser() / "spherevlad_database"
+
+    # ----------------------------------------------------------------------------------------------- interfaces
+
+    def _create_publishers(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseArray
+        from nav_msgs.msg import Odometry
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import Float64MultiArray, String
+        from visualization_msgs.msg import MarkerArray
+
+        reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+        )
+        self.pub_loop = self.create_publisher(Float64MultiArray, "lio_loop/loop_closure_detection", reliable)
+        self.pub_candidates = self.create_publisher(String, "~/loop_candidates", reliable)
+        self.pub_constraint = self.create_publisher(Odometry, "~/loop_constraint", reliable)
+        self.pub_odometry = self.create_publisher(Odometry, "~/odometry", 10)
+        self.pub_submaps = self.create_publisher(PoseArray, "~/submap_poses", latched)
+        self.pub_markers = self.create_publisher(MarkerArray, "~/loop_markers", latched)
+        self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+    def _create_services(self) -> None:
+        from std_srvs.srv import Trigger
+
+        self.create_service(Trigger, "~/save_database", self._srv_save)
+        self.create_service(Trigger, "~/load_database", self._srv_load)
+        self.create_service(Trigger, "~/reset", self._srv_reset)
+
+    def _create_subscription(self) -> Any:
+        from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+        from sensor_msgs.msg import PointCloud2
+
+        depth = self._cfg["input.qos_depth"]
+        if self._cfg["input.reliable"]:
+            qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+        else:
+            qos = QoSProfile(
+                depth=depth,
+                reliability=qos_profile_sensor_data.reliability,
+                durability=qos_profile_sensor_data.durability,
+                history=qos_profile_sensor_data.history,
+            )
+        return self.create_subscription(PointCloud2, "points", self._on_cloud, qos)
+
+    # ----------------------------------------------------------------------------------------------- input path
+
+    def _on_cloud(self, msg: Any) -> None:
+        """Executor thread: check, convert, enqueue. Never raises."""
+        from spherevlad_ros.node.intake import Rejected, message_to_scan
+
+        start = time.perf_counter()
+        self.messages_in += 1
+        try:
+            try:
+                from spherevlad_ros.pointcloud import stamp_to_sec
+
+                stamp = stamp_to_sec(msg.header.stamp)
+                frame_note = self._frames.check(str(msg.header.frame_id))
+            except Rejected:
+                raise
+            except Exception as exc:
+                raise Rejected("bad_cloud", f"unusable header: {exc}") from exc
+            self._stamps.check(stamp)
+            scan, notes = message_to_scan(msg, self._cfg["input.max_points"])
+            if frame_note is not None:
+                notes.insert(0, frame_note)
+            for note in notes:
+                self.warnings.warn(note.kind, note.message)
+            dropped = self._intake.put(scan)
+            if dropped is not None:
+                self.warnings.warn(
+                    "intake_dropped",
+                    f"processing is behind: dropped the waiting cloud of stamp {dropped.stamp:.3f} "
+                    f"(input.queue_size = {self._cfg['input.queue_size']})",
+                )
+        except Rejected as rej:
+            self.rejected += 1
+            self.warnings.warn(rej.kind, str(rej))
+        except Exception as exc:  # the node never dies on input
+            self.rejected += 1
+            self.warnings.warn("internal_error", f"cloud callback failed: {type(exc).__name__}: {exc}")
+        finally:
+            self.callback_ms = (time.perf_counter() - start) * 1e3
+
+    def _process_loop(self) -> None:
+        """Processing thread: pipeline.process_scan for each queued scan, odometry out."""
+        while not self._stop.is_set():
+            scan = self._intake.get(timeout=0.1)
+            if scan is None:
+                continue
+            start = time.perf_counter()
+            try:
+                with self._lock:
+                    result = self.pipeline.process_scan(scan)
+                self.scans_processed += 1
+                self._last_stamp = scan.stamp
+                if result.warning:
+                    what = "cloud skipped" if not result.accepted else "cloud used"
+                    self.warnings.warn(
+                        _warning_kind(result.warning),
+                        f"pipeline: {result.warning} ({what}, stamp {scan.stamp:.3f}, {len(scan.points)} points)",
+                    )
+                if result.pose is not None:
+                    child = self._cfg["frames.base"] or scan.frame_id or "base_link"
+                    self.pub_odometry.publish(
+                        self._messages.odometry_msg(scan.stamp, result.pose, self._cfg["frames.odom"], child)
+                    )
+            except Exception as exc:
+                self.warnings.warn(
+                    "internal_error", f"processing failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}"
+                )
+            finally:
+                self.process_ms = (time.perf_counter() - start) * 1e3
+
+    # ----------------------------------------------------------------------------------------------- outputs
+
+    def _on_candidate(self, candidate: Any) -> None:
+        """Pipeline worker thread: an accepted, verified loop closure."""
+        try:
+            m = self._messages
+            self.pub_loop.publish(m.loop_closure_msg(candidate))
+            self.pub_candidates.publish(m.candidate_msg(candidate))
+            self.pub_constraint.publish(m.constraint_msg(candidate, self._cfg["frames.submap_prefix"]))
+            self.candidates_published += 1
+            self._loops.append((candidate.query_pose, candidate.match_pose))
+            self.get_logger().info(
+                f"loop closure: submap {candidate.query_id} (t={candidate.query_stamp:.3f}) -> "
+                f"{candidate.match_id} (t={candidate.match_stamp:.3f}), distance {candidate.descriptor_distance:.3f}, "
+                f"fitness {candidate.fitness:.2f}, rmse {candidate.rmse:.2f} m"
+            )
+            self._publish_markers()
+        except Exception as exc:
+            self.warnings.warn("internal_error", f"publishing a candidate failed: {type(exc).__name__}: {exc}")
+
+    def _on_submap(self, submap: Any) -> None:
+        try:
+            self._poses_cache.append((int(submap.id), float(submap.stamp), submap.pose))
+            self.pub_submaps.publish(
+                self._messages.submap_poses_msg(self._poses_cache, self._cfg["frames.odom"], float(submap.stamp))
+            )
+        except Exception as exc:
+            self.warnings.warn("internal_error", f"publishing submap poses failed: {type(exc).__name__}: {exc}")
+
+    def _publish_submap_poses(self) -> None:
+        self._poses_cache = [(int(i), float(s), p) for i, s, p in self.pipeline.submap_poses()]
+        self.pub_submaps.publish(
+            self._messages.submap_poses_msg(self._poses_cache, self._cfg["frames.odom"], self._last_stamp)
+        )
+        self._publish_markers()
+
+    def _publish_markers(self) -> None:
+        self.pub_markers.publish(
+            self._messages.loop_markers_msg(list(self._poses_cache), list(self._loops), self._cfg["frames.odom"])
+        )
+
+    def stats(self) -> dict[str, Any]:
+        """Node and pipeline counters (what /diagnostics carries)."""
+        try:
+            pipeline_stats = dict(self.pipeline.stats())
+        except Exception as exc:
+            pipeline_stats = {"pipeline_stats_error": str(exc)}
+        warnings = self.warnings.counts()
+        out: dict[str, Any] = {
+            "messages_in": self.messages_in,
+            "scans_processed": self.scans_processed,
+            "rejected": self.rejected,
+            "intake_dropped": self._intake.dropped,
+            "intake_queue_depth": len(self._intake),
+            "intake_queue_max_depth": self._intake.max_depth,
+            "stamp_gaps": self._stamps.gaps,
+            "frames_missing_estimate": self._stamps.missing,
+            "max_stamp_gap_s": self._stamps.max_gap,
+            "candidates_published": self.candidates_published,
+            "callback_ms_last": self.callback_ms,
+            "process_ms_last": self.process_ms,
+        }
+        for key, value in pipeline_stats.items():
+            if isinstance(value, dict):
+                for sub, v in value.items():
+                    out[f"pipeline.{key}.{sub}"] = v
+            else:
+                out[f"pipeline.{key}" if key in out or key.startswith("warnings") else key] = value
+        for kind, count in sorted(warnings.items()):
+            out[f"warnings.{kind}"] = count
+        return out
+
+    def _publish_diagnostics(self) -> None:
+        try:
+            from diagnostic_msgs.msg import DiagnosticStatus
+
+            values = self.stats()
+            totals = (self.warnings.total(), self._intake.dropped, self._stamps.missing)
+            level, message = DiagnosticStatus.OK, "ok"
+            if not self._thread.is_alive() and not self._closed:
+                level, message = DiagnosticStatus.ERROR, "processing thread stopped"
+            elif totals != self._last_diag_totals:
+                level, message = DiagnosticStatus.WARN, "bad input or drops since the last report (see values)"
+            self._last_diag_totals = totals
+            msg = self._messages.diagnostics_msg(
+                f"{self.get_fully_qualified_name()}: loop closure",
+                str(values.get("device", "")),
+                int.from_bytes(level, "little") if isinstance(level, bytes) else int(level),
+                message,
+                values,
+            )
+            msg.header.stamp = self.get_clock().now().to_msg()
+            self.pub_diagnostics.publish(msg)
+        except Exception as exc:
+            self.warnings.warn("internal_error", f"diagnostics failed: {type(exc).__name__}: {exc}")
+
+    # ----------------------------------------------------------------------------------------------- services
+
+    def _srv_save(self, request: Any, response: Any) -> Any:
+        path = self.database_path()
+        try:
+            with self._lock:
+                self.pipeline.wait_idle(30.0)
+                self.pipeline.save_database(str(path))
+                size = self.pipeline.stats().get("database_size", "?")
+            response.success, response.message = True, f"saved {size} submaps to {path}"
+            self.get_logger().info(response.message)
+        except Exception as exc:
+            response.success, response.message = False, f"save to {path} failed: {type(exc).__name__}: {exc}"
+            self.get_logger().error(response.message)
+        return response
+
+    def _srv_load(self, request: Any, response: Any) -> Any:
+        path = self.database_path()
+        try:
+            with self._lock:
+                self.pipeline.wait_idle(30.0)
+                self.pipeline.load_database(
+                    str(path), localisation_only=self._pipeline_config.matching.localisation_only
+                )
+                size = self.pipeline.stats().get("database_size", "?")
+            self._loops.clear()
+            self._publish_submap_poses()
+            response.success, response.message = True, f"loaded {size} submaps from {path}"
+            self.get_logger().info(response.message)
+        except Exception as exc:
+            response.success, response.message = False, f"load from {path} failed: {type(exc).__name__}: {exc}"
+            self.get_logger().error(response.message)
+        return response
+
+    def _srv_reset(self, request: Any, response: Any) -> Any:
+        try:
+            with self._lock:
+                waiting = self._intake.clear()
+                self.pipeline.reset()
+                self._stamps.reset()
+                self._frames.reset()
+            self._loops.clear()
+            self._poses_cache = []
+            self._publish_submap_poses()
+            response.success, response.message = True, f"reset: database, odometry and {waiting} waiting clouds cleared"
+            self.get_logger().info(response.message)
+        except Exception as exc:
+            response.success, response.message = False, f"reset failed: {type(exc).__name__}: {exc}"
+            self.get_logger().error(response.message)
+        return response
+
+    # ----------------------------------------------------------------------------------------------- shutdown
+
+    def close(self) -> None:
+        """Stop the processing thread, finish encoding, autosave if asked, close the pipeline. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        log = self.get_logger()
+        stop = getattr(self, "_stop", None)
+        if stop is not None:
+            stop.set()
+            self._intake.wake()
+            self._thread.join(timeout=10.0)
+        pipeline = getattr(self, "pipeline", None)
+        if pipeline is None:
+            return
+        try:
+            pipeline.wait_idle(30.0)
+            if self._cfg["database.autosave"]:
+                path = self.database_path()
+                pipeline.save_database(str(path))
+                log.info(f"autosaved the database to {path}")
+        except Exception as exc:
+            log.error(f"autosave failed: {type(exc).__name__}: {exc}")
+        finally:
+            pipeline.close()
+        log.info(f"stopped after {self.messages_in} clouds, {self.candidates_published} loop closures")
+
+
+def params_is_pipeline(params: Any, name: str) -> bool:
+    return any(spec.name == name and spec.pipeline for spec in params.all_params())
+
+
+def _warning_kind(text: str) -> str:
+    """Counter name for a pipeline warning: the pipeline reports kinds ("times_constant", "too_few_points")."""
+    kind = text.strip().split(":")[0].strip()
+    if kind and len(kind) <= 60 and kind.replace("_", "").replace(".", "").isalnum():
+        return f"pipeline.{kind}"
+    return "pipeline.other"
+
+
+class _RosLogHandler(logging.Handler):
+    """Forwards Python logging records (the pipeline's) to the node's ROS logger."""
+
+    def __init__(self, ros_logger: Any):
+        super().__init__()
+        self._ros = ros_logger
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = self.format(record)
+            if record.levelno >= logging.ERROR:
+                self._ros.error(text)
+            elif record.levelno >= logging.WARNING:
+                self._ros.warning(text)
+            elif record.levelno >= logging.INFO:
+                self._ros.info(text)
+            else:
+                self._ros.debug(text)
+        except Exception:  # logging must never take the node down
+            self.handleError(record)
+
+
+def _python_logger(ros_logger: Any, name: str) -> logging.Logger:
+    logger = logging.getLogger(f"spherevlad_ros.node.{name}")
+    logger.handlers = [_RosLogHandler(ros_logger)]
+    logger.setLevel(logging.DEBUG)
+    logger.propagate = False
+    return logger
+
+
+def _default_pipeline(config: Any, **kwargs: Any) -> Any:
+    from spherevlad_ros.pipeline.pipeline import PlaceRecognitionPipeline
+
+    return PlaceRecognitionPipeline(config, **kwargs)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""ROS-free place-recognition pipeline: guarded odometry, submaps, database, matching, verification."""

@@ -1,0 +1,177 @@
+"""Configuration of the place-recognition pipeline: nested dataclasses with dict / dotted-key round trips."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from spherevlad_ros.submaps import SubmapConfig
+
+BACKENDS = ("spherevlad++", "spherevlad", "scancontext")
+
+
+@dataclass
+class OdometryConfig:
+    """KISS-ICP settings plus the guard's limits."""
+
+    max_range: float = 100.0
+    min_range: float = 0.0
+    voxel_size: float | None = None
+    """KISS-ICP map voxel size in metres; None = max_range / 100 (KISS-ICP's own default)."""
+    deskew: bool = True
+    """Motion-compensate with per-point times when the cloud has usable ones."""
+    min_points: int = 100
+    """Frames with fewer valid points in range are skipped (counted warning)."""
+    max_time_span: float = 1.0
+    """Per-point times spreading over more seconds than this are implausible: deskew off for that frame."""
+    max_threads: int = 0
+    """KISS-ICP registration threads, 0 = automatic."""
+
+    @property
+    def voxel_size_or_auto(self) -> float:
+        return float(self.voxel_size) if self.voxel_size else float(self.max_range) / 100.0
+
+
+@dataclass
+class MatchingConfig:
+    """Database search: top-k, acceptance threshold, exclusion of the recent past."""
+
+    top_k: int = 5
+    max_distance: float = 0.9
+    """Accept a match only when its descriptor distance is at most this (L2 for SphereVLAD, cosine for Scan Context)."""
+    exclude_recent_s: float = 30.0
+    """Submaps younger than this many seconds (before the query) are not searched."""
+    exclude_recent_m: float = 30.0
+    """Submaps less than this many metres of travelled distance before the query are not searched."""
+    localisation_only: bool = False
+    """Match against the loaded database without adding new submaps to it."""
+    index: str = "exact"
+    """"exact" (numpy) or "faiss" (flat L2 index, same results, faster for large maps)."""
+
+
+@dataclass
+class VerificationConfig:
+    """Geometric verification: initial yaw from the descriptor, then point-to-point ICP between the submaps."""
+
+    enabled: bool = True
+    max_icp_rmse: float = 0.7
+    """Accept when the RMSE (metres) of the inlier correspondences is at most this..."""
+    min_fitness: float = 0.6
+    """...and at least this fraction of the query submap's points have a correspondence."""
+    icp_max_iter: int = 30
+    max_correspondence: float = 1.0
+    """Largest point-to-point distance (metres) counted as a correspondence at the final iteration."""
+    voxel_size: float = 0.8
+    """Submaps are downsampled to this voxel size (metres) before ICP and when stored for verification."""
+    yaw_candidates: int = 2
+    """How many best yaw hypotheses from the descriptor are tried."""
+    max_points: int = 4000
+    """The query submap is randomly subsampled to at most this many points for ICP (bounds the latency)."""
+    ground_clearance: float = 0.5
+    """Fitness counts only query points this far (metres) above the estimated ground."""
+
+
+@dataclass
+class WorkerConfig:
+    queue_size: int = 4
+    """Submaps waiting for encoding; when full the oldest waiting one is dropped (counted)."""
+
+
+@dataclass
+class DescriptorConfig:
+    backend: str = "spherevlad++"
+    model_path: str = ""
+    """TorchScript model file; "" = the shipped default for the back end."""
+    device: str = "auto"
+
+
+@dataclass
+class PipelineConfig:
+    """Everything the pipeline, the node and the replay need."""
+
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    submap: SubmapConfig = field(default_factory=SubmapConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
+    worker: WorkerConfig = field(default_factory=WorkerConfig)
+    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Nested plain dict (yaml/json friendly)."""
+        return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def to_flat(self) -> dict[str, Any]:
+        """Flat dotted keys, e.g. {"submap.spacing": 3.0}."""
+        return {f"{sec}.{key}": value for sec, values in self.to_dict().items() for key, value in values.items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> PipelineConfig:
+        """Build from a nested dict, flat dotted keys, or a mix; unknown keys raise ValueError naming them."""
+        config = cls()
+        for key, value in _flatten(data or {}).items():
+            section, _, name = key.partition(".")
+            target = getattr(config, section, None) if section in _SECTIONS else None
+            if target is None or not name or name not in {f.name for f in dataclasses.fields(target)}:
+                raise ValueError(f"unknown pipeline parameter {key!r}")
+            setattr(target, name, _coerce(getattr(target, name), value, key))
+        config.validate()
+        return config
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first parameter that is out of range."""
+        checks = [
+            (self.odometry.max_range > self.odometry.min_range >= 0, "odometry.max_range must exceed min_range >= 0"),
+            (self.odometry.voxel_size is None or self.odometry.voxel_size > 0, "odometry.voxel_size must be > 0"),
+            (self.odometry.min_points >= 1, "odometry.min_points must be >= 1"),
+            (self.submap.spacing > 0, "submap.spacing must be > 0"),
+            (self.matching.top_k >= 1, "matching.top_k must be >= 1"),
+            (self.matching.max_distance > 0, "matching.max_distance must be > 0"),
+            (self.matching.index in ("exact", "faiss"), "matching.index must be 'exact' or 'faiss'"),
+            (self.worker.queue_size >= 1, "worker.queue_size must be >= 1"),
+            (self.verification.icp_max_iter >= 1, "verification.icp_max_iter must be >= 1"),
+            (0.0 <= self.verification.min_fitness <= 1.0, "verification.min_fitness must be in [0, 1]"),
+            (self.descriptor.backend in BACKENDS, f"descriptor.backend must be one of {BACKENDS}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+
+_SECTIONS = ("odometry", "submap", "matching", "verification", "worker", "descriptor")
+
+
+def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{name}."))
+        else:
+            out[name] = value
+    return out
+
+
+def _coerce(current: Any, value: Any, key: str) -> Any:
+    """Convert `value` to the type of the default `current` (bool/int/float/str), so yaml/ROS values fit."""
+    try:
+        if isinstance(current, bool):
+            if isinstance(value, str):
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                return value.lower() in ("true", "1")
+            return bool(value)
+        if isinstance(current, int):
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        if isinstance(current, float) or current is None:
+            if value is None or (isinstance(value, str) and value.lower() in ("", "none", "auto")):
+                return None if current is None else float(current)
+            number = float(value)
+            return None if current is None and number <= 0 else number
+        if isinstance(current, str):
+            return str(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"pipeline parameter {key!r}: cannot use {value!r}") from exc
+    return value

@@ -1,0 +1,202 @@
+"""Geometric verification of a loop candidate: yaw hypotheses from the descriptor, then ICP between the submaps.
+
+Written here rather than taken from Open3D: a vectorised point-to-point ICP over a scipy cKDTree is ~60 lines,
+needs no extra native dependency in the node, and gives the residuals the covariance is built from.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from spherevlad_ros.pipeline.config import VerificationConfig
+from spherevlad_ros.submaps import voxel_downsample
+
+
+@dataclass
+class VerificationResult:
+    """ICP outcome: `relative_pose` is T_match_query (maps query-submap points into the match submap frame)."""
+
+    accepted: bool
+    relative_pose: np.ndarray = field(default_factory=lambda: np.eye(4))
+    fitness: float = 0.0
+    """Fraction of query points with a correspondence closer than the final correspondence distance."""
+    rmse: float = math.inf
+    """Root mean square distance of those correspondences, metres."""
+    covariance: np.ndarray = field(default_factory=lambda: np.eye(6))
+    """6x6 covariance of the relative pose, order x, y, z, roll, pitch, yaw (ROS convention)."""
+    yaw: float = 0.0
+    """The initial yaw hypothesis (radians) ICP converged from."""
+    reason: str = ""
+
+
+def yaw_matrix(yaw: float) -> np.ndarray:
+    """4x4 rotation about z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def panorama_yaws(
+    query: np.ndarray, match: np.ndarray, count: int = 3, *, azimuth_axis: int = 1, clockwise: bool = True
+) -> list[float]:
+    """Yaws (radians) that best align two spherical panoramas, best first.
+
+    The panorama columns along `azimuth_axis` sample azimuth uniformly over 2*pi, so a yaw of the sensor is a
+    circular shift of the columns; the circular cross-correlation (FFT) scores every shift at once. The yaw
+    returned rotates the query submap frame into the match submap frame (the rotation part of T_match_query).
+    `clockwise`: the column index grows as the azimuth atan2(y, x) falls (SphereVLAD's projection does).
+    """
+    q = np.moveaxis(np.asarray(query, dtype=np.float64), azimuth_axis, -1)
+    m = np.moveaxis(np.asarray(match, dtype=np.float64), azimuth_axis, -1)
+    q = q - q.mean()
+    m = m - m.mean()
+    width = q.shape[-1]
+    # corr[s] = sum_j q[j] * m[j + s]: the query pattern found s columns further along in the match.
+    corr = np.fft.irfft(np.conj(np.fft.rfft(q, axis=-1)) * np.fft.rfft(m, axis=-1), n=width, axis=-1)
+    corr = corr.reshape(-1, width).sum(axis=0)
+    shifts = _peaks(corr, count)
+    sign = -1.0 if clockwise else 1.0
+    return [_wrap(sign * 2.0 * math.pi * s / width) for s in shifts]
+
+
+def _peaks(score: np.ndarray, count: int) -> list[int]:
+    """Indices of the `count` highest circular local maxima (falling back to the highest values)."""
+    is_peak = (score >= np.roll(score, 1)) & (score >= np.roll(score, -1))
+    order = [int(i) for i in np.argsort(-score) if is_peak[i]]
+    return order[: max(1, count)]
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Rigid transform minimising sum |R src + t - dst|^2."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    H = (src - cs).T @ (dst - cd)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cd - R @ cs
+    return T
+
+
+def icp(
+    source: np.ndarray,
+    target_tree: cKDTree,
+    target: np.ndarray,
+    initial: np.ndarray,
+    max_iter: int,
+    max_correspondence: float,
+) -> tuple[np.ndarray, float, float, np.ndarray]:
+    """Point-to-point ICP with a shrinking correspondence radius; returns (T, fitness, rmse, inlier mask)."""
+    T = initial.copy()
+    n = len(source)
+    radii = np.geomspace(max_correspondence * 4.0, max_correspondence, num=max(2, max_iter // 3))
+    inliers = np.zeros(n, bool)
+    for it in range(max_iter):
+        radius = float(radii[min(it, len(radii) - 1)])
+        moved = source @ T[:3, :3].T + T[:3, 3]
+        dist, idx = target_tree.query(moved, distance_upper_bound=radius, workers=1)
+        inliers = np.isfinite(dist)
+        if inliers.sum() < 10:
+            return T, 0.0, math.inf, inliers
+        step = _kabsch(moved[inliers], target[idx[inliers]])
+        T = step @ T
+        if it >= len(radii) and np.linalg.norm(step[:3, 3]) < 1e-4 and abs(step[0, 1]) < 1e-5:
+            break
+    moved = source @ T[:3, :3].T + T[:3, 3]
+    dist, _ = target_tree.query(moved, distance_upper_bound=max_correspondence, workers=1)
+    inliers = np.isfinite(dist)
+    fitness = float(inliers.mean()) if n else 0.0
+    rmse = float(np.sqrt(np.mean(dist[inliers] ** 2))) if inliers.any() else math.inf
+    return T, fitness, rmse, inliers
+
+
+def icp_covariance(source: np.ndarray, T: np.ndarray, inliers: np.ndarray, rmse: float) -> np.ndarray:
+    """Covariance of a point-to-point ICP estimate, rmse^2 * (J^T J)^-1, order x, y, z, roll, pitch, yaw."""
+    p = source[inliers] @ T[:3, :3].T
+    if len(p) < 6:
+        return np.eye(6) * 1e3
+    n = len(p)
+    J = np.zeros((n, 3, 6))
+    J[:, :, :3] = np.eye(3)
+    # d(R p)/d(theta) for a small rotation is -[p]x.
+    J[:, 0, 4], J[:, 0, 5] = p[:, 2], -p[:, 1]
+    J[:, 1, 3], J[:, 1, 5] = -p[:, 2], p[:, 0]
+    J[:, 2, 3], J[:, 2, 4] = p[:, 1], -p[:, 0]
+    H = np.einsum("nki,nkj->ij", J, J)
+    sigma2 = max(rmse, 0.02) ** 2
+    cov = sigma2 * np.linalg.pinv(H)
+    return 0.5 * (cov + cov.T)
+
+
+def structure_mask(points: np.ndarray, clearance: float) -> np.ndarray:
+    """Points more than `clearance` metres above the ground (a low percentile of z in the gravity-aligned frame).
+
+    Any two places share a flat ground, so fitness counted over ground points accepts wrong matches.
+    """
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    ground = float(np.percentile(points[:, 2], 10))
+    return points[:, 2] > ground + clearance
+
+
+def prepare_cloud(points: np.ndarray, config: VerificationConfig | None = None) -> np.ndarray:
+    """A submap as verification uses (and the database stores) it: voxel-downsampled float32 (M, 3)."""
+    cfg = config or VerificationConfig()
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    return voxel_downsample(pts[np.all(np.isfinite(pts), axis=1)], cfg.voxel_size)[:, :3]
+
+
+def verify(
+    query_points: np.ndarray,
+    match_points: np.ndarray,
+    yaws: Sequence[float],
+    config: VerificationConfig | None = None,
+) -> VerificationResult:
+    """ICP the query submap onto the match submap from each yaw hypothesis; keep the best and gate it.
+
+    Both clouds should come from `prepare_cloud`. Fitness is counted over the query's above-ground points.
+    """
+    cfg = config or VerificationConfig()
+    src = np.asarray(query_points, dtype=np.float64).reshape(-1, 3)
+    dst = np.asarray(match_points, dtype=np.float64).reshape(-1, 3)
+    if len(src) < 20 or len(dst) < 20:
+        return VerificationResult(False, reason="too few points for ICP")
+    if len(src) > cfg.max_points:
+        src = src[np.random.default_rng(0).choice(len(src), cfg.max_points, replace=False)]
+    structure = structure_mask(src, cfg.ground_clearance)
+    if structure.sum() < 20:
+        return VerificationResult(False, reason="no structure above the ground to verify against")
+    tree = cKDTree(dst)
+    best: VerificationResult | None = None
+    best_inliers = np.zeros(len(src), bool)
+    for yaw in list(yaws)[: max(1, cfg.yaw_candidates)] or [0.0]:
+        T, _, _, _ = icp(src, tree, dst, yaw_matrix(float(yaw)), cfg.icp_max_iter, cfg.max_correspondence)
+        if not np.all(np.isfinite(T)):
+            continue
+        moved = src @ T[:3, :3].T + T[:3, 3]
+        dist, _ = tree.query(moved, distance_upper_bound=cfg.max_correspondence, workers=1)
+        inliers = np.isfinite(dist)
+        fitness = float(inliers[structure].mean())
+        rmse = float(np.sqrt(np.mean(dist[inliers] ** 2))) if inliers.any() else math.inf
+        if best is None or (fitness, -rmse) > (best.fitness, -best.rmse):
+            best = VerificationResult(False, T, fitness, rmse, yaw=float(yaw))
+            best_inliers = inliers
+    if best is None:
+        return VerificationResult(False, reason="ICP diverged")
+    best.covariance = icp_covariance(src, best.relative_pose, best_inliers, best.rmse)
+    best.accepted = best.fitness >= cfg.min_fitness and best.rmse <= cfg.max_icp_rmse
+    if not best.accepted:
+        best.reason = f"fitness {best.fitness:.2f} / rmse {best.rmse:.2f} m outside the gate"
+    return best

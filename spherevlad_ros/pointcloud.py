@@ -1,0 +1,488 @@
+"""sensor_msgs/PointCloud2 <-> numpy for rclpy and rosbags messages (duck typed), with per-point time detection.
+
+Own code rather than PyPI `pointcloud2`: it raises KeyError on unknown datatypes, does not check fields against
+point_step, byte-swaps a full copy for big-endian clouds, drops only NaN (not Inf), knows no driver time
+conventions and builds its own dataclass instead of rclpy / rosbags messages. It serves as a test oracle.
+
+Reading is zero-copy where the layout allows: the message buffer is viewed as a structured array with the
+message's offsets, byte order, point_step and row_step; only x/y/z (as a contiguous float32 (N, 3) array),
+intensity and times are converted. Nothing here imports rclpy or rosbags until a message of that flavour is built.
+"""
+
+from __future__ import annotations
+
+import array
+import math
+import sys
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+from spherevlad_ros.errors import PointCloudError
+
+# sensor_msgs/PointField datatypes.
+INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
+DATATYPES: dict[int, np.dtype] = {
+    INT8: np.dtype(np.int8),
+    UINT8: np.dtype(np.uint8),
+    INT16: np.dtype(np.int16),
+    UINT16: np.dtype(np.uint16),
+    INT32: np.dtype(np.int32),
+    UINT32: np.dtype(np.uint32),
+    FLOAT32: np.dtype(np.float32),
+    FLOAT64: np.dtype(np.float64),
+}
+DTYPE_TO_DATATYPE: dict[str, int] = {dt.kind + str(dt.itemsize): code for code, dt in DATATYPES.items()}
+
+# Per-point time fields in order of preference: Velodyne / Nebula / Ouster / Livox / Hesai / Robosense drivers.
+TIME_FIELDS = ("time", "t", "timestamp", "time_stamp", "offset_time", "ts")
+INTENSITY_FIELDS = ("intensity", "reflectance", "reflectivity", "i")
+# Per-point times further than this from the header stamp are not believed (a 10 Hz sweep spans 0.1 s).
+MAX_TIME_SPAN_S = 10.0
+FLAVOURS = ("rclpy", "rosbags")
+
+
+@dataclass
+class CloudArrays:
+    """The points of one PointCloud2 message after removal of non-finite points.
+
+    `times` are float64 seconds relative to the header stamp (None when the cloud has no usable time field);
+    `fields` maps every raw field name to its values at the kept points (a lazy, read-only mapping: views into
+    the message buffer where the layout allows, otherwise selected on first access);
+    `warnings` says why per-point times were re-referenced or dropped.
+    """
+
+    xyz: np.ndarray
+    intensity: np.ndarray | None
+    times: np.ndarray | None
+    time_field: str | None
+    fields: Mapping[str, np.ndarray]
+    stamp: float = 0.0
+    frame_id: str = ""
+    num_removed: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+
+def stamp_to_sec(header_stamp: Any) -> float:
+    """builtin_interfaces/Time (any flavour, `sec` + `nanosec`) -> float64 seconds."""
+    return float(header_stamp.sec) + float(header_stamp.nanosec) * 1e-9
+
+
+def _split_stamp(t: float) -> tuple[int, int]:
+    if not math.isfinite(t):
+        raise PointCloudError(f"stamp {t} is not finite")
+    sec = math.floor(t)
+    nanosec = round((t - sec) * 1e9)
+    if nanosec >= 1_000_000_000:
+        sec, nanosec = sec + 1, nanosec - 1_000_000_000
+    return int(sec), int(nanosec)
+
+
+def sec_to_stamp(t: float, flavour: str = "rclpy") -> Any:
+    """float64 seconds -> builtin_interfaces/Time message of the given flavour ("rclpy" or "rosbags")."""
+    sec, nanosec = _split_stamp(t)
+    if _check_flavour(flavour) == "rclpy":
+        from builtin_interfaces.msg import Time
+
+        return Time(sec=sec, nanosec=nanosec)
+    return _rosbags_types()["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Reading
+
+
+def _message_dtype(fields: Any, point_step: int, bigendian: bool) -> np.dtype:
+    """Structured dtype of one point from the message's PointFields, validated against point_step."""
+    order = ">" if bigendian else "<"
+    names: list[str] = []
+    formats: list[Any] = []
+    offsets: list[int] = []
+    for i, f in enumerate(fields):
+        name = str(f.name) or f"unnamed_field_{i}"
+        datatype, offset, count = int(f.datatype), int(f.offset), int(f.count)
+        if datatype not in DATATYPES:
+            raise PointCloudError(f"field '{name}' has unknown datatype {datatype} (PointField knows 1..8)")
+        if count < 1:
+            raise PointCloudError(f"field '{name}' has count {count}; it must be at least 1")
+        if offset < 0:
+            raise PointCloudError(f"field '{name}' has negative offset {offset}")
+        base = DATATYPES[datatype].newbyteorder(order)
+        end = offset + base.itemsize * count
+        if end > point_step:
+            raise PointCloudError(f"point_step {point_step} is smaller than the fields: '{name}' ends at byte {end}")
+        if name in names:
+            raise PointCloudError(f"field '{name}' appears twice")
+        names.append(name)
+        formats.append(base if count == 1 else (base, (count,)))
+        offsets.append(offset)
+    for axis in ("x", "y", "z"):
+        if axis not in names:
+            raise PointCloudError(f"cloud has no '{axis}' field (fields: {names})")
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+
+
+def _buffer(data: Any) -> np.ndarray:
+    """The message's data as a flat uint8 array, without a copy for ndarray / array.array / bytes."""
+    if isinstance(data, np.ndarray):
+        buf = data.reshape(-1) if data.dtype == np.uint8 else data.view(np.uint8).reshape(-1)
+        return np.ascontiguousarray(buf)
+    try:
+        return np.frombuffer(data, dtype=np.uint8)
+    except TypeError:
+        return np.asarray(data, dtype=np.uint8).reshape(-1)
+
+
+def _structured_view(msg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(height, width) structured view of the message buffer (zero copy) and the buffer, after layout checks."""
+    height, width = int(msg.height), int(msg.width)
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    if height < 0 or width < 0:
+        raise PointCloudError(f"negative cloud size {height}x{width}")
+    if height * width == 0:
+        raise PointCloudError(f"cloud has zero points (height={height}, width={width})")
+    if point_step <= 0:
+        raise PointCloudError(f"point_step {point_step} is not positive")
+    dtype = _message_dtype(msg.fields, point_step, bool(msg.is_bigendian))
+    if row_step < width * point_step:
+        raise PointCloudError(f"row_step {row_step} is smaller than width*point_step = {width * point_step}")
+    buf = _buffer(msg.data)
+    if buf.size != row_step * height:
+        raise PointCloudError(
+            f"data length {buf.size} does not match row_step*height = {row_step}*{height} = {row_step * height}"
+            f" (width*point_step = {width * point_step})"
+        )
+    return np.ndarray(shape=(height, width), dtype=dtype, buffer=buf, strides=(row_step, point_step)), buf
+
+
+def _xyz(points: np.ndarray, buf: np.ndarray) -> np.ndarray:
+    """Contiguous float32 (N, 3) from the structured (H, W) view; one strided copy when x,y,z are packed floats."""
+    dt = points.dtype
+    (tx, ox), (ty, oy), (tz, oz) = (dt.fields[a][:2] for a in ("x", "y", "z"))
+    n = points.size
+    if tx == ty == tz and tx.kind == "f" and oy == ox + tx.itemsize and oz == oy + tx.itemsize:
+        rows, cols = points.strides
+        if tx == np.float32 and tx.isnative:
+            # Copying 12-byte void records is ~2x faster than a strided float copy for unaligned point_steps.
+            triples = np.ndarray(shape=points.shape, dtype="V12", buffer=buf, offset=ox, strides=(rows, cols))
+            return np.ascontiguousarray(triples).view(np.float32).reshape(n, 3)
+        view = np.ndarray(shape=(*points.shape, 3), dtype=tx, buffer=buf, offset=ox, strides=(rows, cols, tx.itemsize))
+        with np.errstate(over="ignore"):
+            return np.ascontiguousarray(view, dtype=np.float32).reshape(n, 3)
+    out = np.empty((n, 3), dtype=np.float32)
+    with np.errstate(over="ignore"):  # float64 beyond float32 range becomes inf and is removed as non-finite
+        for k, axis in enumerate(("x", "y", "z")):
+            out[:, k] = points[axis].reshape(-1)
+    return out
+
+
+def _native(a: np.ndarray) -> np.ndarray:
+    return a if a.dtype.isnative else a.astype(a.dtype.newbyteorder("="))
+
+
+class CloudFields(Mapping[str, np.ndarray]):
+    """Raw fields of the kept points, each selected on first access.
+
+    Lazy because copying whole records of a cloud with NaN points costs more than the rest of read_cloud
+    (and churns the allocator); most callers need only x/y/z, intensity and time.
+    """
+
+    def __init__(self, points: np.ndarray, keep: np.ndarray | None) -> None:
+        self._points, self._keep = points, keep
+        self._cache: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self._cache:
+            if name not in self._points.dtype.names:
+                raise KeyError(name)
+            a = self._points[name]
+            a = a.reshape(self._points.size, *a.shape[2:])  # a view unless an organized cloud has row padding
+            self._cache[name] = _native(a if self._keep is None else a[self._keep])
+        return self._cache[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._points.dtype.names)
+
+    def __len__(self) -> int:
+        return len(self._points.dtype.names)
+
+    def __repr__(self) -> str:
+        return f"CloudFields({list(self)})"
+
+
+def _normalise_times(t: np.ndarray, kind: str, stamp: float, warnings: list[str], name: str) -> np.ndarray | None:
+    """Per-point times -> float64 seconds relative to the header stamp.
+
+    `t` is the field's values as a float64 array of our own (changed in place), `kind` its numpy kind.
+    Integer fields are nanoseconds (Ouster `t`, Nebula `time_stamp`, Livox `offset_time`); float fields are
+    seconds (Velodyne `time`, Hesai / Livox `timestamp`), or ns / us / ms when their magnitude says they are
+    absolute in those units. Absolute times are made relative to the header stamp.
+    """
+    lo, hi = float(t.min()), float(t.max())
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        warnings.append(f"per-point times in '{name}' are not all finite; times dropped")
+        return None
+    if kind in "iu":
+        scale = 1e-9
+    else:
+        mag = max(abs(lo), abs(hi))
+        # An absolute epoch time (~1.7e9 s) written in ns, us or ms.
+        scale = 1e-9 if mag > 1e17 else 1e-6 if mag > 1e14 else 1e-3 if mag > 1e11 else 1.0
+    if scale != 1.0:
+        t *= scale
+        lo, hi = lo * scale, hi * scale
+    if hi - lo > MAX_TIME_SPAN_S:
+        warnings.append(f"per-point times in '{name}' span {hi - lo:.3g} s > {MAX_TIME_SPAN_S} s; times dropped")
+        return None
+    if max(abs(lo), abs(hi)) > MAX_TIME_SPAN_S:  # absolute times
+        if abs(lo - stamp) <= MAX_TIME_SPAN_S and abs(hi - stamp) <= MAX_TIME_SPAN_S:
+            t -= stamp
+        else:
+            warnings.append(
+                f"absolute per-point times in '{name}' ({lo:.6f}..{hi:.6f} s) do not match the header stamp "
+                f"{stamp:.6f}; made relative to the earliest point"
+            )
+            t -= lo
+    return t
+
+
+def _find(names: tuple[str, ...], candidates: tuple[str, ...]) -> str | None:
+    return next((c for c in candidates if c in names), None)
+
+
+def _compact(a: np.ndarray, keep: np.ndarray | None, kept: int) -> np.ndarray:
+    """The rows of `a` (an array of our own) where `keep`, compacted in place; a view of its first rows."""
+    if keep is None:
+        return a
+    rows = a.view(f"V{a.itemsize * a.shape[1]}").reshape(-1) if a.ndim == 2 else a
+    # In place: a second large allocation per array makes glibc trim and page-fault on every call.
+    np.compress(keep, rows, out=rows[:kept])
+    return a[:kept]
+
+
+def read_cloud(msg: Any, *, remove_nonfinite: bool = True) -> CloudArrays:
+    """Read an rclpy or rosbags sensor_msgs/PointCloud2 into arrays; raises PointCloudError on a bad message.
+
+    Organized clouds are flattened row-major. With `remove_nonfinite`, points whose x, y or z is NaN/Inf are
+    dropped from every array (times stay aligned); a cloud with no finite point is an error.
+    """
+    points, buf = _structured_view(msg)
+    stamp = stamp_to_sec(msg.header.stamp)
+    xyz = _xyz(points, buf)
+    keep: np.ndarray | None = None
+    kept = points.size
+    if remove_nonfinite and not np.isfinite(xyz).all():
+        # Row-wise reductions over 3 columns are slow in numpy; combine the columns instead.
+        f = np.isfinite(xyz)
+        keep = f[:, 0] & f[:, 1] & f[:, 2]
+        del f
+        kept = int(np.count_nonzero(keep))
+        if kept == 0:
+            raise PointCloudError(f"cloud has no finite point (all {xyz.shape[0]} have NaN/Inf in x, y or z)")
+        xyz = _compact(xyz, keep, kept)
+    fields = CloudFields(points, keep)
+    names = points.dtype.names
+    warnings: list[str] = []
+
+    def converted(name: str | None, dtype: type) -> np.ndarray | None:
+        if name is None or points.dtype[name].shape != ():
+            return None
+        return _compact(points[name].astype(dtype).reshape(-1), keep, kept)
+
+    intensity = converted(_find(names, INTENSITY_FIELDS), np.float32)
+    time_field = _find(names, TIME_FIELDS)
+    times = converted(time_field, np.float64)
+    if times is not None:
+        times = _normalise_times(times, points.dtype[time_field].kind, stamp, warnings, time_field)
+    return CloudArrays(
+        xyz=xyz,
+        intensity=intensity,
+        times=times,
+        time_field=time_field if times is not None else None,
+        fields=fields,
+        stamp=stamp,
+        frame_id=str(msg.header.frame_id),
+        num_removed=points.size - kept,
+        warnings=warnings,
+    )
+
+
+def read_structured(msg: Any) -> np.ndarray:
+    """All fields of a PointCloud2 as a structured array of shape (height, width), native byte order (a copy)."""
+    points, _ = _structured_view(msg)
+    return points.astype(points.dtype.newbyteorder("="))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Building
+
+
+def _check_flavour(flavour: str) -> str:
+    if flavour not in FLAVOURS:
+        raise ValueError(f"flavour must be one of {FLAVOURS}, not {flavour!r}")
+    return flavour
+
+
+@lru_cache(maxsize=1)
+def _rosbags_types() -> dict[str, Any]:
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY).types
+
+
+def _fields_of(dtype: np.dtype) -> tuple[list[tuple[str, int, int, int]], bool]:
+    """(name, offset, datatype, count) per field of a structured dtype, and whether it is big-endian."""
+    if dtype.names is None:
+        raise PointCloudError("points must be a structured array")
+    out = []
+    orders = set()
+    for name in dtype.names:
+        sub, offset = dtype.fields[name][:2]
+        base, shape = (sub.subdtype[0], sub.subdtype[1]) if sub.subdtype else (sub, ())
+        code = DTYPE_TO_DATATYPE.get(base.kind + str(base.itemsize))
+        if code is None:
+            raise PointCloudError(f"field '{name}' has dtype {base}, which PointField cannot represent")
+        if base.itemsize > 1:
+            orders.add(">" if base.byteorder == ">" or (base.byteorder == "=" and sys.byteorder == "big") else "<")
+        out.append((name, int(offset), code, int(np.prod(shape, dtype=np.int64))))
+    if len(orders) > 1:
+        raise PointCloudError("fields mix byte orders")
+    return out, orders == {">"}
+
+
+def build_message(
+    flavour: str,
+    *,
+    stamp: float,
+    frame_id: str,
+    height: int,
+    width: int,
+    fields: list[tuple[str, int, int, int]],
+    is_bigendian: bool,
+    point_step: int,
+    row_step: int,
+    data: bytes | np.ndarray,
+    is_dense: bool,
+) -> Any:
+    """A PointCloud2 message of the given flavour from its raw parts (no checks: tests use it for bad input)."""
+    sec, nanosec = _split_stamp(stamp)
+    if _check_flavour(flavour) == "rclpy":
+        from builtin_interfaces.msg import Time
+        from sensor_msgs.msg import PointCloud2, PointField
+        from std_msgs.msg import Header
+
+        header = Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
+        pfs = [PointField(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields]
+        raw = array.array("B", data if isinstance(data, bytes) else np.ascontiguousarray(data).tobytes())
+    else:
+        types = _rosbags_types()
+        header = types["std_msgs/msg/Header"](
+            stamp=types["builtin_interfaces/msg/Time"](sec, nanosec), frame_id=frame_id
+        )
+        pf = types["sensor_msgs/msg/PointField"]
+        pfs = [pf(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields]
+        # A copy, so that the message never aliases the caller's array.
+        raw = np.frombuffer(data, dtype=np.uint8).copy() if isinstance(data, bytes) else np.array(data).view(np.uint8)
+        raw = raw.reshape(-1)
+        PointCloud2 = types["sensor_msgs/msg/PointCloud2"]
+    return PointCloud2(
+        header=header,
+        height=height,
+        width=width,
+        fields=pfs,
+        is_bigendian=is_bigendian,
+        point_step=point_step,
+        row_step=row_step,
+        data=raw,
+        is_dense=is_dense,
+    )
+
+
+def make_cloud_structured(
+    points: np.ndarray,
+    *,
+    stamp: float = 0.0,
+    frame_id: str = "lidar",
+    flavour: str = "rclpy",
+    row_padding: int = 0,
+) -> Any:
+    """PointCloud2 carrying every field of a structured array, byte for byte.
+
+    `points` is (N,) or organized (H, W); its dtype gives offsets, point_step (itemsize, so padding between
+    points is kept) and byte order (all '>' fields make a big-endian cloud). `row_padding` bytes end each row.
+    """
+    if points.ndim not in (1, 2) or points.size == 0:
+        raise PointCloudError(f"points must be a non-empty (N,) or (H, W) structured array, got shape {points.shape}")
+    fields, bigendian = _fields_of(points.dtype)
+    rows = points.reshape(1, -1) if points.ndim == 1 else points
+    height, width = rows.shape
+    point_step = points.dtype.itemsize
+    packed = np.ascontiguousarray(rows).view(np.uint8).reshape(height, width * point_step)
+    if row_padding:
+        padded = np.zeros((height, width * point_step + row_padding), dtype=np.uint8)
+        padded[:, : width * point_step] = packed
+        packed = padded
+    dense = all(
+        np.isfinite(rows[a]).all() for a in ("x", "y", "z") if a in points.dtype.names and rows[a].dtype.kind == "f"
+    )
+    return build_message(
+        flavour,
+        stamp=stamp,
+        frame_id=frame_id,
+        height=height,
+        width=width,
+        fields=fields,
+        is_bigendian=bigendian,
+        point_step=point_step,
+        row_step=packed.shape[1],
+        data=packed,
+        is_dense=bool(dense),
+    )
+
+
+def make_cloud(
+    xyz: np.ndarray,
+    *,
+    intensity: np.ndarray | None = None,
+    times: np.ndarray | None = None,
+    stamp: float = 0.0,
+    frame_id: str = "lidar",
+    flavour: str = "rclpy",
+    time_field: str = "time",
+) -> Any:
+    """PointCloud2 from (N, 3) or organized (H, W, 3) points, optional intensity and per-point times.
+
+    `times` are seconds relative to `stamp`, written in the convention of `time_field`: "time" float32 relative
+    seconds (Velodyne), "t" uint32 nanoseconds (Ouster), "timestamp" float64 absolute seconds (Hesai).
+    """
+    xyz = np.asarray(xyz)
+    if xyz.ndim not in (2, 3) or xyz.shape[-1] != 3:
+        raise PointCloudError(f"xyz must be (N, 3) or (H, W, 3), got shape {xyz.shape}")
+    shape = xyz.shape[:-1]
+    layout: list[tuple[str, Any]] = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if intensity is not None:
+        layout.append(("intensity", "<f4"))
+    if times is not None:
+        conventions = {"time": "<f4", "t": "<u4", "timestamp": "<f8"}
+        if time_field not in conventions:
+            raise ValueError(f"time_field must be one of {sorted(conventions)}, not {time_field!r}")
+        layout.append((time_field, conventions[time_field]))
+    points = np.empty(shape, dtype=np.dtype(layout))
+    points["x"], points["y"], points["z"] = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    for name, values in (("intensity", intensity), (time_field, times)):
+        if values is None:
+            continue
+        values = np.asarray(values)
+        if values.shape != shape:
+            raise PointCloudError(f"{name} has shape {values.shape}, points have {shape}")
+        if name == "t":
+            if (values < 0).any():
+                raise PointCloudError("times must be >= 0 for the Ouster 't' (uint32 ns) convention")
+            values = np.rint(np.asarray(values, dtype=np.float64) * 1e9)
+        elif name == "timestamp":
+            values = np.asarray(values, dtype=np.float64) + stamp
+        points[name] = values
+    return make_cloud_structured(points, stamp=stamp, frame_id=frame_id, flavour=flavour)

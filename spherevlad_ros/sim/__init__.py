@@ -1,0 +1,1 @@
+"""Synthetic LiDAR: procedural towns, real sensor beam layouts, revisiting drives, KITTI and rosbag2 output."""

@@ -1,0 +1,105 @@
+"""One LiDAR sweep of a world: ray casting plus the sensor's physics (porous vegetation, dropouts, noise, intensity).
+
+A sweep is cast in one batch. With `pose_at` the sensor moves during the sweep: each column is fired from the
+pose at its own time and reported in that moving frame, which is the motion distortion deskewing undoes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from .sensors import SensorModel, get_sensor
+from .world import N_MATERIALS, PASS_THROUGH, POROSITY, Material, World
+
+# Extra range noise of surfaces that are not clean planes (vegetation), metres.
+_EXTRA_NOISE = np.zeros(N_MATERIALS)
+_EXTRA_NOISE[[Material.FOLIAGE, Material.HEDGE, Material.GROUND]] = [0.05, 0.03, 0.01]
+
+
+def render_scan(
+    world: World,
+    sensor: str | SensorModel,
+    T_world_lidar: np.ndarray,
+    *,
+    rng: np.random.Generator | int | None = None,
+    pose_at: Callable[[np.ndarray], np.ndarray] | None = None,
+    return_times: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Points (N, 4) float32 x, y, z, intensity in the sensor frame of one sweep (and per-point times if asked).
+
+    T_world_lidar is the sensor pose at the start of the sweep. pose_at, if given, maps sweep times (C,) seconds
+    (relative to the start) to poses (C, 4, 4) and turns on motion distortion. rng (a Generator or a seed) draws
+    the noise; the same rng state gives the same scan.
+    """
+    model = get_sensor(sensor)
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(0 if rng is None else rng)
+    T = np.asarray(T_world_lidar, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_world_lidar must be a finite 4x4 matrix, got shape {T.shape}")
+    dirs, _ring, times = model.ray_table()
+    n_beams = model.beams
+    if pose_at is None:
+        origins = np.broadcast_to(T[:3, 3], dirs.shape)
+        world_dirs = dirs @ T[:3, :3].T
+    else:
+        col_times = times[::n_beams]
+        poses = np.asarray(pose_at(col_times), dtype=np.float64)
+        d = dirs.reshape(len(col_times), n_beams, 3)
+        world_dirs = np.einsum("cij,cbj->cbi", poses[:, :3, :3], d).reshape(-1, 3)
+        origins = np.repeat(poses[:, :3, 3], n_beams, axis=0)
+    caster = world.raycaster
+    dist, face = caster.cast(origins, world_dirs)
+    hit = face >= 0
+    mat = np.full(dist.shape, -1, dtype=np.int64)
+    mat[hit] = world.face_material[face[hit]]
+
+    # Porous surfaces: a ray either passes through a gap, or scatters somewhere inside the volume.
+    porous_idx = np.flatnonzero(hit & ((PASS_THROUGH[np.maximum(mat, 0)] > 0) | (POROSITY[np.maximum(mat, 0)] > 0)))
+    if porous_idx.size:
+        m = mat[porous_idx]
+        u = gen.random(porous_idx.size)
+        passing = u < PASS_THROUGH[m]
+        vol = ~passing & (POROSITY[m] > 0)
+        restart = np.zeros(porous_idx.size)
+        if vol.any():
+            vi = porous_idx[vol]
+            entry = dist[vi]
+            start = origins[vi] + world_dirs[vi] * (entry[:, None] + 1e-3)
+            exit_d, _ = caster.cast(start, world_dirs[vi])
+            depth = gen.exponential(1.0, vi.size) * POROSITY[mat[vi]]
+            inside = depth < exit_d
+            dist[vi[inside]] = entry[inside] + depth[inside]
+            out = np.flatnonzero(vol)[~inside]
+            passing[out] = True
+            restart[out] = np.minimum(exit_d[~inside], 50.0)
+        if passing.any():
+            pi = porous_idx[passing]
+            skip = dist[pi] + restart[passing] + 0.02
+            d2, f2 = caster.cast(origins[pi] + world_dirs[pi] * skip[:, None], world_dirs[pi])
+            dist[pi] = skip + d2
+            face[pi] = f2
+            hit[pi] = f2 >= 0
+            mat[pi] = np.where(f2 >= 0, world.face_material[np.maximum(f2, 0)], -1)
+
+    sel = np.flatnonzero(hit)
+    r = dist[sel]
+    f = face[sel]
+    m = mat[sel]
+    refl = world.face_reflectivity[f].astype(np.float64)
+    cos_inc = np.abs(np.einsum("ij,ij->i", caster.face_normals[f], world_dirs[sel]))
+    # Detection: weak (dark, grazing, far) returns fall below the receiver threshold.
+    r50 = model.detection_range * np.sqrt(refl / 0.1) * np.maximum(cos_inc, 0.02) ** 0.3
+    p_detect = (1.0 - model.dropout) / (1.0 + (r / r50) ** 4)
+    keep = gen.random(sel.size) < p_detect
+    r = r + gen.normal(0.0, 1.0, sel.size) * (model.range_noise + _EXTRA_NOISE[m])
+    keep &= (r >= model.min_range) & (r <= model.max_range)
+    sel, r, refl, cos_inc = sel[keep], r[keep], refl[keep], cos_inc[keep]
+    intensity = refl * (0.35 + 0.65 * cos_inc) * np.exp(-r / 200.0) + gen.normal(0.0, 0.02, sel.size)
+    points = np.empty((sel.size, 4), dtype=np.float32)
+    points[:, :3] = dirs[sel] * r[:, None]
+    points[:, 3] = np.clip(intensity, 0.0, 1.0)
+    if return_times:
+        return points, times[sel].astype(np.float64)
+    return points

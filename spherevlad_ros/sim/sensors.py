@@ -1,0 +1,159 @@
+"""Spinning LiDAR models with the beam layouts of real sensors (VLP-16, HDL-64E as on KITTI, OS1-64, OS1-128).
+
+A sensor is a table of beam elevations, a number of firings per revolution, range limits, a noise model and a
+mounting height. `SensorModel.ray_table()` gives the unit ray of every (beam, column) firing and its time in the
+sweep; the renderer casts all of them in one call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """One spinning LiDAR: beam layout, timing, range limits and noise."""
+
+    name: str
+    elevations_deg: tuple[float, ...]
+    """Elevation of each beam above the horizontal plane, degrees, top beam first."""
+    columns: int
+    """Firings per revolution and beam (horizontal resolution = 360 / columns)."""
+    rate_hz: float = 10.0
+    min_range: float = 0.5
+    max_range: float = 100.0
+    range_noise: float = 0.02
+    """Standard deviation of the Gaussian range error, metres."""
+    dropout: float = 0.01
+    """Probability that a return is lost regardless of the surface."""
+    detection_range: float = 60.0
+    """Range at which a dark (reflectivity 0.1) surface seen head-on is detected half the time."""
+    mount_height: float = 1.8
+    """Height of the optical centre above the ground under the vehicle, metres."""
+    clockwise: bool = True
+    """Velodyne and Ouster sensors spin clockwise seen from above (azimuth decreases with time)."""
+    start_azimuth_deg: float = 180.0
+    """Azimuth of the first firing of a sweep (KITTI sweeps start and end behind the car)."""
+    beam_jitter_deg: float = 0.0
+    """Fixed per-beam elevation calibration error, standard deviation (drawn once from the sensor name)."""
+
+    @property
+    def beams(self) -> int:
+        """Number of beams (rings)."""
+        return len(self.elevations_deg)
+
+    @property
+    def period(self) -> float:
+        """Duration of one sweep, seconds."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def vertical_fov_deg(self) -> tuple[float, float]:
+        """(lowest, highest) beam elevation, degrees."""
+        return float(min(self.elevations_deg)), float(max(self.elevations_deg))
+
+    def ray_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cached `compute_ray_table()` (read-only arrays)."""
+        return _ray_table(self)
+
+    def compute_ray_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Unit ray directions (B*C, 3) float64 in the sensor frame, ring index (B*C,) and sweep time (B*C,) seconds.
+
+        Rays are ordered column by column (firing order); within a column every beam fires at the same time.
+        """
+        elev = np.deg2rad(np.asarray(self.elevations_deg, dtype=np.float64))
+        if self.beam_jitter_deg > 0:
+            # A fixed calibration error per beam, the same for every scan of this sensor.
+            seed = int.from_bytes(self.name.encode(), "little") % (2**32)
+            elev = elev + np.deg2rad(np.random.default_rng(seed).normal(0.0, self.beam_jitter_deg, elev.shape))
+        col = np.arange(self.columns, dtype=np.float64)
+        step = 2.0 * np.pi / self.columns
+        sign = -1.0 if self.clockwise else 1.0
+        azim = np.deg2rad(self.start_azimuth_deg) + sign * step * col
+        az, el = np.meshgrid(azim, elev, indexing="ij")  # (C, B)
+        dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(-1, 3)
+        ring = np.tile(np.arange(self.beams, dtype=np.int32), self.columns)
+        times = np.repeat(col * (self.period / self.columns), self.beams)
+        return dirs, ring, times
+
+
+@lru_cache(maxsize=16)
+def _ray_table(sensor: SensorModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    arrays = sensor.compute_ray_table()
+    for a in arrays:
+        a.setflags(write=False)
+    return arrays
+
+
+def _uniform(top: float, bottom: float, n: int) -> tuple[float, ...]:
+    return tuple(float(v) for v in np.linspace(top, bottom, n))
+
+
+# HDL-64E S2 as mounted on the KITTI car: an upper block of 32 lasers from +2.0 to -8.33 deg (about 1/3 deg apart)
+# and a lower block of 32 from -8.83 to -24.8 deg (about 1/2 deg apart); 10 Hz, about 0.17 deg horizontally.
+_HDL64_ELEV = _uniform(2.0, -8.33, 32) + _uniform(-8.83, -24.8, 32)
+
+SENSORS: dict[str, SensorModel] = {
+    "vlp16": SensorModel(
+        name="vlp16",
+        elevations_deg=_uniform(15.0, -15.0, 16),
+        columns=1800,
+        min_range=0.5,
+        max_range=100.0,
+        range_noise=0.015,
+        dropout=0.01,
+        detection_range=50.0,
+        mount_height=1.8,
+        beam_jitter_deg=0.02,
+    ),
+    "hdl64": SensorModel(
+        name="hdl64",
+        elevations_deg=_HDL64_ELEV,
+        columns=2083,
+        min_range=2.5,
+        max_range=120.0,
+        range_noise=0.02,
+        dropout=0.02,
+        detection_range=55.0,
+        mount_height=1.73,
+        beam_jitter_deg=0.03,
+    ),
+    "os1_64": SensorModel(
+        name="os1_64",
+        elevations_deg=_uniform(22.5, -22.5, 64),
+        columns=1024,
+        min_range=0.3,
+        max_range=120.0,
+        range_noise=0.03,
+        dropout=0.01,
+        detection_range=45.0,
+        mount_height=1.8,
+        start_azimuth_deg=180.0,
+        beam_jitter_deg=0.01,
+    ),
+    "os1_128": SensorModel(
+        name="os1_128",
+        elevations_deg=_uniform(22.5, -22.5, 128),
+        columns=1024,
+        min_range=0.3,
+        max_range=120.0,
+        range_noise=0.03,
+        dropout=0.01,
+        detection_range=45.0,
+        mount_height=1.8,
+        beam_jitter_deg=0.01,
+    ),
+}
+
+
+def get_sensor(sensor: str | SensorModel) -> SensorModel:
+    """The sensor model of that name ("vlp16", "hdl64", "os1_64", "os1_128"), or the model itself."""
+    if isinstance(sensor, SensorModel):
+        return sensor
+    key = str(sensor).lower().replace("-", "_")
+    if key not in SENSORS:
+        raise ValueError(f"unknown sensor {sensor!r}: choose one of {', '.join(SENSORS)}")
+    return SENSORS[key]

@@ -1,0 +1,697 @@
+"""Procedural towns from a seed: road graph, terrain, buildings, vegetation, street furniture and parked cars.
+
+`generate_world(preset, seed, size)` returns a `World`: one triangle mesh (with a material and reflectivity per
+face), the road graph the drives follow, and the terrain height function. Everything is drawn from one seeded
+numpy Generator in a fixed order, so the same arguments give the same world, bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .mesh import MeshBuilder
+
+
+class Material(IntEnum):
+    """Surface classes; the renderer reads porosity and dropout from them."""
+
+    GROUND = 0
+    ROAD = 1
+    SIDEWALK = 2
+    CURB = 3
+    FACADE = 4
+    ROOF = 5
+    GLASS = 6
+    TRUNK = 7
+    FOLIAGE = 8
+    HEDGE = 9
+    POLE = 10
+    SIGN = 11
+    CAR = 12
+    WALL = 13
+    FENCE = 14
+
+
+N_MATERIALS = len(Material)
+# Mean penetration depth (m) of a ray into porous surfaces (0 = solid): tree crowns scatter returns in depth.
+POROSITY = np.zeros(N_MATERIALS, np.float64)
+POROSITY[[Material.FOLIAGE, Material.HEDGE]] = [0.9, 0.25]
+# Probability that a ray passes straight through (gaps between leaves, fence lattice, glass).
+PASS_THROUGH = np.zeros(N_MATERIALS, np.float64)
+PASS_THROUGH[[Material.FOLIAGE, Material.HEDGE, Material.FENCE, Material.GLASS]] = [0.25, 0.05, 0.45, 0.5]
+
+
+@dataclass(frozen=True)
+class TownPreset:
+    """Parameters of one kind of town."""
+
+    name: str
+    block: tuple[float, float]
+    road_width: tuple[float, float]
+    node_jitter: float
+    curve_prob: float
+    curve_bulge: float
+    edge_removal: float
+    open_fraction: float
+    frontage: tuple[float, float]
+    depth: tuple[float, float]
+    height: tuple[float, float]
+    setback: tuple[float, float]
+    gap: tuple[float, float]
+    sidewalk: float
+    gable_prob: float
+    relief_prob: float
+    wing_prob: float
+    street_tree_spacing: float
+    street_tree_prob: float
+    pole_spacing: float
+    parked_car_prob: float
+    curb_parking: bool
+    hedge_prob: float
+    fence_prob: float
+    wall_prob: float
+    park_tree_density: float
+    terrain_amplitude: float
+    ground: Material
+
+
+PRESETS: dict[str, TownPreset] = {
+    "urban": TownPreset(
+        name="urban",
+        block=(55.0, 85.0),
+        road_width=(10.0, 14.0),
+        node_jitter=0.03,
+        curve_prob=0.1,
+        curve_bulge=0.08,
+        edge_removal=0.08,
+        open_fraction=0.06,
+        frontage=(12.0, 30.0),
+        depth=(12.0, 22.0),
+        height=(9.0, 32.0),
+        setback=(0.0, 1.5),
+        gap=(0.0, 2.5),
+        sidewalk=3.0,
+        gable_prob=0.05,
+        relief_prob=0.6,
+        wing_prob=0.35,
+        street_tree_spacing=12.0,
+        street_tree_prob=0.45,
+        pole_spacing=25.0,
+        parked_car_prob=0.6,
+        curb_parking=True,
+        hedge_prob=0.05,
+        fence_prob=0.05,
+        wall_prob=0.15,
+        park_tree_density=0.004,
+        terrain_amplitude=0.8,
+        ground=Material.SIDEWALK,
+    ),
+    "suburban": TownPreset(
+        name="suburban",
+        block=(75.0, 120.0),
+        road_width=(7.0, 9.0),
+        node_jitter=0.08,
+        curve_prob=0.35,
+        curve_bulge=0.12,
+        edge_removal=0.15,
+        open_fraction=0.08,
+        frontage=(9.0, 15.0),
+        depth=(8.0, 13.0),
+        height=(3.0, 7.0),
+        setback=(4.0, 9.0),
+        gap=(4.0, 10.0),
+        sidewalk=1.8,
+        gable_prob=0.8,
+        relief_prob=0.1,
+        wing_prob=0.4,
+        street_tree_spacing=15.0,
+        street_tree_prob=0.5,
+        pole_spacing=35.0,
+        parked_car_prob=0.35,
+        curb_parking=False,
+        hedge_prob=0.5,
+        fence_prob=0.35,
+        wall_prob=0.05,
+        park_tree_density=0.006,
+        terrain_amplitude=1.5,
+        ground=Material.GROUND,
+    ),
+    "campus": TownPreset(
+        name="campus",
+        block=(110.0, 170.0),
+        road_width=(7.0, 10.0),
+        node_jitter=0.1,
+        curve_prob=0.5,
+        curve_bulge=0.15,
+        edge_removal=0.12,
+        open_fraction=0.2,
+        frontage=(25.0, 60.0),
+        depth=(15.0, 35.0),
+        height=(7.0, 22.0),
+        setback=(6.0, 18.0),
+        gap=(10.0, 30.0),
+        sidewalk=2.5,
+        gable_prob=0.1,
+        relief_prob=0.4,
+        wing_prob=0.5,
+        street_tree_spacing=10.0,
+        street_tree_prob=0.6,
+        pole_spacing=30.0,
+        parked_car_prob=0.15,
+        curb_parking=False,
+        hedge_prob=0.25,
+        fence_prob=0.1,
+        wall_prob=0.2,
+        park_tree_density=0.008,
+        terrain_amplitude=1.0,
+        ground=Material.GROUND,
+    ),
+}
+
+
+@dataclass
+class RoadGraph:
+    """Streets as an undirected graph; each edge has a centre-line polyline from its first to its second node."""
+
+    nodes: np.ndarray
+    """(K, 2) float64 node positions."""
+    edges: np.ndarray
+    """(E, 2) int64 node indices."""
+    polylines: list[np.ndarray]
+    """Per edge, (M, 2) float64 centre-line points from edges[e, 0] to edges[e, 1]."""
+    widths: np.ndarray
+    """(E,) road width, metres."""
+    max_lane_offset: np.ndarray
+    """(E,) largest lateral offset of a driven lane from the centre line (parked cars and curbs stay clear)."""
+
+    def neighbours(self, node: int) -> list[tuple[int, int]]:
+        """(edge index, other node) pairs incident to node, in edge order."""
+        out = []
+        for e in np.flatnonzero((self.edges[:, 0] == node) | (self.edges[:, 1] == node)):
+            a, b = self.edges[e]
+            out.append((int(e), int(b if a == node else a)))
+        return out
+
+    def edge_length(self, e: int) -> float:
+        """Length of an edge's centre line, metres."""
+        return float(np.linalg.norm(np.diff(self.polylines[e], axis=0), axis=1).sum())
+
+
+@dataclass
+class Terrain:
+    """Gentle hills: a sum of a few long-wavelength sinusoids."""
+
+    amplitudes: np.ndarray
+    wavevectors: np.ndarray
+    phases: np.ndarray
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Ground height at (x, y), metres."""
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        arg = x[..., None] * self.wavevectors[:, 0] + y[..., None] * self.wavevectors[:, 1] + self.phases
+        return (self.amplitudes * np.sin(arg)).sum(axis=-1)
+
+    def gradient(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """(..., 2) slope dh/dx, dh/dy."""
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        arg = x[..., None] * self.wavevectors[:, 0] + y[..., None] * self.wavevectors[:, 1] + self.phases
+        c = self.amplitudes * np.cos(arg)
+        return np.stack([(c * self.wavevectors[:, 0]).sum(-1), (c * self.wavevectors[:, 1]).sum(-1)], axis=-1)
+
+
+@dataclass
+class World:
+    """A procedural town: one triangle mesh plus the road graph and terrain it was built on."""
+
+    preset: str
+    seed: int
+    size: float
+    vertices: np.ndarray
+    faces: np.ndarray
+    face_material: np.ndarray
+    face_reflectivity: np.ndarray
+    roads: RoadGraph
+    terrain: Terrain
+    counts: dict[str, int] = field(default_factory=dict)
+    _raycaster: Any = field(default=None, repr=False, compare=False)
+
+    @property
+    def raycaster(self):
+        """The ray-casting scene of this world (built on first use)."""
+        if self._raycaster is None:
+            from .raycast import Raycaster
+
+            self._raycaster = Raycaster(self)
+        return self._raycaster
+
+    def height(self, x, y) -> np.ndarray:
+        """Terrain height under (x, y)."""
+        return self.terrain.height(x, y)
+
+    def metadata(self) -> dict[str, Any]:
+        """JSON-friendly description."""
+        return {
+            "preset": self.preset,
+            "seed": self.seed,
+            "size_m": self.size,
+            "triangles": int(self.faces.shape[0]),
+            "road_nodes": int(self.roads.nodes.shape[0]),
+            "road_edges": int(self.roads.edges.shape[0]),
+            **{f"n_{k}": v for k, v in self.counts.items()},
+        }
+
+
+def _u(rng: np.random.Generator, lo_hi: tuple[float, float], n: int | None = None):
+    return rng.uniform(lo_hi[0], lo_hi[1], n)
+
+
+def _connected(n_nodes: int, edges: list[tuple[int, int]]) -> bool:
+    adj: list[list[int]] = [[] for _ in range(n_nodes)]
+    for a, b in edges:
+        adj[a].append(b)
+        adj[b].append(a)
+    seen = {0}
+    queue = deque([0])
+    while queue:
+        for nb in adj[queue.popleft()]:
+            if nb not in seen:
+                seen.add(nb)
+                queue.append(nb)
+    return len(seen) == n_nodes
+
+
+def _make_roads(p: TownPreset, rng: np.random.Generator, size: float) -> RoadGraph:
+    def axis() -> np.ndarray:
+        pos = [0.0]
+        while pos[-1] < size:
+            pos.append(pos[-1] + _u(rng, p.block))
+        arr = np.asarray(pos)
+        return arr - arr[-1] / 2.0
+
+    xs, ys = axis(), axis()
+    nx, ny = len(xs), len(ys)
+    gx, gy = np.meshgrid(xs, ys)
+    nodes = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    nodes += rng.normal(0.0, p.node_jitter * np.mean(p.block), nodes.shape)
+    edges: list[tuple[int, int]] = []
+    for j in range(ny):
+        for i in range(nx):
+            k = j * nx + i
+            if i + 1 < nx:
+                edges.append((k, k + 1))
+            if j + 1 < ny:
+                edges.append((k, k + nx))
+    # Remove some streets (T junctions, bigger blocks) while the network stays connected.
+    alive = np.ones(len(edges), dtype=bool)
+    n_remove = int(p.edge_removal * len(edges))
+    removed = 0
+    for idx in rng.permutation(len(edges)):
+        if removed >= n_remove:
+            break
+        alive[idx] = False
+        trial = [e for k, e in enumerate(edges) if alive[k]]
+        degree = np.bincount(np.asarray(trial).ravel(), minlength=len(nodes))
+        if degree[edges[idx][0]] >= 2 and degree[edges[idx][1]] >= 2 and _connected(len(nodes), trial):
+            removed += 1
+        else:
+            alive[idx] = True
+    edges = [e for k, e in enumerate(edges) if alive[k]]
+    polylines, widths = [], []
+    for a, b in edges:
+        pa, pb = nodes[a], nodes[b]
+        length = float(np.linalg.norm(pb - pa))
+        n_pts = max(int(length / 2.0), 2) + 1
+        t = np.linspace(0.0, 1.0, n_pts)[:, None]
+        bulge = rng.uniform(-p.curve_bulge, p.curve_bulge) * length if rng.random() < p.curve_prob else 0.0
+        normal = np.array([-(pb - pa)[1], (pb - pa)[0]]) / max(length, 1e-9)
+        ctrl = (pa + pb) / 2.0 + 2.0 * bulge * normal
+        polylines.append((1 - t) ** 2 * pa + 2 * (1 - t) * t * ctrl + t**2 * pb)
+        widths.append(_u(rng, p.road_width))
+    widths_arr = np.asarray(widths)
+    clearance = 3.3 if p.curb_parking else 1.4
+    return RoadGraph(
+        nodes=nodes,
+        edges=np.asarray(edges, dtype=np.int64),
+        polylines=polylines,
+        widths=widths_arr,
+        max_lane_offset=np.clip(widths_arr / 2.0 - clearance, 0.0, 4.0),
+    )
+
+
+class _Occupancy:
+    """A 1 m grid of taken ground, so objects never overlap each other or the streets."""
+
+    def __init__(self, size: float) -> None:
+        self.half = size / 2.0 + 40.0
+        self.n = int(2 * self.half) + 1
+        self.grid = np.zeros((self.n, self.n), dtype=bool)
+
+    def _cells(self, centre: np.ndarray, length: float, width: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        r = 0.5 * np.hypot(length, width)
+        i0, i1 = int(centre[0] - r + self.half), int(centre[0] + r + self.half) + 1
+        j0, j1 = int(centre[1] - r + self.half), int(centre[1] + r + self.half) + 1
+        i0, j0, i1, j1 = max(i0, 0), max(j0, 0), min(i1, self.n), min(j1, self.n)
+        if i1 <= i0 or j1 <= j0:
+            return np.zeros(0, int), np.zeros(0, int)
+        ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij")
+        dx, dy = ii + 0.5 - self.half - centre[0], jj + 0.5 - self.half - centre[1]
+        c, s = np.cos(yaw), np.sin(yaw)
+        inside = (np.abs(c * dx + s * dy) <= length / 2) & (np.abs(-s * dx + c * dy) <= width / 2)
+        return ii[inside], jj[inside]
+
+    def free(self, centre: np.ndarray, length: float, width: float, yaw: float) -> bool:
+        ii, jj = self._cells(centre, length, width, yaw)
+        return ii.size > 0 and not self.grid[ii, jj].any()
+
+    def take(self, centre: np.ndarray, length: float, width: float, yaw: float) -> None:
+        ii, jj = self._cells(centre, length, width, yaw)
+        self.grid[ii, jj] = True
+
+
+def _rect_corners(centre: np.ndarray, length: float, width: float, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    u, v = np.array([c, s]), np.array([-s, c])
+    pts = [centre + a * length / 2 * u + b * width / 2 * v for a in (-1, 0, 1) for b in (-1, 0, 1)]
+    return np.asarray(pts)
+
+
+def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) -> World:
+    """A town of about size x size metres of the given preset ("urban", "suburban", "campus")."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}: choose one of {', '.join(PRESETS)}")
+    if not np.isfinite(size) or size < 100.0 or size > 5000.0:
+        raise ValueError(f"world size must be within 100..5000 m, got {size}")
+    p = PRESETS[preset]
+    rng = np.random.default_rng([int(seed), 0x5EED])
+    roads = _make_roads(p, rng, size)
+    wavelengths = rng.uniform(180.0, 420.0, 3)
+    angles = rng.uniform(0, 2 * np.pi, 3)
+    k = (2 * np.pi / wavelengths)[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    terrain = Terrain(
+        amplitudes=p.terrain_amplitude * rng.uniform(0.5, 1.0, 3) / 1.5,
+        wavevectors=k,
+        phases=rng.uniform(0, 2 * np.pi, 3),
+    )
+    mb = MeshBuilder()
+    counts: dict[str, int] = {}
+
+    # Road centre-line samples with their half widths, to keep everything off the streets.
+    samples = np.concatenate(roads.polylines)
+    sample_hw = np.concatenate([np.full(len(pl), w / 2.0) for pl, w in zip(roads.polylines, roads.widths)])
+    road_tree = cKDTree(samples)
+
+    def road_clear(pts: np.ndarray, margin: float) -> bool:
+        d, idx = road_tree.query(pts, k=6)
+        return bool(np.all(d > sample_hw[idx] + margin))
+
+    occ = _Occupancy(size)
+    half = size / 2.0 + 30.0
+    # Open areas (parks, plazas, parking lots): no buildings inside these discs.
+    n_open = max(1, int(p.open_fraction * (size / np.mean(p.block)) ** 2))
+    open_c = rng.uniform(-size / 2, size / 2, (n_open, 2))
+    open_r = rng.uniform(0.4, 0.8, n_open) * np.mean(p.block)
+
+    def in_open(pt: np.ndarray) -> bool:
+        return bool(np.any(np.linalg.norm(open_c - pt, axis=1) < open_r))
+
+    # --- terrain with road surface and raised sidewalks --------------------------------------------------------
+    cell = 2.0 if size <= 700 else 3.0
+    gxs = np.arange(-half, half + cell, cell)
+    gx, gy = np.meshgrid(gxs, gxs)
+    gz = terrain.height(gx, gy)
+    d_road, idx = road_tree.query(np.stack([gx.ravel(), gy.ravel()], 1), k=1)
+    excess = (d_road - sample_hw[idx]).reshape(gx.shape)
+    gz = gz + np.where(excess > 0.0, 0.14, 0.0)  # sidewalks and verges sit at curb height
+    cx = (gx[:-1, :-1] + gx[1:, 1:]) / 2
+    cy = (gy[:-1, :-1] + gy[1:, 1:]) / 2
+    dc, ic = road_tree.query(np.stack([cx.ravel(), cy.ravel()], 1), k=1)
+    ex = (dc - sample_hw[ic]).reshape(cx.shape)
+    mat = np.where(ex < 0.0, int(Material.ROAD), np.where(ex < p.sidewalk, int(Material.SIDEWALK), int(p.ground)))
+    refl_table = {int(Material.ROAD): 0.12, int(Material.SIDEWALK): 0.3, int(Material.GROUND): 0.4}
+    refl = np.vectorize(refl_table.get)(mat).astype(np.float32) * rng.uniform(0.85, 1.15, mat.shape)
+    mb.add_grid(gxs, gxs, gz, mat, refl)
+
+    # --- along every street side: curbs, buildings, trees, poles, cars, hedges, fences -------------------------
+    curbs_b, curbs_s, curbs_y = [], [], []
+    bld: dict[str, list] = {k: [] for k in ("b", "s", "y", "r")}
+    roofs: dict[str, list] = {k: [] for k in ("b", "s", "y", "r")}
+    relief: dict[str, list] = {k: [] for k in ("b", "s", "y")}
+    trunks: dict[str, list] = {k: [] for k in ("b", "s")}
+    crowns: dict[str, list] = {k: [] for k in ("c", "r")}
+    poles: dict[str, list] = {k: [] for k in ("b", "s", "y")}
+    signs: dict[str, list] = {k: [] for k in ("b", "s", "y")}
+    cars: dict[str, list] = {k: [] for k in ("b", "s", "y", "r")}
+    hedges: dict[str, list] = {k: [] for k in ("b", "s", "y")}
+    fences: dict[str, list] = {k: [] for k in ("b", "s", "y", "m")}
+
+    def ground_z(pt: np.ndarray) -> float:
+        return float(terrain.height(pt[0], pt[1]))
+
+    for e in range(len(roads.edges)):
+        pl = roads.polylines[e]
+        hw = roads.widths[e] / 2.0
+        seg = np.diff(pl, axis=0)
+        seg_len = np.linalg.norm(seg, axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+        total = cum[-1]
+
+        def at(s: float, pl=pl, cum=cum, seg=seg, seg_len=seg_len) -> tuple[np.ndarray, np.ndarray]:
+            s = float(np.clip(s, 0.0, cum[-1] - 1e-6))
+            i = int(np.searchsorted(cum, s, side="right") - 1)
+            i = min(i, len(seg) - 1)
+            t = (s - cum[i]) / max(seg_len[i], 1e-9)
+            return pl[i] + t * seg[i], seg[i] / max(seg_len[i], 1e-9)
+
+        for side in (-1.0, 1.0):
+            # curb segments
+            s_curb = np.arange(hw + 1.0, total - hw - 1.0, 4.0)
+            for s0 in s_curb:
+                pt, tg = at(s0 + 2.0)
+                nrm = np.array([-tg[1], tg[0]]) * side
+                c = pt + nrm * (hw + 0.12)
+                curbs_b.append([c[0], c[1], ground_z(c) - 0.1])
+                curbs_s.append([4.0, 0.25, 0.26])
+                curbs_y.append(np.arctan2(tg[1], tg[0]))
+            # buildings
+            s = hw + 6.0 + rng.uniform(0.0, 4.0)
+            while s < total - hw - 6.0:
+                w, d, h = _u(rng, p.frontage), _u(rng, p.depth), _u(rng, p.height)
+                sb = _u(rng, p.setback)
+                if s + w > total - hw - 4.0:
+                    w = total - hw - 4.0 - s
+                if w < 6.0:
+                    break
+                pt, tg = at(s + w / 2)
+                yaw = float(np.arctan2(tg[1], tg[0]))
+                nrm = np.array([-tg[1], tg[0]]) * side
+                centre = pt + nrm * (hw + p.sidewalk + sb + d / 2)
+                ok = not in_open(centre) and road_clear(_rect_corners(centre, w, d, yaw), p.sidewalk + 0.5)
+                if ok and occ.free(centre, w + 1.0, d + 1.0, yaw):
+                    occ.take(centre, w + 1.0, d + 1.0, yaw)
+                    z0 = min(ground_z(q) for q in _rect_corners(centre, w, d, yaw)) - 0.5
+                    zt = max(ground_z(q) for q in _rect_corners(centre, w, d, yaw))
+                    height = h + (zt - z0)
+                    r_fac = rng.uniform(0.2, 0.6)
+                    bld["b"].append([centre[0], centre[1], z0])
+                    bld["s"].append([w, d, height])
+                    bld["y"].append(yaw)
+                    bld["r"].append(r_fac)
+                    if rng.random() < p.gable_prob:
+                        roofs["b"].append([centre[0], centre[1], z0 + height])
+                        roofs["s"].append([w + 0.6, d + 0.6, rng.uniform(1.5, 4.0)])
+                        roofs["y"].append(yaw)
+                        roofs["r"].append(rng.uniform(0.15, 0.45))
+                    if rng.random() < p.wing_prob:
+                        ww, wd = rng.uniform(0.3, 0.6) * w, rng.uniform(0.4, 0.9) * d
+                        off = rng.uniform(-0.5, 0.5) * (w - ww)
+                        wc = centre + nrm * (d / 2 + wd / 2 - 0.2) + off * tg
+                        if road_clear(_rect_corners(wc, ww, wd, yaw), 1.0) and occ.free(wc, ww, wd, yaw):
+                            occ.take(wc, ww, wd, yaw)
+                            bld["b"].append([wc[0], wc[1], z0])
+                            bld["s"].append([ww, wd, height * rng.uniform(0.5, 1.0)])
+                            bld["y"].append(yaw)
+                            bld["r"].append(r_fac)
+                    if rng.random() < p.relief_prob:
+                        # Pilasters or balconies on the street facade.
+                        spacing = rng.uniform(3.0, 6.0)
+                        n_rel = int(w // spacing)
+                        balcony = rng.random() < 0.5
+                        for q in range(n_rel):
+                            u = -w / 2 + (q + 0.5) * w / n_rel
+                            fc = centre - nrm * (d / 2) + tg * u
+                            if balcony:
+                                for fl in np.arange(3.2, h - 1.0, 3.1):
+                                    fc2 = fc - nrm * 0.6
+                                    relief["b"].append([fc2[0], fc2[1], z0 + 0.5 + fl])
+                                    relief["s"].append([min(spacing * 0.6, 3.0), 1.2, 0.9])
+                                    relief["y"].append(yaw)
+                            else:
+                                fc2 = fc - nrm * 0.2
+                                relief["b"].append([fc2[0], fc2[1], z0])
+                                relief["s"].append([0.6, 0.5, height])
+                                relief["y"].append(yaw)
+                    # Driveway car in front of houses.
+                    if not p.curb_parking and rng.random() < p.parked_car_prob:
+                        cc = pt + nrm * (hw + p.sidewalk + min(sb, 5.0) / 2 + 0.3) + tg * rng.uniform(-w / 3, w / 3)
+                        if occ.free(cc, 2.0, 4.6, yaw):
+                            occ.take(cc, 2.0, 4.6, yaw)
+                            cars["b"].append([cc[0], cc[1], ground_z(cc)])
+                            cars["s"].append([1.9, 4.5, 1.5])
+                            cars["y"].append(yaw + np.pi / 2)
+                            cars["r"].append(rng.uniform(0.1, 0.8))
+                    # Hedge or fence along the front of the plot.
+                    r_front = rng.random()
+                    if sb > 2.0 and r_front < p.hedge_prob + p.fence_prob:
+                        hc = pt + nrm * (hw + p.sidewalk + 0.6)
+                        kind = hedges if r_front < p.hedge_prob else fences
+                        if occ.free(hc, w * 0.8, 0.8, yaw):
+                            occ.take(hc, w * 0.8, 0.8, yaw)
+                            kind["b"].append([hc[0], hc[1], ground_z(hc) - 0.2])
+                            if kind is hedges:
+                                kind["s"].append([w * 0.8, rng.uniform(0.6, 1.2), rng.uniform(0.9, 1.9)])
+                            else:
+                                kind["s"].append([w * 0.8, 0.08, rng.uniform(1.0, 1.9)])
+                                kind["m"].append(int(Material.FENCE))
+                            kind["y"].append(yaw)
+                    elif rng.random() < p.wall_prob:
+                        hc = pt + nrm * (hw + p.sidewalk + 0.4)
+                        if occ.free(hc, w, 0.4, yaw):
+                            occ.take(hc, w, 0.4, yaw)
+                            fences["b"].append([hc[0], hc[1], ground_z(hc) - 0.3])
+                            fences["s"].append([w, 0.35, rng.uniform(1.0, 2.5)])
+                            fences["y"].append(yaw)
+                            fences["m"].append(int(Material.WALL))
+                s += w + _u(rng, p.gap)
+            # Street trees and poles on the sidewalk, parked cars on the curb lane.
+            s_tree = hw + 5.0 + rng.uniform(0, p.street_tree_spacing)
+            while s_tree < total - hw - 5.0:
+                if rng.random() < p.street_tree_prob:
+                    pt, tg = at(s_tree)
+                    nrm = np.array([-tg[1], tg[0]]) * side
+                    c = pt + nrm * (hw + min(p.sidewalk * 0.6, 1.8) + 0.3)
+                    if occ.free(c, 1.0, 1.0, 0.0) and road_clear(c[None], 0.8):
+                        occ.take(c, 1.0, 1.0, 0.0)
+                        th = rng.uniform(2.0, 4.0)
+                        cr = rng.uniform(1.5, 3.5)
+                        trunks["b"].append([c[0], c[1], ground_z(c) - 0.2])
+                        trunks["s"].append([0.35, 0.35, th + cr])
+                        crowns["c"].append([c[0], c[1], ground_z(c) + th + cr * 0.8])
+                        crowns["r"].append([cr, cr * rng.uniform(0.8, 1.2), cr * rng.uniform(0.7, 1.1)])
+                s_tree += p.street_tree_spacing * rng.uniform(0.7, 1.3)
+            s_pole = hw + 3.0 + rng.uniform(0, p.pole_spacing)
+            while s_pole < total - hw - 3.0:
+                pt, tg = at(s_pole)
+                nrm = np.array([-tg[1], tg[0]]) * side
+                c = pt + nrm * (hw + 0.6)
+                yaw = float(np.arctan2(tg[1], tg[0]))
+                if occ.free(c, 0.6, 0.6, 0.0):
+                    occ.take(c, 0.6, 0.6, 0.0)
+                    z = ground_z(c) - 0.2
+                    if rng.random() < 0.6:  # street light with an arm over the road
+                        ph = rng.uniform(6.0, 9.0)
+                        poles["b"].append([c[0], c[1], z])
+                        poles["s"].append([0.22, 0.22, ph])
+                        poles["y"].append(yaw)
+                        arm = c - nrm * 1.2
+                        poles["b"].append([arm[0], arm[1], z + ph - 0.15])
+                        poles["s"].append([0.15, 2.4, 0.15])
+                        poles["y"].append(yaw)
+                    else:  # sign
+                        poles["b"].append([c[0], c[1], z])
+                        poles["s"].append([0.08, 0.08, 2.6])
+                        poles["y"].append(yaw)
+                        signs["b"].append([c[0], c[1], z + 2.2])
+                        signs["s"].append([0.05, 0.7, 0.7])
+                        signs["y"].append(yaw)
+                s_pole += p.pole_spacing * rng.uniform(0.6, 1.4)
+            if p.curb_parking:
+                s_car = hw + 8.0 + rng.uniform(0, 6.0)
+                while s_car < total - hw - 8.0:
+                    if rng.random() < p.parked_car_prob:
+                        pt, tg = at(s_car)
+                        nrm = np.array([-tg[1], tg[0]]) * side
+                        c = pt + nrm * (hw - 1.25)
+                        cars["b"].append([c[0], c[1], ground_z(c)])
+                        cars["s"].append([rng.uniform(3.9, 5.0), rng.uniform(1.7, 1.95), rng.uniform(1.4, 1.8)])
+                        cars["y"].append(float(np.arctan2(tg[1], tg[0])))
+                        cars["r"].append(rng.uniform(0.1, 0.8))
+                    s_car += rng.uniform(5.5, 12.0)
+
+    # Trees and bushes in open areas and back yards, where the ground is still free.
+    n_park = int(p.park_tree_density * (2 * half) ** 2)
+    cand = rng.uniform(-half, half, (n_park, 2))
+    cr_all = rng.uniform(1.5, 4.0, n_park)
+    th_all = rng.uniform(1.5, 4.0, n_park)
+    bush = rng.random(n_park) < 0.35
+    sq = rng.uniform(0.7, 1.2, (n_park, 2))
+    for c, cr, th, is_bush, (s1, s2) in zip(cand, cr_all, th_all, bush, sq):
+        foot = 2.0 * cr if is_bush else 1.2
+        if not road_clear(c[None], 1.5 + cr * 0.5) or not occ.free(c, foot, foot, 0.0):
+            continue
+        occ.take(c, foot, foot, 0.0)
+        gz0 = ground_z(c)
+        if is_bush:
+            crowns["c"].append([c[0], c[1], gz0 + 0.3 * cr])
+            crowns["r"].append([cr * 0.5, cr * 0.5 * s1, cr * 0.4 * s2])
+        else:
+            trunks["b"].append([c[0], c[1], gz0 - 0.2])
+            trunks["s"].append([0.4, 0.4, th + cr])
+            crowns["c"].append([c[0], c[1], gz0 + th + cr * 0.8])
+            crowns["r"].append([cr, cr * s1, cr * s2])
+
+    def arr(v: list, width: int | None = None) -> np.ndarray:
+        return np.asarray(v, np.float64).reshape(-1, width) if width else np.asarray(v, np.float64)
+
+    mb.add_boxes(arr(curbs_b, 3), arr(curbs_s, 3), arr(curbs_y), Material.CURB, 0.45)
+    mb.add_boxes(arr(bld["b"], 3), arr(bld["s"], 3), arr(bld["y"]), Material.FACADE, arr(bld["r"]))
+    mb.add_prisms(arr(roofs["b"], 3), arr(roofs["s"], 3), arr(roofs["y"]), Material.ROOF, arr(roofs["r"]))
+    mb.add_boxes(arr(relief["b"], 3), arr(relief["s"], 3), arr(relief["y"]), Material.FACADE, 0.35)
+    mb.add_boxes(arr(trunks["b"], 3), arr(trunks["s"], 3), np.zeros(len(trunks["b"])), Material.TRUNK, 0.3)
+    mb.add_blobs(arr(crowns["c"], 3), arr(crowns["r"], 3), rng, Material.FOLIAGE, 0.45)
+    mb.add_boxes(arr(poles["b"], 3), arr(poles["s"], 3), arr(poles["y"]), Material.POLE, 0.5)
+    mb.add_boxes(arr(signs["b"], 3), arr(signs["s"], 3), arr(signs["y"]), Material.SIGN, 0.95)
+    mb.add_boxes(arr(hedges["b"], 3), arr(hedges["s"], 3), arr(hedges["y"]), Material.HEDGE, 0.4)
+    fm = np.asarray(fences["m"], np.int64)
+    for m in (Material.FENCE, Material.WALL):
+        sel = fm == int(m)
+        mb.add_boxes(arr(fences["b"], 3)[sel], arr(fences["s"], 3)[sel], arr(fences["y"])[sel], m, 0.35)
+    # Cars: a body and a cabin on top.
+    cb, cs, cy = arr(cars["b"], 3), arr(cars["s"], 3), arr(cars["y"])
+    if len(cb):
+        body = cs.copy()
+        body[:, 2] *= 0.55
+        body_b = cb.copy()
+        body_b[:, 2] += 0.25
+        mb.add_boxes(body_b, body, cy, Material.CAR, arr(cars["r"]))
+        cabin = cs * np.array([0.55, 0.95, 0.45])
+        cabin_b = body_b.copy()
+        cabin_b[:, 2] += body[:, 2]
+        mb.add_boxes(cabin_b, cabin, cy, Material.CAR, arr(cars["r"]) * 0.5)
+    counts.update(
+        buildings=len(bld["b"]),
+        trees=len(trunks["b"]),
+        bushes=len(crowns["c"]) - len(trunks["b"]),
+        poles=len(poles["b"]),
+        cars=len(cars["b"]),
+        hedges=len(hedges["b"]),
+        fences_walls=len(fences["b"]),
+    )
+    verts, faces, material, reflectivity = mb.build()
+    return World(
+        preset=preset,
+        seed=int(seed),
+        size=float(size),
+        vertices=verts,
+        faces=faces,
+        face_material=material,
+        face_reflectivity=reflectivity,
+        roads=roads,
+        terrain=terrain,
+        counts=counts,
+    )

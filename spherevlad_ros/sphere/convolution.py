@@ -1,0 +1,200 @@
+"""S2 and SO(3) convolutions (spherical correlations) with s2cnn's semantics, in plain torch operations.
+
+Each layer is: real FFT over the azimuthal angles, a batched matmul with Wigner-d matrices over beta (forward
+transform), a batched complex matmul with the kernel's spectrum per degree l (s2cnn's s2_mm / so3_mm), a batched
+matmul back to beta (inverse transform) and an inverse real FFT. Everything constant (Wigner-d with quadrature
+weights, the kernel grid's spectra with the scaling) is precomputed in float64 and kept in non-persistent buffers,
+so the state_dict holds only `kernel` and `bias` exactly as s2cnn's, and the forward is autograd-, TorchScript- and
+torch.export-friendly, on any device, float32 or float64.
+
+Packing: only degrees l < L = b_out are used. The output's alpha frequency m is kept for m >= 0 only (the output is
+real, so irfftn restores m < 0); the gamma frequency n (and the contracted p of SO(3) inputs) runs over 2L slots in
+FFT order 0..L-1, -L..-1 where the Nyquist slot -L has zero coefficients, which makes the packed layout match the
+FFT grids without any scatter.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .fourier import s2_kernel_matrix, so3_kernel_matrix, wigner_block
+from .grids import check_bandwidth, quadrature_weights
+
+_W_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _fft_slots(n_l: int) -> np.ndarray:
+    """Frequencies of the 2L FFT-order slots 0..L-1, -L..-1 (slot L, frequency -L, is the unused Nyquist slot)."""
+    return np.concatenate([np.arange(n_l), np.arange(-n_l, 0)])
+
+
+def _pack_mn(dense: np.ndarray, n_l: int) -> np.ndarray:
+    """From dense [..., L, 2L-1 (m), 2L-1 (n)] to [..., L (m >= 0), 2L (n slots)], zero in the Nyquist slot."""
+    out = np.zeros((*dense.shape[:-2], n_l, 2 * n_l), dtype=dense.dtype)
+    slots = _fft_slots(n_l)
+    valid = slots > -n_l
+    out[..., :, valid] = dense[..., n_l - 1 :, :][..., slots[valid] + n_l - 1]
+    return out
+
+
+def _synthesis_matrix(b_out: int, n_l: int) -> np.ndarray:
+    """(2l + 1) d^l_{mn}(beta_j) packed as [(m >= 0, n slot), beta, l] for the inverse SO(3) transform."""
+    d = wigner_block(b_out, n_l) * (2 * np.arange(n_l) + 1)[None, :, None, None]  # [j, l, m, n]
+    packed = _pack_mn(d, n_l)  # [j, l, m, n]
+    return packed.transpose(2, 3, 0, 1).reshape(n_l * 2 * n_l, 2 * b_out, n_l)
+
+
+def _buffer(a: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.get_default_dtype())
+
+
+def _so3_synthesis(z: torch.Tensor, d_inv: torch.Tensor, n_l: int, batch: int, nf: int) -> torch.Tensor:
+    """Real signal [B, F, 2L, 2L, 2L] from the packed spectrum z [l, m*B, n*F] (complex)."""
+    b2 = d_inv.shape[1]
+    zr = torch.view_as_real(z).reshape(n_l, n_l, batch, 2 * n_l, nf, 2)
+    zr = zr.permute(1, 3, 0, 2, 4, 5).reshape(n_l * 2 * n_l, n_l, batch * nf * 2)
+    f = torch.bmm(d_inv, zr)  # [(m, n), beta, B*F*2]
+    f = f.reshape(n_l, 2 * n_l, b2, batch, nf, 2).permute(3, 4, 2, 0, 1, 5).contiguous()
+    return torch.fft.irfftn(torch.view_as_complex(f), s=(b2, b2), dim=(-1, -2), norm="forward")
+
+
+class S2Convolution(nn.Module):
+    """Spherical correlation of [B, nfeature_in, 2b_in, 2b_in] signals on S2 with kernels on `grid`.
+
+    Returns [B, nfeature_out, 2b_out, 2b_out, 2b_out] on the SO(3) grid (beta, alpha, gamma), as s2cnn's
+    S2Convolution, with the same parameters (`kernel` [in, out, len(grid)] ~ U(-1, 1), `bias` [1, out, 1, 1, 1])
+    and scaling 1 / sqrt(len(grid) * nfeature_in * b_out^4 / b_in^2).
+    """
+
+    def __init__(
+        self, nfeature_in: int, nfeature_out: int, b_in: int, b_out: int, grid: Sequence[Sequence[float]]
+    ) -> None:
+        super().__init__()
+        self.nfeature_in = check_bandwidth(nfeature_in, "nfeature_in")
+        self.nfeature_out = check_bandwidth(nfeature_out, "nfeature_out")
+        self.b_in = check_bandwidth(b_in, "b_in")
+        self.b_out = check_bandwidth(b_out, "b_out")
+        if self.b_out > self.b_in:
+            raise ValueError(f"b_out={b_out} must not exceed b_in={b_in}")
+        grid = tuple(tuple(float(v) for v in g) for g in grid)
+        if not grid or any(len(g) != 2 for g in grid):
+            raise ValueError("grid must be a non-empty sequence of (beta, alpha) pairs")
+        self.grid = grid
+        self.kernel = nn.Parameter(torch.empty(nfeature_in, nfeature_out, len(grid)).uniform_(-1, 1))
+        self.bias = nn.Parameter(torch.zeros(1, nfeature_out, 1, 1, 1))
+        self.scaling = 1.0 / math.sqrt(len(grid) * nfeature_in * (b_out**4.0) / (b_in**2.0))
+
+        n_l = self.b_out
+        # Analysis: 2 b_in w_j d^l_{m0}(beta_j) as [m >= 0, l, beta].
+        d = wigner_block(self.b_in, n_l)[:, :, n_l - 1 :, n_l - 1]  # [j, l, m >= 0]
+        w = d * (quadrature_weights(self.b_in) * 2 * self.b_in)[:, None, None]
+        self.register_buffer("w_analysis", _buffer(w.transpose(2, 1, 0)), persistent=False)
+        # conj(kernel spectrum) per grid point, scaling included: [g, l, n slot, re/im] flattened.
+        k = s2_kernel_matrix(n_l, grid, self.scaling)  # [g, l, n]
+        kp = np.zeros((len(grid), n_l, 2 * n_l), dtype=complex)
+        slots = _fft_slots(n_l)
+        kp[:, :, slots > -n_l] = k[:, :, slots[slots > -n_l] + n_l - 1]
+        self.register_buffer("k_spectrum", _buffer(np.stack([kp.real, kp.imag], -1).reshape(len(grid), -1)), False)
+        self.register_buffer("d_synthesis", _buffer(_synthesis_matrix(self.b_out, n_l)), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 4 or x.shape[1] != self.nfeature_in or x.shape[2] != 2 * self.b_in or x.shape[3] != 2 * self.b_in:
+            raise ValueError(
+                f"S2Convolution expects [B, {self.nfeature_in}, {2 * self.b_in}, {2 * self.b_in}], got {list(x.shape)}"
+            )
+        n_l = self.b_out
+        nb = x.shape[0]
+        fi, fo = self.nfeature_in, self.nfeature_out
+        xf = torch.fft.rfft(x, dim=-1)[..., :n_l]  # [B, I, beta, m]
+        xr = torch.view_as_real(xf).permute(3, 2, 0, 1, 4).reshape(n_l, 2 * self.b_in, nb * fi * 2)
+        xh = torch.bmm(self.w_analysis, xr)  # [m, l, B*I*2]
+        xh = xh.reshape(n_l, n_l, nb, fi, 2).permute(1, 0, 2, 3, 4).contiguous()
+        xh = torch.view_as_complex(xh).reshape(n_l, n_l * nb, fi)  # [l, m*B, I]
+        ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
+        ys = ys.reshape(fi, fo, n_l, 2 * n_l, 2).permute(2, 0, 3, 1, 4).contiguous()
+        ys = torch.view_as_complex(ys).reshape(n_l, fi, 2 * n_l * fo)  # [l, I, n*O]
+        z = torch.bmm(xh, ys)  # [l, m*B, n*O]
+        return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo) + self.bias
+
+    def extra_repr(self) -> str:
+        return f"{self.nfeature_in}, {self.nfeature_out}, b_in={self.b_in}, b_out={self.b_out}, grid={len(self.grid)}"
+
+
+class SO3Convolution(nn.Module):
+    """Group correlation of [B, nfeature_in, 2b_in, 2b_in, 2b_in] signals on SO(3) with kernels on `grid`.
+
+    Returns [B, nfeature_out, 2b_out, 2b_out, 2b_out], as s2cnn's SO3Convolution, with the same parameters and
+    scaling 1 / sqrt(len(grid) * nfeature_in * b_out^3 / b_in^3).
+    """
+
+    def __init__(
+        self, nfeature_in: int, nfeature_out: int, b_in: int, b_out: int, grid: Sequence[Sequence[float]]
+    ) -> None:
+        super().__init__()
+        self.nfeature_in = check_bandwidth(nfeature_in, "nfeature_in")
+        self.nfeature_out = check_bandwidth(nfeature_out, "nfeature_out")
+        self.b_in = check_bandwidth(b_in, "b_in")
+        self.b_out = check_bandwidth(b_out, "b_out")
+        if self.b_out > self.b_in:
+            raise ValueError(f"b_out={b_out} must not exceed b_in={b_in}")
+        grid = tuple(tuple(float(v) for v in g) for g in grid)
+        if not grid or any(len(g) != 3 for g in grid):
+            raise ValueError("grid must be a non-empty sequence of (beta, alpha, gamma) triples")
+        self.grid = grid
+        self.kernel = nn.Parameter(torch.empty(nfeature_in, nfeature_out, len(grid)).uniform_(-1, 1))
+        self.bias = nn.Parameter(torch.zeros(1, nfeature_out, 1, 1, 1))
+        self.scaling = 1.0 / math.sqrt(len(grid) * nfeature_in * (b_out**3.0) / (b_in**3.0))
+
+        n_l = self.b_out
+        # Analysis: w_j d^l_{mp}(beta_j) as [(m >= 0, p slot), l, beta].
+        d = wigner_block(self.b_in, n_l) * quadrature_weights(self.b_in)[:, None, None, None]
+        w = _pack_mn(d, n_l).transpose(2, 3, 1, 0).reshape(n_l * 2 * n_l, n_l, 2 * self.b_in)
+        self.register_buffer("w_analysis", _buffer(w), persistent=False)
+        # conj(kernel spectrum) D^l_{np}(g) * scaling as [g, l, p slot, n slot, re/im] flattened.
+        k = so3_kernel_matrix(n_l, grid, self.scaling)  # [g, l, n, p]
+        slots = _fft_slots(n_l)
+        valid = slots > -n_l
+        kp = np.zeros((len(grid), n_l, 2 * n_l, 2 * n_l), dtype=complex)  # [g, l, p, n]
+        kt = k.transpose(0, 1, 3, 2)[:, :, slots[valid] + n_l - 1][:, :, :, slots[valid] + n_l - 1]
+        kp[:, :, valid[:, None] & valid[None, :]] = kt.reshape(len(grid), n_l, -1)
+        self.register_buffer("k_spectrum", _buffer(np.stack([kp.real, kp.imag], -1).reshape(len(grid), -1)), False)
+        self.register_buffer("d_synthesis", _buffer(_synthesis_matrix(self.b_out, n_l)), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b2 = 2 * self.b_in
+        if x.dim() != 5 or x.shape[1] != self.nfeature_in or x.shape[2] != b2 or x.shape[3] != b2 or x.shape[4] != b2:
+            raise ValueError(f"SO3Convolution expects [B, {self.nfeature_in}, {b2}, {b2}, {b2}], got {list(x.shape)}")
+        n_l = self.b_out
+        nb = x.shape[0]
+        fi, fo = self.nfeature_in, self.nfeature_out
+        xf = torch.fft.rfftn(x, dim=(-1, -2))[..., :n_l, :]  # [B, I, beta, m >= 0, p]
+        if b2 > 2 * n_l:
+            xf = torch.cat([xf[..., :n_l], xf[..., b2 - n_l :]], dim=-1)
+        xr = torch.view_as_real(xf).permute(3, 4, 2, 0, 1, 5).reshape(n_l * 2 * n_l, b2, nb * fi * 2)
+        xh = torch.bmm(self.w_analysis, xr)  # [(m, p), l, B*I*2]
+        xh = xh.reshape(n_l, 2 * n_l, n_l, nb, fi, 2).permute(2, 0, 3, 1, 4, 5).contiguous()
+        xh = torch.view_as_complex(xh).reshape(n_l, n_l * nb, 2 * n_l * fi)  # [l, m*B, p*I]
+        ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
+        ys = ys.reshape(fi, fo, n_l, 2 * n_l, 2 * n_l, 2).permute(2, 3, 0, 4, 1, 5).contiguous()
+        ys = torch.view_as_complex(ys).reshape(n_l, 2 * n_l * fi, 2 * n_l * fo)  # [l, p*I, n*O]
+        z = torch.bmm(xh, ys)  # [l, m*B, n*O]
+        return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo) + self.bias
+
+    def extra_repr(self) -> str:
+        return f"{self.nfeature_in}, {self.nfeature_out}, b_in={self.b_in}, b_out={self.b_out}, grid={len(self.grid)}"
+
+
+def so3_integrate(x: torch.Tensor) -> torch.Tensor:
+    """Integral of x [..., 2b, 2b, 2b] over SO(3) with the normalised Haar measure (s2cnn's so3_integrate)."""
+    if x.dim() < 3 or not (x.shape[-1] == x.shape[-2] == x.shape[-3]) or x.shape[-1] % 2:
+        raise ValueError(f"so3_integrate expects [..., 2b, 2b, 2b], got {list(x.shape)}")
+    w = torch.as_tensor(quadrature_weights(x.shape[-1] // 2), dtype=x.dtype, device=x.device)
+    return torch.einsum("...jac,j->...", x, w)
+
+
+__all__ = ["S2Convolution", "SO3Convolution", "so3_integrate"]

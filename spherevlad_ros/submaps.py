@@ -1,0 +1,445 @@
+"""Submaps: key poses every `spacing` metres, each the scans around it in a gravity-aligned frame.
+
+One implementation for the live pipeline (`SubmapBuilder.add`, scan by scan) and for training and
+evaluation (`build_submaps`, the same builder run over a whole drive), so descriptors learnt offline see
+exactly what the robot produces online. `SubmapCache` stores a drive's submaps on disk with a manifest,
+so a second run over the same inputs and configuration is instant.
+
+Memory stays bounded: the builder keeps a scan only when the sensor has moved `window / max_scans` metres
+since the last kept one (so a parked robot keeps one scan), crops each kept scan to the largest radius
+that can still reach a submap and voxel-downsamples it, and drops scans once no pending or future key
+pose can use them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from spherevlad_ros.errors import PointCloudError
+
+LOG = logging.getLogger(__name__)
+
+CACHE_FORMAT = 1
+
+
+def gravity_aligned(T: np.ndarray) -> np.ndarray:
+    """Same position as `T`, roll and pitch removed, yaw (heading of the x axis) kept."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"pose must be a finite 4x4 matrix, got shape {T.shape}")
+    yaw = np.arctan2(T[1, 0], T[0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.eye(4)
+    out[:2, :2] = [[c, -s], [s, c]]
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
+def yaw_of(T: np.ndarray) -> float:
+    """Heading (radians) of the x axis of pose `T` in the world x-y plane."""
+    return float(np.arctan2(T[1, 0], T[0, 0]))
+
+
+def transform_points(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Points (N, 3) mapped by the 4x4 transform `T`, float32 out (computed in float64)."""
+    p = np.asarray(points[:, :3], dtype=np.float64)
+    return (p @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Centroid of the points in each occupied voxel (all columns averaged), float32.
+
+    Vectorised numpy (a packed integer key, `np.unique`, `np.bincount`) rather than open3d: it keeps extra
+    columns such as intensity, needs no conversion to an open3d cloud and no heavy import in the node, and
+    is fast enough (about 20 ms for 120k points on this machine).
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise PointCloudError(f"points must be (N, >=3), got shape {points.shape}")
+    if voxel_size <= 0 or len(points) == 0:
+        return points.astype(np.float32, copy=True)
+    idx = np.floor(points[:, :3].astype(np.float64) / voxel_size).astype(np.int64)
+    idx -= idx.min(axis=0)
+    span = idx.max(axis=0) + 1
+    key = (idx[:, 0] * span[1] + idx[:, 1]) * span[2] + idx[:, 2]
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    out = np.empty((len(counts), points.shape[1]), dtype=np.float32)
+    for c in range(points.shape[1]):
+        out[:, c] = np.bincount(inverse, weights=points[:, c].astype(np.float64), minlength=len(counts)) / counts
+    return out
+
+
+def crop_radius(points: np.ndarray, radius: float) -> np.ndarray:
+    """Points within `radius` metres (3-D distance) of the origin."""
+    if radius <= 0:
+        return points
+    return points[np.einsum("ij,ij->i", points[:, :3], points[:, :3]) <= radius * radius]
+
+
+def accumulate(
+    scans: Iterable[tuple[np.ndarray, np.ndarray]], T_world_submap: np.ndarray, config: SubmapConfig
+) -> np.ndarray:
+    """Scans (sensor-frame points, T_world_sensor) merged in the frame `T_world_submap`, cropped to
+    `config.radius` and voxel-downsampled: the points of a submap, float32 (N, 3)."""
+    T_submap_world = np.linalg.inv(T_world_submap)
+    parts = [transform_points(points, T_submap_world @ T) for points, T in scans]
+    points = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+    points = crop_radius(points, config.radius)
+    if config.voxel_size > 0:
+        points = voxel_downsample(points, config.voxel_size)
+    return np.ascontiguousarray(points, dtype=np.float32)
+
+
+@dataclass
+class SubmapConfig:
+    """How submaps are made; the same settings online and offline.
+
+    spacing: metres of travelled distance between key poses.
+    window: metres of trajectory around the key pose whose scans are accumulated (+-window/2).
+    radius: crop radius (metres, 3-D) around the key pose.
+    voxel_size: voxel edge (metres) of the final downsampling (0 disables it).
+    max_scans: most scans in one submap; also sets the thinning step window / max_scans.
+    """
+
+    spacing: float = 3.0
+    window: float = 20.0
+    radius: float = 50.0
+    voxel_size: float = 0.4
+    max_scans: int = 40
+
+    def __post_init__(self) -> None:
+        if not self.spacing > 0:
+            raise ValueError(f"submap spacing must be > 0, got {self.spacing}")
+        if not self.window >= 0:
+            raise ValueError(f"submap window must be >= 0, got {self.window}")
+        if not self.radius > 0:
+            raise ValueError(f"submap radius must be > 0, got {self.radius}")
+        if not self.voxel_size >= 0:
+            raise ValueError(f"submap voxel_size must be >= 0, got {self.voxel_size}")
+        if int(self.max_scans) < 1:
+            raise ValueError(f"submap max_scans must be >= 1, got {self.max_scans}")
+        self.max_scans = int(self.max_scans)
+
+    @property
+    def min_step(self) -> float:
+        """Travelled distance between kept scans (thinning), metres."""
+        return self.window / self.max_scans
+
+    def to_dict(self) -> dict[str, float | int]:
+        return asdict(self)
+
+
+@dataclass
+class Submap:
+    """One submap: points (N, 3) float32 in the gravity-aligned frame of its key pose.
+
+    pose is T_world_submap (gravity aligned), stamp the key scan's stamp, distance the travelled
+    distance (metres) at the key pose, scan_stamps the stamps of the accumulated scans.
+    """
+
+    id: int
+    stamp: float
+    pose: np.ndarray
+    points: np.ndarray
+    scan_stamps: np.ndarray
+    distance: float
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.pose[:3, 3]
+
+    @property
+    def yaw(self) -> float:
+        return yaw_of(self.pose)
+
+
+@dataclass
+class _Scan:
+    stamp: float
+    distance: float
+    pose: np.ndarray  # T_world_sensor
+    points: np.ndarray  # sensor frame, cropped and voxelised
+
+
+@dataclass
+class _Key:
+    id: int
+    stamp: float
+    distance: float
+    pose: np.ndarray  # gravity aligned T_world_submap
+
+
+class SubmapBuilder:
+    """Incremental submap builder: feed scans with their poses, get submaps as they complete.
+
+    A scan becomes a key pose when the travelled distance since the previous key reaches `spacing` (the
+    first scan is the first key). A key's submap completes once the sensor has travelled `window / 2`
+    beyond it (or at `flush`), and holds the kept scans within +-window/2 of travelled distance.
+    """
+
+    def __init__(self, config: SubmapConfig | None = None) -> None:
+        self.config = config or SubmapConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every scan and key pose; ids start again from 0."""
+        self._scans: deque[_Scan] = deque()
+        self._pending: deque[_Key] = deque()
+        self._distance = 0.0
+        self._last_position: np.ndarray | None = None
+        self._last_stamp: float | None = None
+        self._last_kept_distance = -np.inf
+        self._next_key_distance = 0.0
+        self._next_id = 0
+
+    @property
+    def distance(self) -> float:
+        """Travelled distance so far (metres)."""
+        return self._distance
+
+    @property
+    def buffered_scans(self) -> int:
+        """Scans held in memory now (bounded; see the module docstring)."""
+        return len(self._scans)
+
+    def add(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, stamp: float) -> list[Submap]:
+        """Add one scan (sensor-frame points, its pose, its stamp); returns the submaps it completes.
+
+        Non-finite points are dropped. Raises PointCloudError on a malformed array and ValueError on a
+        non-finite pose or stamp.
+        """
+        points = np.asarray(points_sensor)
+        if points.ndim != 2 or points.shape[1] < 3:
+            raise PointCloudError(f"scan points must be (N, >=3), got shape {points.shape}")
+        T = np.asarray(T_world_sensor, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError("scan pose must be a finite 4x4 matrix")
+        stamp = float(stamp)
+        if not np.isfinite(stamp):
+            raise ValueError(f"scan stamp must be finite, got {stamp}")
+
+        position = T[:3, 3].copy()
+        if self._last_position is not None:
+            self._distance += float(np.linalg.norm(position - self._last_position))
+        self._last_position = position
+        self._last_stamp = stamp
+        d = self._distance
+
+        is_key = d >= self._next_key_distance
+        if is_key:
+            self._pending.append(_Key(self._next_id, stamp, d, gravity_aligned(T)))
+            self._next_id += 1
+            self._next_key_distance = d + self.config.spacing
+        if is_key or d - self._last_kept_distance >= self.config.min_step:
+            self._scans.append(_Scan(stamp, d, T, self._prepare(points)))
+            self._last_kept_distance = d
+
+        done: list[Submap] = []
+        half = self.config.window / 2.0
+        while self._pending and self._pending[0].distance + half <= d:
+            done.append(self._build(self._pending.popleft()))
+        self._prune()
+        return done
+
+    def flush(self) -> list[Submap]:
+        """Complete every pending key pose with the scans available (end of a drive or a bag)."""
+        done = [self._build(key) for key in self._pending]
+        self._pending.clear()
+        self._prune()
+        return done
+
+    def _prepare(self, points: np.ndarray) -> np.ndarray:
+        xyz = np.asarray(points[:, :3], dtype=np.float32)
+        xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+        # A point further than radius + window/2 from its sensor can never fall inside a submap's radius.
+        xyz = crop_radius(xyz, self.config.radius + self.config.window / 2.0)
+        if self.config.voxel_size > 0:
+            xyz = voxel_downsample(xyz, self.config.voxel_size)
+        return xyz
+
+    def _prune(self) -> None:
+        oldest_needed = self._pending[0].distance if self._pending else self._distance
+        lower = oldest_needed - self.config.window / 2.0
+        while len(self._scans) > 1 and self._scans[0].distance < lower:
+            self._scans.popleft()
+
+    def _build(self, key: _Key) -> Submap:
+        half = self.config.window / 2.0
+        scans = [s for s in self._scans if abs(s.distance - key.distance) <= half + 1e-9]
+        if len(scans) > self.config.max_scans:
+            # Evenly thinned, always keeping the key scan itself.
+            keep = set(np.linspace(0, len(scans) - 1, self.config.max_scans).round().astype(int).tolist())
+            key_index = min(range(len(scans)), key=lambda i: abs(scans[i].distance - key.distance))
+            keep.add(key_index)
+            scans = [scans[i] for i in sorted(keep)]
+        points = accumulate([(s.points, s.pose) for s in scans], key.pose, self.config)
+        return Submap(
+            id=key.id,
+            stamp=key.stamp,
+            pose=key.pose,
+            points=np.ascontiguousarray(points, dtype=np.float32),
+            scan_stamps=np.array([s.stamp for s in scans], dtype=np.float64),
+            distance=key.distance,
+        )
+
+
+def _frame_tuple(frame: Any) -> tuple[float, np.ndarray, np.ndarray]:
+    """(stamp, points, pose) from a tuple or a Frame-like object."""
+    if isinstance(frame, tuple):
+        stamp, points, pose = frame[:3]
+        return float(stamp), points, pose
+    return float(frame.stamp), frame.points, frame.pose
+
+
+def iter_submaps(
+    frames: Iterable[Any], config: SubmapConfig | None = None, *, progress: bool = False, total: int | None = None
+) -> Iterator[Submap]:
+    """Submaps of a drive as they complete; frames are (stamp, points, T_world_sensor) or Frame objects."""
+    builder = SubmapBuilder(config)
+    iterable: Iterable[Any] = frames
+    if progress:
+        from tqdm import tqdm
+
+        if total is None and hasattr(frames, "__len__"):
+            total = len(frames)  # type: ignore[arg-type]
+        iterable = tqdm(frames, total=total, desc="submaps", unit="scan")
+    for frame in iterable:
+        stamp, points, pose = _frame_tuple(frame)
+        yield from builder.add(points, pose, stamp)
+    yield from builder.flush()
+
+
+def build_submaps(frames: Iterable[Any], config: SubmapConfig | None = None, *, progress: bool = False) -> list[Submap]:
+    """All submaps of a drive (offline; the same `SubmapBuilder` the live pipeline uses)."""
+    return list(iter_submaps(frames, config, progress=progress))
+
+
+def fingerprint_frames(frames: Iterable[Any]) -> str:
+    """Content hash of a sequence of frames (stamps, poses, points), for inputs without a cheaper identity."""
+    h = hashlib.sha256()
+    for frame in frames:
+        stamp, points, pose = _frame_tuple(frame)
+        h.update(np.float64(stamp).tobytes())
+        h.update(np.ascontiguousarray(pose, dtype=np.float64).tobytes())
+        h.update(np.ascontiguousarray(points, dtype=np.float32).tobytes())
+    return h.hexdigest()
+
+
+@dataclass
+class SubmapCache:
+    """On-disk cache of a drive's submaps: `<root>/<key>/submaps.npz` plus `manifest.json`.
+
+    The key is a hash of the inputs' fingerprint (a dataset's `fingerprint()`, or a content hash of the
+    frames), the submap configuration and the cache format, so changed inputs or settings never return
+    stale submaps. Files are written to a temporary name and renamed, so an interrupted run leaves no
+    half-written cache.
+    """
+
+    root: Path
+    logger: logging.Logger = field(default=LOG)
+
+    def __post_init__(self) -> None:
+        self.root = Path(self.root)
+
+    def key(self, fingerprint: str, config: SubmapConfig) -> str:
+        blob = json.dumps({"format": CACHE_FORMAT, "inputs": fingerprint, "config": config.to_dict()}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:24]
+
+    def get_or_build(
+        self,
+        frames: Iterable[Any] | Callable[[], Iterable[Any]],
+        config: SubmapConfig,
+        *,
+        fingerprint: str | None = None,
+        progress: bool = True,
+    ) -> list[Submap]:
+        """Cached submaps for these inputs and settings, building (and storing) them on a miss.
+
+        `frames` may be a callable returning the frames, so a hit never reads a scan. Without a
+        `fingerprint` the dataset's `fingerprint()` is used, else a content hash of the frames.
+        """
+        if fingerprint is None:
+            source = frames() if callable(frames) else frames
+            fp = getattr(source, "fingerprint", None)
+            fingerprint = fp() if callable(fp) else fingerprint_frames(source)
+        directory = self.root / self.key(fingerprint, config)
+        cached = self.load(directory, config)
+        if cached is not None:
+            self.logger.info("submap cache hit: %s (%d submaps)", directory, len(cached))
+            return cached
+        source = frames() if callable(frames) else frames
+        submaps = build_submaps(source, config, progress=progress)
+        self.save(directory, submaps, config, fingerprint)
+        return submaps
+
+    @staticmethod
+    def save(directory: Path, submaps: list[Submap], config: SubmapConfig, fingerprint: str) -> None:
+        """Write submaps and manifest atomically into `directory`."""
+        directory.mkdir(parents=True, exist_ok=True)
+        counts = np.array([len(s.points) for s in submaps], dtype=np.int64)
+        scan_counts = np.array([len(s.scan_stamps) for s in submaps], dtype=np.int64)
+        arrays = {
+            "ids": np.array([s.id for s in submaps], dtype=np.int64),
+            "stamps": np.array([s.stamp for s in submaps], dtype=np.float64),
+            "poses": np.array([s.pose for s in submaps], dtype=np.float64).reshape(-1, 4, 4),
+            "distances": np.array([s.distance for s in submaps], dtype=np.float64),
+            "counts": counts,
+            "points": np.concatenate([s.points for s in submaps]) if submaps else np.zeros((0, 3), np.float32),
+            "scan_counts": scan_counts,
+            "scan_stamps": np.concatenate([s.scan_stamps for s in submaps]) if submaps else np.zeros(0),
+        }
+        with tempfile.NamedTemporaryFile(dir=directory, suffix=".npz.tmp", delete=False) as tmp:
+            np.savez(tmp, **arrays)
+        os.replace(tmp.name, directory / "submaps.npz")
+        manifest = {
+            "format": CACHE_FORMAT,
+            "inputs": fingerprint,
+            "config": config.to_dict(),
+            "submaps": len(submaps),
+            "points": int(counts.sum()),
+        }
+        with tempfile.NamedTemporaryFile("w", dir=directory, suffix=".json.tmp", delete=False) as tmp:
+            json.dump(manifest, tmp, indent=2)
+        os.replace(tmp.name, directory / "manifest.json")
+
+    def load(self, directory: Path, config: SubmapConfig) -> list[Submap] | None:
+        """Submaps stored in `directory`, or None when absent, unreadable or made with other settings."""
+        manifest_path, data_path = directory / "manifest.json", directory / "submaps.npz"
+        if not manifest_path.exists() or not data_path.exists():
+            return None
+        try:
+            manifest = json.loads(manifest_path.read_text())
+            if manifest.get("format") != CACHE_FORMAT or manifest.get("config") != config.to_dict():
+                return None
+            with np.load(data_path, allow_pickle=False) as z:
+                d = {k: z[k] for k in z.files}
+            if len(d["ids"]) != manifest["submaps"]:
+                raise ValueError("submap count differs from the manifest")
+            offsets = np.concatenate([[0], np.cumsum(d["counts"])])
+            scan_offsets = np.concatenate([[0], np.cumsum(d["scan_counts"])])
+            return [
+                Submap(
+                    id=int(d["ids"][i]),
+                    stamp=float(d["stamps"][i]),
+                    pose=d["poses"][i],
+                    points=d["points"][offsets[i] : offsets[i + 1]],
+                    scan_stamps=d["scan_stamps"][scan_offsets[i] : scan_offsets[i + 1]],
+                    distance=float(d["distances"][i]),
+                )
+                for i in range(len(d["ids"]))
+            ]
+        except (OSError, ValueError, KeyError) as exc:
+            self.logger.warning("submap cache %s unreadable (%s); rebuilding", directory, exc)
+            return None

@@ -1,0 +1,1 @@
+"""Training SphereVLAD(++): tuple mining, lazy quadruplet loss, sampler, augmentation, trainer, default recipe."""

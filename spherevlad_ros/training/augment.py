@@ -1,0 +1,90 @@
+"""Training augmentation: random yaw and small translations of a submap.
+
+Two ways to turn a submap:
+
+- exact column rolls of its precomputed panorama: the projection's column is linear in the azimuth, so turning
+  the points by yaw = 2 pi k / 2b about z moves every pixel by -k columns (the min-max normalisation is
+  unchanged). Costs a memory copy, so every tuple element gets one.
+- re-projection of its points at a continuous yaw and a small (x, y) translation, which rolls cannot express
+  (sub-column yaw, parallax). Costs a projection (a few ms), so it is applied with a probability.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from spherevlad_ros.model.projection import ProjectionConfig, project_points
+
+
+def yaw_matrix(yaw: float) -> np.ndarray:
+    """Rotation (3, 3) about z by yaw radians (counter-clockwise seen from above)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def roll_panorama(panorama: torch.Tensor, k: int) -> torch.Tensor:
+    """Panorama (..., 2b, 2b) of the same points turned by yaw 2 pi k / 2b about z (exact, a column roll)."""
+    return torch.roll(panorama, shifts=-int(k), dims=-1)
+
+
+def roll_yaw(k: int, bandwidth: int) -> float:
+    """Yaw in radians that a roll by k columns stands for."""
+    return 2.0 * math.pi * k / (2 * bandwidth)
+
+
+def transform_points(points: np.ndarray, yaw: float, translation: np.ndarray | None = None) -> np.ndarray:
+    """Points seen from a frame moved by translation (x, y[, z]) and turned by -yaw: p' = R(yaw) (p - t)."""
+    xyz = np.asarray(points[:, :3], dtype=np.float64)
+    if translation is not None:
+        t = np.zeros(3)
+        t[: len(translation)] = translation
+        xyz = xyz - t
+    return (xyz @ yaw_matrix(yaw).T).astype(np.float32)
+
+
+@dataclass
+class AugmentConfig:
+    """Random yaw for every element (column rolls), continuous yaw + translation re-projection with a probability."""
+
+    roll: bool = True
+    reproject_probability: float = 0.2
+    max_translation: float = 1.0
+    """Half width (m) of the uniform (x, y) translation applied when re-projecting."""
+    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.reproject_probability <= 1.0:
+            raise ValueError("reproject_probability must be in [0, 1]")
+        if self.max_translation < 0.0:
+            raise ValueError("max_translation must be >= 0")
+
+
+class Augmenter:
+    """Draws one augmented panorama of a submap from its precomputed panorama (and its points when re-projecting)."""
+
+    def __init__(self, config: AugmentConfig | None = None):
+        self.config = config or AugmentConfig()
+
+    def __call__(
+        self,
+        panorama: torch.Tensor,
+        rng: np.random.Generator,
+        points: Callable[[], np.ndarray | None] | None = None,
+    ) -> torch.Tensor:
+        """Augmented (2b, 2b) panorama; `points` returns the submap's points (or None) only when needed."""
+        cfg = self.config
+        if points is not None and cfg.reproject_probability > 0.0 and rng.random() < cfg.reproject_probability:
+            pts = points()
+            if pts is not None and len(pts) > 0:
+                yaw = rng.uniform(0.0, 2.0 * math.pi) if cfg.roll else 0.0
+                shift = rng.uniform(-cfg.max_translation, cfg.max_translation, size=2)
+                moved = transform_points(pts, yaw, shift)
+                return project_points(torch.from_numpy(moved), cfg.projection)
+        if cfg.roll:
+            return roll_panorama(panorama, int(rng.integers(0, panorama.shape[-1])))
+        return panorama

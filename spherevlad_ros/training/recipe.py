@@ -1,0 +1,217 @@
+"""The default-model data recipe: simulated drives (several presets and sensors) plus the real KITTI scans.
+
+`collect_submaps` turns a recipe's data section into submaps (cached on disk, see `submaps.SubmapCache`);
+`TrainingData.from_sources` stacks their panoramas once (the projection is fixed, so it is computed once per
+submap; yaw augmentation then rolls columns) and keeps a bounded subset of every submap's points for the
+occasional continuous-yaw / translation re-projection.
+
+Place groups: every simulated drive is its own world (a seed makes a town), and every KITTI sequence is its
+own place, so submaps of different sources are negatives of each other and never positives.
+
+Relative paths in a recipe (KITTI root, cache, checkpoints, output) are resolved against the working
+directory (`make model` runs from the repository root). A missing KITTI root is not an error: the recipe runs
+on simulated data alone and the metadata records what was used.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from spherevlad_ros.model.projection import ProjectionConfig, project_numpy
+from spherevlad_ros.submaps import Submap, SubmapCache, SubmapConfig, build_submaps, crop_radius, voxel_downsample
+
+LOG = logging.getLogger(__name__)
+
+DEFAULT_RECIPE: dict[str, Any] = {
+    "seed": 0,
+    "models": ["spherevlad++", "spherevlad"],
+    "projection": {"bandwidth": 32, "radius": 50.0, "normalisation": "official"},
+    "submap": {"spacing": 3.0, "window": 20.0, "radius": 50.0, "voxel_size": 0.4, "max_scans": 40},
+    "data": {
+        "sim": [],
+        "kitti": {"root": "../shared/data/kitti_mini/sequences", "sequences": [], "scans": True},
+        "reproject_max_points": 20000,
+    },
+    "tuples": {"positive_radius": 8.0, "negative_radius": 16.0, "num_positives": 2, "num_negatives": 18},
+    "augment": {"roll": True, "reproject_probability": 0.2, "max_translation": 1.0},
+    "train": {},
+    "train_per_model": {},
+    "validation": {"sim": []},
+    "output": {"dir": "spherevlad_ros/models", "checkpoint_dir": "runs/default_model", "cache_dir": "cache/submaps"},
+}
+
+
+def merge(base: dict, override: dict) -> dict:
+    """Recursive dict merge (override wins; lists are replaced, not merged)."""
+    out = copy.deepcopy(base)
+    for k, v in override.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+    return out
+
+
+def load_recipe(path: str | Path) -> dict:
+    """The recipe in a YAML file, merged over DEFAULT_RECIPE."""
+    import yaml
+
+    text = Path(path).read_text()
+    loaded = yaml.safe_load(text) or {}
+    if not isinstance(loaded, dict):
+        raise ValueError(f"{path}: a recipe must be a mapping at the top level")
+    return merge(DEFAULT_RECIPE, loaded)
+
+
+@dataclass
+class Source:
+    """Where a group of submaps comes from (recorded in the model metadata)."""
+
+    kind: str  # "sim" or "kitti"
+    spec: dict
+    submaps: list[Submap] = field(repr=False, default_factory=list)
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, **self.spec, "submaps": len(self.submaps)}
+
+
+def sim_frames(spec: dict) -> Any:
+    """The frames of the simulated drive a recipe entry describes (keys as `simulate_drive`'s arguments)."""
+    from spherevlad_ros.sim import simulate_drive
+
+    return simulate_drive(**spec).frames
+
+
+def sim_source(spec: dict, submap_cfg: SubmapConfig, cache: SubmapCache | None) -> Source:
+    """Submaps of one simulated drive (cached by its arguments and the simulator version)."""
+    from spherevlad_ros import __version__
+
+    fingerprint = "sim:" + json.dumps({**spec, "version": __version__}, sort_keys=True)
+    if cache is None:
+        submaps = build_submaps(sim_frames(spec), submap_cfg)
+    else:
+        submaps = cache.get_or_build(lambda: sim_frames(spec), submap_cfg, fingerprint=fingerprint, progress=False)
+    return Source("sim", dict(spec), submaps)
+
+
+def kitti_sources(spec: dict, submap_cfg: SubmapConfig) -> list[Source]:
+    """Per KITTI sequence: its accumulated submaps plus (with `scans`) every single scan as a submap of its own."""
+    root = Path(spec.get("root", ""))
+    sequences = [str(s) for s in spec.get("sequences", [])]
+    if not sequences or not root.is_dir():
+        if sequences:
+            LOG.warning("KITTI root %s is absent: training without real scans", root)
+        return []
+    from spherevlad_ros.datasets import KittiDataset
+    from spherevlad_ros.submaps import gravity_aligned, transform_points
+
+    out = []
+    for seq in sequences:
+        if not (root / seq).is_dir():
+            LOG.warning("KITTI sequence %s is absent under %s: skipped", seq, root)
+            continue
+        frames = list(KittiDataset(root, seq))
+        submaps = build_submaps(frames, submap_cfg)
+        if spec.get("scans", True):
+            for i, f in enumerate(frames):
+                pose = gravity_aligned(f.pose)
+                pts = transform_points(f.points[:, :3], np.linalg.inv(pose) @ f.pose)
+                pts = voxel_downsample(crop_radius(pts, submap_cfg.radius), submap_cfg.voxel_size)
+                submaps.append(Submap(10_000 + i, f.stamp, pose, pts, np.array([f.stamp]), 0.0))
+        out.append(Source("kitti", {"root": str(root), "sequence": seq, "scans": len(frames)}, submaps))
+    return out
+
+
+def dataset_source(spec: dict, submap_cfg: SubmapConfig, cache: SubmapCache | None) -> Source:
+    """Submaps of a user's dataset: {"kitti": root, "sequence": ..}, {"folder": .., "poses": ..} or {"bag": ..}."""
+    from spherevlad_ros.datasets import open_dataset
+
+    dataset = open_dataset(spec)
+    if cache is None:
+        submaps = build_submaps(dataset, submap_cfg, progress=True)
+    else:
+        submaps = cache.get_or_build(dataset, submap_cfg, progress=True)
+    return Source("dataset", {k: str(v) for k, v in spec.items()}, submaps)
+
+
+def collect_sources(recipe: dict, key: str = "data", *, log: Callable[[str], None] = LOG.info) -> list[Source]:
+    """All sources of a recipe section ("data" for training, "validation" for held-out drives)."""
+    submap_cfg = SubmapConfig(**recipe["submap"])
+    cache_dir = recipe["output"].get("cache_dir")
+    cache = SubmapCache(Path(cache_dir)) if cache_dir else None
+    section = recipe[key]
+    sources = []
+    for spec in section.get("sim", []):
+        src = sim_source(spec, submap_cfg, cache)
+        log(f"{key}: sim {spec} -> {len(src.submaps)} submaps")
+        sources.append(src)
+    for spec in section.get("datasets", []):
+        src = dataset_source(spec, submap_cfg, cache)
+        log(f"{key}: dataset {spec} -> {len(src.submaps)} submaps")
+        sources.append(src)
+    if "kitti" in section:
+        for src in kitti_sources(section["kitti"], submap_cfg):
+            log(f"{key}: kitti {src.spec} -> {len(src.submaps)} submaps")
+            sources.append(src)
+    return sources
+
+
+@dataclass
+class TrainingData:
+    """Submaps of every source, stacked: panoramas (M, 2b, 2b), positions, yaws, groups, points for re-projection."""
+
+    panoramas: torch.Tensor
+    positions: np.ndarray
+    yaws: np.ndarray
+    groups: np.ndarray
+    distances: np.ndarray
+    points: list[np.ndarray] = field(repr=False)
+    sources: list[dict] = field(default_factory=list)
+
+    @classmethod
+    def from_sources(
+        cls, sources: Sequence[Source], projection: ProjectionConfig, max_points: int = 20000, seed: int = 0
+    ) -> TrainingData:
+        rng = np.random.default_rng(seed)
+        panos, pos, yaws, groups, dists, points = [], [], [], [], [], []
+        for g, src in enumerate(sources):
+            for s in src.submaps:
+                panos.append(project_numpy(s.points, projection))
+                pos.append(s.pose[:3, 3])
+                yaws.append(float(np.arctan2(s.pose[1, 0], s.pose[0, 0])))
+                groups.append(g)
+                dists.append(s.distance)
+                pts = s.points
+                if max_points and len(pts) > max_points:
+                    pts = pts[rng.choice(len(pts), max_points, replace=False)]
+                points.append(pts.astype(np.float16))
+        if not panos:
+            raise ValueError("the recipe produced no submaps")
+        return cls(
+            panoramas=torch.from_numpy(np.stack(panos)),
+            positions=np.asarray(pos, np.float64),
+            yaws=np.asarray(yaws),
+            groups=np.asarray(groups, np.int64),
+            distances=np.asarray(dists),
+            points=points,
+            sources=[s.describe() for s in sources],
+        )
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    def point_getter(self) -> Callable[[int], np.ndarray]:
+        return lambda i: self.points[i].astype(np.float32)
+
+    def fingerprint(self) -> str:
+        """Hash of the panoramas and positions (what the model was trained on)."""
+        h = hashlib.sha256(self.panoramas.numpy().tobytes())
+        h.update(self.positions.tobytes())
+        return h.hexdigest()[:16]

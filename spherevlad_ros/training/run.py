@@ -1,0 +1,144 @@
+"""Train a SphereVLAD(++) network from a recipe and export it: what `spherevlad train` and `train-default` run."""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from spherevlad_ros.model.projection import ProjectionConfig
+from spherevlad_ros.training.augment import AugmentConfig, Augmenter
+from spherevlad_ros.training.recipe import TrainingData, collect_sources, merge
+from spherevlad_ros.training.trainer import TrainConfig, Trainer, TupleDataset
+from spherevlad_ros.training.tuples import TupleConfig, TupleMiner
+from spherevlad_ros.training.validate import encode, revisit_recall
+
+LOG = logging.getLogger(__name__)
+
+
+def projection_of(recipe: dict) -> ProjectionConfig:
+    return ProjectionConfig(**recipe["projection"])
+
+
+def load_data(recipe: dict, key: str = "data", log: Callable[[str], None] = LOG.info) -> TrainingData | None:
+    """Stacked panoramas of a recipe section (None when the section yields no submap)."""
+    sources = collect_sources(recipe, key, log=log)
+    if not any(s.submaps for s in sources):
+        return None
+    max_points = int(recipe["data"].get("reproject_max_points", 20000))
+    return TrainingData.from_sources(sources, projection_of(recipe), max_points, seed=int(recipe["seed"]))
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (np.floating, np.integer)):
+        return _json_safe(value.item())
+    return value
+
+
+def validation_recall(model: torch.nn.Module, val: TrainingData | None) -> dict[str, float]:
+    """Revisit Recall@1 of `model` on the held-out validation data ({} without it)."""
+    if val is None:
+        return {}
+    desc = encode(model, val.panoramas)
+    return revisit_recall(desc, val.positions, val.yaws, val.distances, val.groups)
+
+
+def train_model(
+    name: str,
+    recipe: dict,
+    data: TrainingData,
+    val: TrainingData | None = None,
+    *,
+    resume: bool = True,
+    log: Callable[[str], None] = LOG.info,
+    overrides: dict | None = None,
+) -> tuple[torch.nn.Module, dict]:
+    """Train network `name` on `data`; returns the trained network (CPU, eval mode) and its training record."""
+    from spherevlad_ros.model import build_model
+
+    seed = int(recipe["seed"])
+    train_cfg = merge(recipe["train"], recipe.get("train_per_model", {}).get(name, {}))
+    train_cfg = merge(train_cfg, overrides or {})
+    ckpt_root = recipe["output"].get("checkpoint_dir")
+    train_cfg.setdefault("checkpoint_dir", str(Path(ckpt_root) / name) if ckpt_root else None)
+    config = TrainConfig(**{**train_cfg, "seed": seed})
+    projection = projection_of(recipe)
+    torch.manual_seed(seed)
+    net = build_model(name, projection.bandwidth)
+    miner = TupleMiner(data.positions, data.groups, TupleConfig(**recipe["tuples"]))
+    augmenter = Augmenter(AugmentConfig(**recipe["augment"], projection=projection))
+    dataset = TupleDataset(data.panoramas, miner, augmenter, data.point_getter(), seed=seed)
+    trainer = Trainer(net, dataset, config)
+    resumed = trainer.resume() if resume else False
+    before = validation_recall(trainer.module, val) if not resumed else {}
+    if before:
+        log(f"{name}: untrained validation recall {before}")
+    curve: list[dict] = []
+    every = int(recipe.get("validation", {}).get("every", 0) or 0)
+
+    def on_step(t: Trainer, loss: float) -> None:
+        if t.rank == 0 and config.log_every and t.step % config.log_every == 0:
+            recent = np.mean([h["loss"] for h in t.history[-config.log_every :]])
+            log(f"{name}: step {t.step} epoch {t.epoch} loss {recent:.4f} ({t.train_seconds:.0f} s)")
+        if every and t.step % every == 0 and val is not None:
+            r = validation_recall(t.module, val)
+            curve.append({"step": t.step, "seconds": round(t.train_seconds, 1), **r})
+            log(f"{name}: step {t.step} validation {r}")
+
+    start = time.time()
+    trainer.train(on_step)
+    after = validation_recall(trainer.module, val)
+    log(f"{name}: trained {trainer.step} steps, {trainer.tuples_seen} tuples, {trainer.train_seconds:.0f} s; {after}")
+    losses = [h["loss"] for h in trainer.history]
+    k = max(1, min(50, len(losses) // 5))
+    record = {
+        "model": name,
+        "config": {k2: v for k2, v in asdict(config).items() if k2 not in ("checkpoint_dir",)},
+        "steps": trainer.step,
+        "epochs_completed": trainer.epoch,
+        "tuples_seen": trainer.tuples_seen,
+        "anchors": len(dataset),
+        "train_seconds": round(trainer.train_seconds, 1),
+        "wall_seconds_this_run": round(time.time() - start, 1),
+        "loss_first": float(np.mean(losses[:k])) if losses else None,
+        "loss_last": float(np.mean(losses[-k:])) if losses else None,
+        "validation_untrained": before,
+        "validation_trained": after,
+        "validation_curve": curve,
+        "device": str(trainer.device),
+        "threads": torch.get_num_threads(),
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+    }
+    return trainer.module.to("cpu").eval(), _json_safe(record)
+
+
+def training_metadata(recipe: dict, data: TrainingData, record: dict, command: str) -> dict:
+    """The `training` block of a model file's metadata: command, recipe, data actually used, training record."""
+    recipe = copy.deepcopy(recipe)
+    return _json_safe(
+        {
+            "command": command,
+            "recipe": recipe,
+            "data": data.sources,
+            "data_submaps": len(data),
+            "data_fingerprint": data.fingerprint(),
+            "uses_kitti": any(s["kind"] == "kitti" for s in data.sources),
+            "record": record,
+            "torch": torch.__version__,
+        }
+    )

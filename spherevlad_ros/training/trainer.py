@@ -1,0 +1,352 @@
+"""Trainer: Adam + StepLR on the lazy quadruplet loss, seeded tuples, checkpoints and resume, CPU / CUDA / torchrun.
+
+One process per device. Under `torchrun` (WORLD_SIZE > 1 in the environment) it joins the process group
+(NCCL on CUDA, Gloo on CPU), wraps the model in DistributedDataParallel and shards the anchors with the
+DistributedSampler-based `AnchorSampler`; rank 0 alone writes checkpoints.
+
+Every tuple is a pure function of (seed, epoch, anchor): the tuple's members and augmentations come from
+`numpy.random.default_rng([seed, epoch, anchor])`, so a resumed run continues with exactly the tuples the
+interrupted one would have seen, whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+
+from spherevlad_ros.training.augment import Augmenter
+from spherevlad_ros.training.loss import (
+    REDUCTIONS,
+    hardest_indices,
+    lazy_quadruplet_loss,
+    reduced_quadruplet_loss,
+    split_tuple,
+)
+from spherevlad_ros.training.sampler import AnchorSampler
+from spherevlad_ros.training.tuples import TupleMiner
+
+LOG = logging.getLogger(__name__)
+MINING = ("exact", "cached", "none")
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (defaults: the paper's Adam at 1e-4, margins 0.5 / 0.2, lazy "max" reduction)."""
+
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    lr_step: int = 1000
+    """StepLR period in optimiser steps."""
+    lr_gamma: float = 0.5
+    batch_tuples: int = 2
+    epochs: int = 1
+    max_steps: int | None = None
+    max_time_s: float | None = None
+    """Stop (with a checkpoint) after the first step that ends past this many seconds of training."""
+    margin1: float = 0.5
+    margin2: float = 0.2
+    reduction: str = "max"
+    mining: str = "exact"
+    """How the "max" loss finds the hardest members: "exact" forwards all 22 without gradient, then the 5 that set
+    the loss with gradient (the same loss and gradient as "none", 1.6x cheaper); "cached" picks them from a
+    descriptor cache of every submap (refreshed every `cache_refresh` steps, updated by each step's fresh
+    descriptors) and forwards only those 5 (3-4x cheaper than "none", stale by up to `cache_refresh` steps,
+    like PointNetVLAD's cached hard-negative mining); "none" forwards and back-propagates all 22 (required by
+    "mean")."""
+    cache_refresh: int = 200
+    seed: int = 0
+    device: str = "auto"
+    threads: int | None = None
+    workers: int = 0
+    checkpoint_dir: str | None = None
+    checkpoint_every: int = 50
+    log_every: int = 10
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.reduction not in REDUCTIONS:
+            raise ValueError(f"reduction must be one of {REDUCTIONS}, got {self.reduction!r}")
+        if self.batch_tuples < 1 or self.epochs < 1:
+            raise ValueError("batch_tuples and epochs must be >= 1")
+        if self.lr <= 0.0 or self.lr_step < 1 or not 0.0 < self.lr_gamma <= 1.0:
+            raise ValueError("need lr > 0, lr_step >= 1 and lr_gamma in (0, 1]")
+        if self.mining not in MINING:
+            raise ValueError(f"mining must be one of {MINING}, got {self.mining!r}")
+        if self.mining != "none" and self.reduction != "max":
+            raise ValueError(f"mining {self.mining!r} needs reduction 'max' (the 'mean' loss has gradient everywhere)")
+        if self.cache_refresh < 1:
+            raise ValueError("cache_refresh must be >= 1")
+
+
+class TupleDataset(Dataset):
+    """Item i = {"panoramas": augmented (1 + P + N + 1, 1, 2b, 2b), "indices": their submaps (1 + P + N + 1,)}
+    of the tuple anchored at anchors[i]."""
+
+    def __init__(
+        self,
+        panoramas: torch.Tensor,
+        miner: TupleMiner,
+        augmenter: Augmenter | None = None,
+        points: Callable[[int], np.ndarray | None] | None = None,
+        seed: int = 0,
+        anchors: np.ndarray | None = None,
+    ):
+        if panoramas.dim() != 3 or panoramas.shape[0] != len(miner):
+            raise ValueError(f"panoramas must be (M, 2b, 2b) with M = {len(miner)} submaps")
+        self.panoramas = panoramas
+        self.miner = miner
+        self.augmenter = augmenter
+        self.points = points
+        self.seed = int(seed)
+        self.anchors = miner.anchors() if anchors is None else np.asarray(anchors, np.int64)
+        if len(self.anchors) == 0:
+            raise ValueError("no submap has enough positives and negatives to anchor a tuple")
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.anchors)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        anchor = int(self.anchors[i])
+        rng = np.random.default_rng([self.seed, self.epoch, anchor])
+        members = self.miner.sample(anchor, rng).indices()
+        out = []
+        for m in members:
+            pano = self.panoramas[m]
+            if self.augmenter is not None:
+                getter = (lambda m=m: self.points(int(m))) if self.points is not None else None
+                pano = self.augmenter(pano, rng, getter)
+            out.append(pano)
+        return {"panoramas": torch.stack(out).unsqueeze(1), "indices": torch.from_numpy(members)}
+
+
+def pick_device(name: str = "auto") -> torch.device:
+    """ "auto": the local rank's CUDA device when CUDA is present, else the CPU."""
+    if name == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        return torch.device("cpu")
+    return torch.device(name)
+
+
+@contextlib.contextmanager
+def frozen_bn_stats(model: nn.Module) -> Iterator[None]:
+    """Batch norm keeps using batch statistics but stops updating its running statistics."""
+    saved = []
+    for m in model.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            saved.append((m, m.momentum))
+            m.momentum = 0.0
+    try:
+        yield
+    finally:
+        for m, momentum in saved:
+            m.momentum = momentum
+
+
+def _atomic_save(obj: object, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+class Trainer:
+    """Trains `model` (panoramas (B, 1, 2b, 2b) -> unit descriptors (B, D)) on a TupleDataset."""
+
+    def __init__(self, model: nn.Module, dataset: TupleDataset, config: TrainConfig | None = None):
+        self.config = config or TrainConfig()
+        cfg = self.config
+        self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+        self.device = pick_device(cfg.device)
+        if self.distributed and not dist.is_initialized():
+            if self.device.type == "cuda":
+                torch.cuda.set_device(self.device)
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        self.rank = dist.get_rank() if self.distributed else 0
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.module = model.to(self.device)
+        self.model: nn.Module = self.module
+        if self.distributed:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = nn.parallel.DistributedDataParallel(self.module, device_ids=ids)
+        self.dataset = dataset
+        self.num_pos = dataset.miner.config.num_positives
+        self.num_neg = dataset.miner.config.num_negatives
+        self.optimizer = torch.optim.Adam(self.module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
+        self.sampler = AnchorSampler(dataset.anchors, seed=cfg.seed, shuffle=True)
+        self.step = 0
+        self.epoch = 0
+        self.epoch_batches = 0
+        self.train_seconds = 0.0
+        self.tuples_seen = 0
+        self.history: list[dict] = []
+        self.cache: torch.Tensor | None = None
+        self.cache_step = 0
+        self._clock = time.monotonic()
+
+    # -- checkpoints -------------------------------------------------------------------------------------------
+    def checkpoint_path(self) -> Path | None:
+        """Where the latest checkpoint lives (None when checkpoints are off)."""
+        return None if self.config.checkpoint_dir is None else Path(self.config.checkpoint_dir) / "last.pt"
+
+    def state(self) -> dict:
+        """Everything needed to resume."""
+        return {
+            "model": self.module.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "step": self.step,
+            "epoch": self.epoch,
+            "epoch_batches": self.epoch_batches,
+            "train_seconds": self.train_seconds,
+            "tuples_seen": self.tuples_seen,
+            "history": self.history,
+            "config": asdict(self.config),
+            "torch_rng": torch.get_rng_state(),
+            "cache": None if self.cache is None else self.cache.cpu(),
+            "cache_step": self.cache_step,
+        }
+
+    def save_checkpoint(self) -> Path | None:
+        """Write the checkpoint atomically (rank 0 only)."""
+        path = self.checkpoint_path()
+        if path is None or self.rank != 0:
+            return None
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_save(self.state(), path)
+        return path
+
+    def resume(self, path: str | Path | None = None) -> bool:
+        """Load a checkpoint (default: checkpoint_dir/last.pt); False when there is none."""
+        path = Path(path) if path is not None else self.checkpoint_path()
+        if path is None or not path.exists():
+            return False
+        state = torch.load(path, map_location=self.device, weights_only=True)
+        self.module.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step = int(state["step"])
+        self.epoch = int(state["epoch"])
+        self.epoch_batches = int(state["epoch_batches"])
+        self.train_seconds = float(state["train_seconds"])
+        self.tuples_seen = int(state["tuples_seen"])
+        self.history = list(state["history"])
+        torch.set_rng_state(state["torch_rng"])
+        cache = state.get("cache")
+        self.cache = None if cache is None else cache.to(self.device)
+        self.cache_step = int(state.get("cache_step", 0))
+        LOG.info("resumed from %s at step %d (epoch %d, batch %d)", path, self.step, self.epoch, self.epoch_batches)
+        return True
+
+    # -- optimisation --------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def refresh_cache(self, batch: int = 32) -> None:
+        """Descriptors of every (unaugmented) submap, batch statistics as in training, running stats untouched."""
+        pano = self.dataset.panoramas
+        parts = []
+        with frozen_bn_stats(self.module):
+            for i in range(0, len(pano), batch):
+                parts.append(self.module(pano[i : i + batch].unsqueeze(1).to(self.device)).float())
+        self.cache = torch.cat(parts)
+        self.cache_step = self.step
+
+    def loss_of(self, batch: torch.Tensor, indices: torch.Tensor | None = None) -> torch.Tensor:
+        """Loss of a batch of tuples (B, T, 1, 2b, 2b) (indices (B, T): their submaps), with its graph."""
+        cfg = self.config
+        b, t = batch.shape[:2]
+        rows = torch.arange(b, device=batch.device).unsqueeze(1)
+        if cfg.mining == "cached":
+            if indices is None:
+                raise ValueError("cached mining needs the tuples' submap indices")
+            if self.cache is None or self.step - self.cache_step >= cfg.cache_refresh:
+                self.refresh_cache()
+            idx = hardest_indices(self.cache[indices.to(self.device)], self.num_pos, self.num_neg)
+            five = self.model(batch[rows, idx].flatten(0, 1)).view(b, 5, -1)
+            self.cache[indices.to(self.device)[rows, idx]] = five.detach().float()
+            return reduced_quadruplet_loss(five, cfg.margin1, cfg.margin2)
+        if cfg.mining == "exact":
+            with torch.no_grad():
+                emb = self.module(batch.flatten(0, 1)).view(b, t, -1)
+            idx = hardest_indices(emb, self.num_pos, self.num_neg)
+            with frozen_bn_stats(self.module):
+                five = self.model(batch[rows, idx].flatten(0, 1)).view(b, 5, -1)
+            return reduced_quadruplet_loss(five, cfg.margin1, cfg.margin2)
+        emb = self.model(batch.flatten(0, 1)).view(b, t, -1)
+        a, p, n, o = split_tuple(emb, self.num_pos, self.num_neg)
+        return lazy_quadruplet_loss(a, p, n, o, cfg.margin1, cfg.margin2, cfg.reduction)
+
+    def _tick(self) -> None:
+        now = time.monotonic()
+        self.train_seconds += now - self._clock
+        self._clock = now
+
+    def _stop(self) -> bool:
+        cfg = self.config
+        if cfg.max_steps is not None and self.step >= cfg.max_steps:
+            return True
+        return cfg.max_time_s is not None and self.train_seconds >= cfg.max_time_s
+
+    def train(self, on_step: Callable[[Trainer, float], None] | None = None) -> list[dict]:
+        """Run until epochs, max_steps or max_time_s is reached; returns the loss history."""
+        cfg = self.config
+        self.model.train()
+        self._clock = time.monotonic()
+        done = self._stop()
+        while self.epoch < cfg.epochs and not done:
+            self.sampler.set_epoch(self.epoch)
+            self.dataset.epoch = self.epoch
+            self.sampler.skip(self.epoch_batches * cfg.batch_tuples)
+            loader = DataLoader(
+                self.dataset, batch_size=cfg.batch_tuples, sampler=self.sampler, num_workers=cfg.workers
+            )
+            for item in loader:
+                t0 = time.monotonic()
+                batch = item["panoramas"].to(self.device, non_blocking=True)
+                self.optimizer.zero_grad(set_to_none=True)
+                loss = self.loss_of(batch, item["indices"])
+                if loss.requires_grad:
+                    loss.backward()
+                    self.optimizer.step()
+                self.scheduler.step()
+                self.step += 1
+                self.epoch_batches += 1
+                self.tuples_seen += batch.shape[0]
+                value = float(loss.detach())
+                if not math.isfinite(value):
+                    raise FloatingPointError(f"loss became {value} at step {self.step}")
+                self.history.append(
+                    {"step": self.step, "epoch": self.epoch, "loss": value, "seconds": time.monotonic() - t0}
+                )
+                if self.rank == 0 and cfg.log_every and self.step % cfg.log_every == 0:
+                    recent = [h["loss"] for h in self.history[-cfg.log_every :]]
+                    LOG.info("step %d epoch %d loss %.4f lr %.2e", self.step, self.epoch, np.mean(recent),
+                             self.scheduler.get_last_lr()[0])  # fmt: skip
+                if on_step is not None:
+                    on_step(self, value)
+                self._tick()
+                if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                    self.save_checkpoint()
+                if self._stop():
+                    done = True
+                    break
+            else:
+                self.epoch += 1
+                self.epoch_batches = 0
+        self._tick()
+        self.save_checkpoint()
+        return self.history

@@ -1,0 +1,154 @@
+"""Spherical projection: pixel placement, nearest point wins, radius cut, degenerate clouds, official match."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from spherevlad_ros.errors import PointCloudError
+from spherevlad_ros.model.projection import ProjectionConfig, project_numpy, project_points, project_tensor
+
+RAW = ProjectionConfig(normalisation="none")
+
+
+def direction(colatitude: float, azimuth_yaw: float, r: float = 10.0) -> np.ndarray:
+    """Point at range r, colatitude from the zenith, yaw = -atan2(y, x) (the official azimuth angle)."""
+    phi = -azimuth_yaw
+    return np.array(
+        [r * math.sin(colatitude) * math.cos(phi), r * math.sin(colatitude) * math.sin(phi), r * math.cos(colatitude)]
+    )
+
+
+def nonzero_pixels(image: np.ndarray) -> list[tuple[int, int]]:
+    return [tuple(int(v) for v in idx) for idx in np.argwhere(image != 0)]
+
+
+def test_axis_points_land_in_expected_pixels():
+    cases = {
+        (10.0, 0.0, 0.0): (32, 32),  # yaw 0: middle column, horizon row
+        (0.0, 10.0, 0.0): (32, 16),  # +y: yaw -pi/2
+        (0.0, -10.0, 0.0): (32, 48),  # -y: yaw +pi/2
+        (-10.0, 0.0, 0.0): (32, 0),  # -x: yaw -pi, first column
+        (0.01, 0.0, 10.0): (0, 32),  # zenith: row 0
+        (0.01, 0.0, -10.0): (63, 32),  # nadir: last row
+    }
+    for point, pixel in cases.items():
+        image = project_numpy(np.array([point], dtype=np.float32), RAW)
+        assert nonzero_pixels(image) == [pixel], point
+
+
+def test_grid_samples_land_in_their_own_pixel():
+    b = 8
+    config = ProjectionConfig(bandwidth=b, normalisation="none")
+    for j in range(2 * b):
+        beta = math.pi * (2 * j + 1) / (4 * b)  # the S2 grid's beta samples: row j
+        for k in range(2 * b):
+            yaw = -math.pi + (k + 0.5) * 2 * math.pi / (2 * b)
+            image = project_numpy(direction(beta, yaw)[None].astype(np.float32), config)
+            assert nonzero_pixels(image) == [(j, k)]
+
+
+@pytest.mark.parametrize("order", [(0, 1, 2), (2, 1, 0), (1, 2, 0)])
+def test_nearest_point_wins_regardless_of_order(order):
+    points = np.stack([direction(1.0, 0.3, r) for r in (20.0, 5.0, 12.0)]).astype(np.float32)[list(order)]
+    image = project_numpy(points, RAW)
+    assert len(nonzero_pixels(image)) == 1
+    assert image.max() == pytest.approx(5.0, rel=1e-6)
+
+
+def test_permutation_invariant_on_real_sized_cloud():
+    rng = np.random.default_rng(0)
+    points = rng.normal(scale=15.0, size=(5000, 3)).astype(np.float32)
+    reference = project_numpy(points)
+    np.testing.assert_array_equal(project_numpy(points[rng.permutation(len(points))]), reference)
+
+
+def test_radius_cut():
+    points = np.array([[49.0, 0.0, 0.0], [0.0, 60.0, 0.0]], dtype=np.float32)
+    image = project_numpy(points, RAW)
+    assert nonzero_pixels(image) == [(32, 32)]
+    wide = project_numpy(points, ProjectionConfig(radius=70.0, normalisation="none"))
+    assert len(nonzero_pixels(wide)) == 2
+
+
+def test_official_normalisation():
+    points = np.array([[10.0, 0.0, 0.0], [0.0, 40.0, 0.0]], dtype=np.float32)
+    image = project_numpy(points)
+    assert image.dtype == np.float32 and image.shape == (64, 64)
+    assert image[32, 16] == pytest.approx(1.0)  # farthest pixel
+    assert image[32, 32] == pytest.approx(2 * 10.0 / 40.0 - 1.0)  # range / max range, then (x - 0.5) / 0.5
+    assert np.count_nonzero(image == -1.0) == 64 * 64 - 2  # empty pixels
+
+
+@pytest.mark.parametrize(
+    "points",
+    [
+        np.zeros((0, 3), np.float32),
+        np.array([[80.0, 0.0, 0.0], [0.0, 0.0, -51.0]], np.float32),
+        np.array([[0.0, 0.0, 0.0], [np.nan, 1.0, 1.0], [np.inf, 0.0, 0.0]], np.float32),
+    ],
+    ids=["empty", "all-beyond-radius", "origin-and-nonfinite"],
+)
+def test_degenerate_clouds_give_defined_images(points):
+    np.testing.assert_array_equal(project_numpy(points), -np.ones((64, 64), np.float32))
+    np.testing.assert_array_equal(project_numpy(points, RAW), np.zeros((64, 64), np.float32))
+
+
+def test_nonfinite_points_are_dropped_not_propagated():
+    points = np.array([[10.0, 0.0, 0.0], [np.nan, 0.0, 0.0], [0.0, np.inf, 1.0]], np.float32)
+    image = project_numpy(points)
+    assert np.isfinite(image).all()
+    assert nonzero_pixels(image + 1.0) == [(32, 32)]
+
+
+def test_extra_columns_ignored_and_dtypes_accepted():
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-30, 30, size=(1000, 4))
+    reference = project_numpy(points[:, :3].astype(np.float32))
+    np.testing.assert_array_equal(project_numpy(points), reference)
+    np.testing.assert_array_equal(project_numpy(points.astype(np.float32)), reference)
+
+
+def test_torch_numpy_and_torchscript_paths_agree():
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-40, 40, size=(3000, 3)).astype(np.float32)
+    tensor = torch.from_numpy(points)
+    reference = project_numpy(points)
+    np.testing.assert_array_equal(project_points(tensor).numpy(), reference)
+    scripted = torch.jit.script(project_tensor)
+    np.testing.assert_array_equal(scripted(tensor, 32, 50.0, "official").numpy(), reference)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu():
+    rng = np.random.default_rng(3)
+    points = torch.from_numpy(rng.uniform(-40, 40, size=(20000, 3)).astype(np.float32))
+    gpu = project_points(points.cuda())
+    assert gpu.device.type == "cuda"
+    cpu = project_points(points)
+    assert (gpu.cpu() != cpu).float().mean() < 1e-3  # atan2/asin may differ in the last ulp at pixel borders
+
+
+@pytest.mark.parametrize(
+    "bad", [np.zeros((5,), np.float32), np.zeros((5, 2), np.float32), "points", np.zeros((2, 3), complex)]
+)
+def test_bad_input_raises_pointcloud_error(bad):
+    with pytest.raises(PointCloudError):
+        project_numpy(bad)
+
+
+def test_bad_config_rejected():
+    for kwargs in ({"bandwidth": 0}, {"radius": -1.0}, {"radius": float("nan")}, {"normalisation": "minmax"}):
+        with pytest.raises(ValueError):
+            ProjectionConfig(**kwargs)
+
+
+def test_official_projection_of_kitti_scan_matches_golden_input(golden_path, kitti_root):
+    # The reference file's input[3] is KITTI 00/000000 projected by the official code (range, 50 m, min-max, +-1).
+    golden = torch.load(golden_path, weights_only=True)["input"][3, 0].numpy()
+    scan = np.fromfile(kitti_root / "00" / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
+    image = project_numpy(scan)
+    assert np.abs(image - golden).max() < 1e-6

@@ -1,0 +1,239 @@
+"""Training toolkit: tuple radii, the loss against a hand computation, sampler, augmentation, trainer and resume."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from spherevlad_ros.model.projection import ProjectionConfig, project_numpy
+from spherevlad_ros.training.augment import AugmentConfig, Augmenter, roll_panorama, roll_yaw, transform_points
+from spherevlad_ros.training.loss import (
+    hardest_indices,
+    lazy_quadruplet_loss,
+    reduced_quadruplet_loss,
+    split_tuple,
+)
+from spherevlad_ros.training.sampler import AnchorSampler
+from spherevlad_ros.training.trainer import TrainConfig, Trainer, TupleDataset
+from spherevlad_ros.training.tuples import TupleConfig, TupleMiner
+
+
+def _two_loops(n: int = 60, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of two drives (groups 0 and 1), each a 3 m spaced loop of radius 40 m, with jitter."""
+    rng = np.random.default_rng(seed)
+    angle = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    loop = np.stack([40 * np.cos(angle), 40 * np.sin(angle), np.zeros(n)], 1)
+    pos = np.concatenate([loop, loop + rng.normal(0, 1.0, loop.shape) * [1, 1, 0]])
+    return pos, np.repeat([0, 1], n)
+
+
+# -- tuples ----------------------------------------------------------------------------------------------------------
+def test_tuples_respect_radii_and_groups() -> None:
+    pos, groups = _two_loops()
+    miner = TupleMiner(pos, groups)
+    rng = np.random.default_rng(1)
+    anchors = miner.anchors()
+    assert len(anchors) == len(pos)
+    for a in anchors:
+        t = miner.sample(int(a), rng)
+        assert len(t.positives) == 2 and len(t.negatives) == 18 and len(t.indices()) == 22
+        for p in t.positives:
+            assert groups[p] == groups[a]
+            assert np.linalg.norm(pos[p] - pos[a]) < 8.0
+        for n in [*t.negatives, t.other]:
+            assert groups[n] != groups[a] or np.linalg.norm(pos[n] - pos[a]) > 16.0
+        assert t.anchor not in t.negatives and t.other not in t.negatives
+        for n in t.negatives:  # the other negative is a negative of every negative too
+            assert groups[n] != groups[t.other] or np.linalg.norm(pos[n] - pos[t.other]) > 16.0
+
+
+def test_tuples_self_positive_padding_and_errors() -> None:
+    pos = np.array([[0.0, 0, 0], [100, 0, 0], [200, 0, 0]] + [[300 + 20 * i, 0, 0] for i in range(20)])
+    miner = TupleMiner(pos)
+    t = miner.sample(0, np.random.default_rng(0))
+    assert list(t.positives) == [0, 0]
+    strict = TupleMiner(pos, config=TupleConfig(self_positives=False))
+    assert 0 not in strict.anchors()
+    with pytest.raises(ValueError):
+        strict.sample(0, np.random.default_rng(0))
+    with pytest.raises(ValueError):
+        TupleMiner(np.array([[np.nan, 0, 0]]))
+    with pytest.raises(ValueError):
+        TupleMiner(pos, config=TupleConfig(positive_radius=20, negative_radius=10))
+
+
+# -- loss ------------------------------------------------------------------------------------------------------------
+def _hand_example() -> tuple[torch.Tensor, ...]:
+    a = torch.tensor([[0.0, 0.0]])
+    p = torch.tensor([[[0.5, 0.0], [0.0, 0.3]]])  # squared distances 0.25, 0.09
+    n = torch.tensor([[[0.6, 0.0], [0.0, 1.0], [2.0, 0.0]]])  # 0.36, 1.0, 4.0 from the anchor
+    o = torch.tensor([[0.6, 0.5]])  # 0.25, 0.61, 2.21 from the negatives
+    return a, p, n, o
+
+
+def test_loss_matches_hand_computation() -> None:
+    a, p, n, o = _hand_example()
+    # max: [0.5 + 0.25 - 0.36]_+ + [0.2 + 0.25 - 0.25]_+ = 0.39 + 0.20
+    assert lazy_quadruplet_loss(a, p, n, o, reduction="max").item() == pytest.approx(0.59, abs=1e-6)
+    # mean over the 2 x 3 pairs: first = (0.39 + 0 + 0 + 0.23 + 0 + 0) / 6, second = (0.2 + 0 + 0 + 0.04 + 0 + 0) / 6
+    expect = (0.39 + 0.23) / 6 + (0.20 + 0.04) / 6
+    assert lazy_quadruplet_loss(a, p, n, o, reduction="mean").item() == pytest.approx(expect, abs=1e-6)
+    with pytest.raises(ValueError):
+        lazy_quadruplet_loss(a, p, n, o, reduction="sum")
+
+
+def test_hardest_subset_gives_the_same_loss_and_gradient() -> None:
+    torch.manual_seed(0)
+    lin = nn.Linear(6, 4)
+    x = torch.randn(3, 22, 6)
+    emb = nn.functional.normalize(lin(x), dim=-1)
+    full = lazy_quadruplet_loss(*split_tuple(emb, 2, 18), reduction="max")
+    grad_full = torch.autograd.grad(full, lin.weight)[0]
+    idx = hardest_indices(emb.detach(), 2, 18)
+    five = nn.functional.normalize(lin(x[torch.arange(3).unsqueeze(1), idx]), dim=-1)
+    part = reduced_quadruplet_loss(five)
+    grad_part = torch.autograd.grad(part, lin.weight)[0]
+    assert part.item() == pytest.approx(full.item(), abs=1e-6)
+    assert torch.allclose(grad_full, grad_part, atol=1e-6)
+
+
+# -- sampler ---------------------------------------------------------------------------------------------------------
+def test_sampler_is_seeded_sharded_and_skips() -> None:
+    anchors = list(range(10))
+    s = AnchorSampler(anchors, seed=3)
+    s.set_epoch(0)
+    first = list(s)
+    s.set_epoch(0)
+    assert list(s) == first and sorted(first) == anchors
+    s.set_epoch(1)
+    assert list(s) != first
+    shards = [list(AnchorSampler(anchors, seed=3, num_replicas=2, rank=r)) for r in (0, 1)]
+    assert sorted(shards[0] + shards[1]) == anchors
+    s.set_epoch(0)
+    s.skip(4)
+    assert list(s) == first[4:]
+    assert list(s) == first  # skipping lasts one iteration only
+
+
+# -- augmentation ----------------------------------------------------------------------------------------------------
+def test_column_roll_equals_projection_of_turned_points() -> None:
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-40, 40, (20000, 3)).astype(np.float32)
+    pts[:, 2] *= 0.2
+    cfg = ProjectionConfig(bandwidth=16)
+    base = torch.from_numpy(project_numpy(pts, cfg))
+    for k in (1, 5, 16):
+        turned = project_numpy(transform_points(pts, roll_yaw(k, 16)), cfg)
+        rolled = roll_panorama(base, k).numpy()
+        mismatch = np.mean(np.abs(turned - rolled) > 1e-4)
+        assert mismatch < 0.01, (k, mismatch)  # only points within float error of a column border may differ
+
+
+def test_augmenter_rolls_and_reprojects() -> None:
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-30, 30, (5000, 3)).astype(np.float32)
+    cfg = ProjectionConfig(bandwidth=8)
+    pano = torch.from_numpy(project_numpy(pts, cfg))
+    roll_only = Augmenter(AugmentConfig(reproject_probability=0.0, projection=cfg))
+    out = roll_only(pano, rng)
+    assert any(torch.equal(out, roll_panorama(pano, k)) for k in range(16))
+    always = Augmenter(AugmentConfig(reproject_probability=1.0, max_translation=2.0, projection=cfg))
+    calls = []
+    out = always(pano, rng, lambda: calls.append(1) or pts)
+    assert calls and out.shape == pano.shape and torch.isfinite(out).all()
+    assert not any(torch.equal(out, roll_panorama(pano, k)) for k in range(16))
+    with pytest.raises(ValueError):
+        AugmentConfig(reproject_probability=2.0)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: these tiny models only lose time to thread hand-offs on a shared machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+# -- trainer ---------------------------------------------------------------------------------------------------------
+class TinyNet(nn.Module):
+    """Stand-in for SphereVLAD: panoramas (B, 1, H, W) -> unit descriptors (B, 8), with a batch norm."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(1, 4, 3, padding=1)
+        self.bn = nn.BatchNorm2d(4)
+        self.fc = nn.Linear(4 * 4, 8)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = torch.relu(self.bn(self.conv(x)))
+        h = nn.functional.adaptive_avg_pool2d(h, (2, 2)).flatten(1)
+        return nn.functional.normalize(self.fc(h), dim=1)
+
+
+def _toy_dataset(seed: int = 0) -> TupleDataset:
+    """20 places 30 m apart in two groups, 3 submaps each within 2 m; a place's submaps share a texture (+ noise)."""
+    rng = np.random.default_rng(seed)
+    place = np.repeat(np.arange(20), 3)
+    centres = np.stack([30.0 * (np.arange(20) % 10), np.zeros(20), np.zeros(20)], 1)
+    pos = centres[place] + rng.uniform(-1, 1, (60, 3)) * [1, 1, 0]
+    textures = rng.normal(size=(20, 8, 8)).astype(np.float32)
+    pano = torch.from_numpy(textures[place] + 0.3 * rng.normal(size=(60, 8, 8)).astype(np.float32))
+    miner = TupleMiner(pos, place // 10)
+    return TupleDataset(pano, miner, Augmenter(AugmentConfig(reproject_probability=0.0)), seed=seed)
+
+
+def _fixed_tuple_loss(model: nn.Module, ds: TupleDataset) -> float:
+    """The paper's ("max") loss of the model in eval mode over every epoch-0 tuple of ds."""
+    model.eval()
+    with torch.no_grad():
+        batch = torch.stack([ds[i]["panoramas"] for i in range(len(ds))])
+        emb = model(batch.flatten(0, 1)).view(len(ds), 22, -1)
+    model.train()
+    return lazy_quadruplet_loss(*split_tuple(emb, 2, 18)).item()
+
+
+@pytest.mark.parametrize("reduction,mining", [("max", "exact"), ("max", "cached"), ("mean", "none")])
+def test_trainer_lowers_the_loss(reduction: str, mining: str) -> None:
+    torch.manual_seed(0)
+    ds = _toy_dataset()
+    net = TinyNet()
+    before = _fixed_tuple_loss(net, ds)
+    cfg = TrainConfig(lr=1e-2, batch_tuples=4, epochs=3, reduction=reduction, mining=mining, checkpoint_every=0)
+    history = Trainer(net, ds, cfg).train()
+    assert len(history) == 3 * math.ceil(len(ds) / 4)
+    assert _fixed_tuple_loss(net, ds) < 0.7 * before
+
+
+def test_train_config_rejects_bad_combinations() -> None:
+    with pytest.raises(ValueError):
+        TrainConfig(reduction="mean", mining="exact")
+    with pytest.raises(ValueError):
+        TrainConfig(mining="random")
+
+
+@pytest.mark.parametrize("mining", ["exact", "cached"])
+def test_checkpoint_resume_matches_an_uninterrupted_run(tmp_path, mining: str) -> None:
+    def run(max_steps: int, ckpt: str, resume: bool) -> Trainer:
+        torch.manual_seed(0)
+        cfg = TrainConfig(
+            lr=1e-2, batch_tuples=4, epochs=2, max_steps=max_steps, checkpoint_dir=ckpt, mining=mining, cache_refresh=7
+        )
+        trainer = Trainer(TinyNet(), _toy_dataset(), cfg)
+        if resume:
+            assert trainer.resume()
+        trainer.train()
+        return trainer
+
+    straight = run(30, str(tmp_path / "a"), False)
+    run(13, str(tmp_path / "b"), False)  # interrupted inside epoch 0 ...
+    resumed = run(30, str(tmp_path / "b"), True)  # ... and finished, crossing into epoch 1
+    assert resumed.step == straight.step == 30
+    assert [h["loss"] for h in resumed.history] == pytest.approx([h["loss"] for h in straight.history], abs=1e-6)
+    for k, v in straight.module.state_dict().items():
+        assert torch.allclose(v.float(), resumed.module.state_dict()[k].float(), atol=1e-6), k
+    assert (tmp_path / "b" / "last.pt").exists()
