@@ -36,7 +36,6 @@ setup(
     maintainer_email="maintainers@spherevlad-ros.invalid",
     description="SphereVLAD++ LiDAR place recognition and loop-closure detection for ROS 2",
     license="MIT",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": [
             "place_node = spherevlad_ros.node.place_node:main",

@@ -2,11 +2,15 @@
 
 Uses KITTI sequence 00 scans from ../shared when present (padded to 120k points), else a synthetic sweep.
 Run: taskset -c 0 .venv/bin/python bench/pointcloud.py (one core; numpy only, no torch).
+Page faults per call show glibc returning freed heap to the kernel between calls (see MALLOC_TRIM_THRESHOLD_);
+on a loaded machine they can dominate. Wall-clock medians also count time the scheduler gives to other
+processes; the CPU-time median (thread_time) is the figure that load does not inflate (caches still do).
 """
 
 from __future__ import annotations
 
 import os
+import resource
 import statistics
 import sys
 import time
@@ -62,16 +66,20 @@ def main() -> None:
             msg = make_cloud_structured(cloud, stamp=1.7e9, flavour=flavour)
             for _ in range(20):
                 read_cloud(msg)
-            times = []
+            times, cpu = [], []
+            faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             for _ in range(300):
-                t0 = time.perf_counter()
+                c0, t0 = time.thread_time(), time.perf_counter()
                 read_cloud(msg)
                 times.append(time.perf_counter() - t0)
+                cpu.append(time.thread_time() - c0)
+            faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / 300
             ms = np.array(times) * 1e3
             print(
                 f"read_cloud {flavour:7s} {N} pts ({source}, point_step 22, {label:8s}): "
-                f"median {statistics.median(ms):.3f} ms, min {ms.min():.3f} ms, p90 {np.percentile(ms, 90):.3f} ms "
-                "(target: median < 2 ms)"
+                f"median {statistics.median(ms):.3f} ms, min {ms.min():.3f} ms, p90 {np.percentile(ms, 90):.3f} ms, "
+                f"CPU-time median {statistics.median(cpu) * 1e3:.3f} ms, "
+                f"{faults:.0f} page faults/call (target: median < 2 ms)"
             )
     t0 = time.perf_counter()
     for _ in range(20):

@@ -54,21 +54,25 @@
       # ...and this fraction of query points have a correspondence. [range 0 .. 1]
       min_fitness: 0.6
       # ICP iterations. [range 1 .. 10000]
-      icp_max_iter: 30
+      icp_max_iter: 20
       # Largest point distance (m) counted as a correspondence at the final ICP iteration. [range 0.01 .. 100]
       max_correspondence: 1.0
       # Submaps are downsampled to this voxel size (m) before ICP. [range 0.01 .. 10]
       voxel_size: 0.8
       # How many best yaw hypotheses from the descriptor are tried. [range 1 .. 360]
       yaw_candidates: 2
+      # Pipeline parameter verification.max_candidates (see spherevlad_ros/pipeline/config.py).
+      max_candidates: 3
       # The query submap is randomly subsampled to at most this many points for ICP (bounds the latency). [range 10 ..
       # 10000000]
-      max_points: 4000
+      max_points: 2500
       # Fitness counts only query points this far (m) above the estimated ground. [range 0 .. 100]
       ground_clearance: 0.5
     worker:
       # Submaps waiting for encoding; when full the oldest is dropped (counted in /diagnostics). [range 1 .. 1000]
       queue_size: 4
+      # Pipeline parameter worker.block_when_full (see spherevlad_ros/pipeline/config.py).
+      block_when_full: false
     descriptor:
       # Descriptor back end. [one of: 'spherevlad++', 'spherevlad', 'scancontext']
       backend: "spherevlad++"
@@ -81,8 +85,9 @@
       # Subscribe to `points` with reliable QoS (bag playback, `ros2 bag play`); false = sensor-data QoS (best
       # effort), what LiDAR drivers publish.
       reliable: false
-      # History depth of the `points` subscription (DDS keeps the newest N). [range 1 .. 1000]
-      qos_depth: 5
+      # History depth of the `points` subscription: DDS keeps the newest N clouds while the node is busy (KISS-ICP
+      # holds Python's GIL during a registration); older ones are lost and counted as stamp gaps. [range 1 .. 1000]
+      qos_depth: 10
       # Clouds converted and waiting for odometry inside the node; when full the oldest waiting cloud is dropped and
       # counted (`intake_dropped` in /diagnostics). Bounds memory under overload. [range 1 .. 1000]
       queue_size: 4

@@ -3,6 +3,7 @@
 Own code rather than PyPI `pointcloud2`: it raises KeyError on unknown datatypes, does not check fields against
 point_step, byte-swaps a full copy for big-endian clouds, drops only NaN (not Inf), knows no driver time
 conventions and builds its own dataclass instead of rclpy / rosbags messages. It serves as a test oracle.
+pypcd4's from_msg/to_msg ignore row_step padding, byte order and organized layout; we use pypcd4 for PCD files.
 
 Reading is zero-copy where the layout allows: the message buffer is viewed as a structured array with the
 message's offsets, byte order, point_step and row_step; only x/y/z (as a contiguous float32 (N, 3) array),
@@ -253,14 +254,19 @@ def _find(names: tuple[str, ...], candidates: tuple[str, ...]) -> str | None:
     return next((c for c in candidates if c in names), None)
 
 
-def _compact(a: np.ndarray, keep: np.ndarray | None, kept: int) -> np.ndarray:
-    """The rows of `a` (an array of our own) where `keep`, compacted in place; a view of its first rows."""
-    if keep is None:
-        return a
-    rows = a.view(f"V{a.itemsize * a.shape[1]}").reshape(-1) if a.ndim == 2 else a
-    # In place: a second large allocation per array makes glibc trim and page-fault on every call.
-    np.compress(keep, rows, out=rows[:kept])
-    return a[:kept]
+def _finite_rows(xyz: np.ndarray) -> np.ndarray:
+    """Rows of (N, 3) float32 with all three coordinates finite.
+
+    Row-wise reductions over 3 columns are slow in numpy; a NaN/Inf makes the row sum non-finite, and the few
+    rows whose sum is non-finite are checked exactly (the sum of huge finite values can overflow).
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = xyz[:, 0] + xyz[:, 1]
+        total += xyz[:, 2]
+    keep = np.isfinite(total)
+    suspects = np.flatnonzero(~keep)
+    keep[suspects[np.isfinite(xyz[suspects]).all(axis=1)]] = True
+    return keep
 
 
 def read_cloud(msg: Any, *, remove_nonfinite: bool = True) -> CloudArrays:
@@ -272,29 +278,33 @@ def read_cloud(msg: Any, *, remove_nonfinite: bool = True) -> CloudArrays:
     points, buf = _structured_view(msg)
     stamp = stamp_to_sec(msg.header.stamp)
     xyz = _xyz(points, buf)
+    names = points.dtype.names
+    intensity_name = _find(names, INTENSITY_FIELDS)
+    if intensity_name is not None and points.dtype[intensity_name].shape != ():
+        intensity_name = None
+    time_field = _find(names, TIME_FIELDS)
+    if time_field is not None and points.dtype[time_field].shape != ():
+        time_field = None
     keep: np.ndarray | None = None
     kept = points.size
     if remove_nonfinite and not np.isfinite(xyz).all():
-        # Row-wise reductions over 3 columns are slow in numpy; combine the columns instead.
-        f = np.isfinite(xyz)
-        keep = f[:, 0] & f[:, 1] & f[:, 2]
-        del f
+        keep = _finite_rows(xyz)
         kept = int(np.count_nonzero(keep))
         if kept == 0:
             raise PointCloudError(f"cloud has no finite point (all {xyz.shape[0]} have NaN/Inf in x, y or z)")
-        xyz = _compact(xyz, keep, kept)
+    if keep is None:
+        intensity = None if intensity_name is None else points[intensity_name].astype(np.float32).reshape(-1)
+        times = None if time_field is None else points[time_field].astype(np.float64).reshape(-1)
+    else:
+        # Boolean indexing of 12-byte void rows is several times faster than np.compress or float indexing.
+        xyz = xyz.view("V12").reshape(-1)[keep].view(np.float32).reshape(kept, 3)
+        intensity = times = None  # per-field reshape: a view unless an organized cloud has row padding
+        if intensity_name is not None:
+            intensity = points[intensity_name].reshape(-1)[keep].astype(np.float32, copy=False)
+        if time_field is not None:
+            times = points[time_field].reshape(-1)[keep].astype(np.float64, copy=False)
     fields = CloudFields(points, keep)
-    names = points.dtype.names
     warnings: list[str] = []
-
-    def converted(name: str | None, dtype: type) -> np.ndarray | None:
-        if name is None or points.dtype[name].shape != ():
-            return None
-        return _compact(points[name].astype(dtype).reshape(-1), keep, kept)
-
-    intensity = converted(_find(names, INTENSITY_FIELDS), np.float32)
-    time_field = _find(names, TIME_FIELDS)
-    times = converted(time_field, np.float64)
     if times is not None:
         times = _normalise_times(times, points.dtype[time_field].kind, stamp, warnings, time_field)
     return CloudArrays(
@@ -376,7 +386,8 @@ def build_message(
 
         header = Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
         pfs = [PointField(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields]
-        raw = array.array("B", data if isinstance(data, bytes) else np.ascontiguousarray(data).tobytes())
+        raw = array.array("B")  # the type rclpy stores uint8[] in; one copy of the bytes
+        raw.frombytes(data if isinstance(data, bytes) else memoryview(np.ascontiguousarray(data)).cast("B"))
     else:
         types = _rosbags_types()
         header = types["std_msgs/msg/Header"](

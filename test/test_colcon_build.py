@@ -17,19 +17,14 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
-# Build outputs, caches and environments are not part of the package source.
-IGNORE = shutil.ignore_patterns(
-    ".venv",
-    ".git",
-    "build",
-    "install",
-    "log",
-    "__pycache__",
-    ".pytest_cache",
-    ".ruff_cache",
-    ".hypothesis",
-    "*.egg-info",
-)
+# Not package source: environments, build outputs, caches and run outputs (top level), bytecode (anywhere).
+TOP_LEVEL_SKIP = {".venv", ".git", "build", "install", "log", "out", "runs", "cache", ".hypothesis"}
+TOP_LEVEL_SKIP |= {".pytest_cache", ".ruff_cache"}
+
+
+def ignore(directory: str, names: list[str]) -> set[str]:
+    skip = {n for n in names if n == "__pycache__" or n.endswith(".egg-info")}
+    return skip | (TOP_LEVEL_SKIP & set(names) if Path(directory) == REPO else set())
 
 
 def run(cmd: list[str], cwd: Path, env: dict[str, str], timeout: float = 300) -> subprocess.CompletedProcess:
@@ -43,7 +38,7 @@ def test_colcon_build_and_place_node_help(tmp_path) -> None:
     if not colcon.exists():
         pytest.fail(f"{colcon} is missing: `make test` installs colcon-common-extensions and colcon-ros into the venv")
     workspace = tmp_path / "ws"
-    shutil.copytree(REPO, workspace / "src" / "spherevlad_ros", ignore=IGNORE, symlinks=True)
+    shutil.copytree(REPO, workspace / "src" / "spherevlad_ros", ignore=ignore, symlinks=True)
     env = {
         "HOME": str(tmp_path),
         "COLCON_HOME": str(tmp_path / "colcon_home"),  # no user defaults / mixins

@@ -243,3 +243,72 @@ def test_real_kitti_perturbed_queries(kitti_root):
     result = report["descriptors"]["scancontext"]["sets"]["perturbed"]
     assert result["queries"] == report["data"]["database_submaps"] >= 8
     assert result["recall_at_1"] >= 0.9
+
+
+def test_cli_evaluate_kitti_layout(tmp_path, capsys):
+    """`spherevlad evaluate` end to end on a KITTI-layout copy of the synthetic drive: report and plots."""
+    import json
+
+    from spherevlad_ros.cli import main
+    from spherevlad_ros.scan_io import write_kitti_bin
+
+    seq = tmp_path / "kitti" / "sequences" / "07"
+    (seq / "velodyne").mkdir(parents=True)
+    lines = []
+    for i, (_, points, pose) in enumerate(synthetic_drive(step=6.0, laps=1)):
+        write_kitti_bin(seq / "velodyne" / f"{i:06d}.bin", points)
+        lines.append(" ".join(f"{v:.9f}" for v in pose[:3].ravel()))
+    (seq / "poses.txt").write_text("\n".join(lines) + "\n")  # no calib.txt: poses are LiDAR poses
+    out = tmp_path / "out"
+    argv = ["evaluate", "--kitti", str(tmp_path / "kitti"), "--sequences", "07", "--descriptor", "scancontext"]
+    argv += ["--window", "6", "--radius", "30", "--voxel", "1.0", "--max-queries", "6", "--sweep-yaws", "0,180"]
+    argv += ["--out", str(out), "--cache", str(tmp_path / "cache")]
+    assert main(argv) == 0
+    report = json.loads((out / "report.json").read_text())
+    sc = report["descriptors"]["scancontext"]
+    assert {"perturbed", "sweep_0", "sweep_180", "revisits_reverse"} <= set(sc["sets"])
+    assert sc["sets"]["perturbed"]["recall_at_1"] >= 0.8
+    assert report["source"]["kind"] == "kitti"
+    assert (out / "recall_at_n.png").stat().st_size > 1000 and (out / "recall_vs_yaw.png").exists()
+    assert "perturbed" in capsys.readouterr().out
+    # Unknown data or descriptors are clean errors, not tracebacks.
+    assert main(["evaluate", "--kitti", str(tmp_path / "nope"), "--descriptor", "scancontext"]) == 2
+
+
+def test_render_source_moves_the_scans_and_frames_the_query(monkeypatch):
+    """query_source "render": scans re-cast from poses moved by the perturbation, expressed in the query frame."""
+    from scipy.spatial import cKDTree
+
+    import spherevlad_ros.sim.render as render
+    from spherevlad_ros.evaluation.protocol import Renderer
+    from spherevlad_ros.evaluation.synthetic import synthetic_world
+    from spherevlad_ros.submaps import build_submaps
+
+    world = synthetic_world(0)
+    cast_from = []
+
+    def fake_render_scan(w, sensor, T, rng=None, **_):
+        cast_from.append(np.array(T))
+        local = (w - T[:3, 3]) @ T[:3, :3]
+        local = local[np.linalg.norm(local, axis=1) < 40.0]
+        return np.c_[local, np.zeros(len(local))].astype(np.float32)
+
+    monkeypatch.setattr(render, "render_scan", fake_render_scan)
+    frames = synthetic_drive(step=3.0, laps=1)[:20]
+    config = ProtocolConfig(window=9.0, radius=30.0, voxel_size=0.5)
+    submap = build_submaps(frames, config.submap_config())[3]
+    renderer = Renderer(world, "fake", {s: T for s, _, T in frames}, scans=3)
+    T_pert = perturbation(2.0, -1.0, np.deg2rad(30.0))
+    query = renderer.query(submap, T_pert, config.submap_config())
+    assert len(cast_from) == 3
+    T_world_query = submap.pose @ T_pert
+    for T in cast_from:  # every scan cast from its own pose shifted by the query's offset, yaw added
+        original = next(
+            P for _, _, P in frames if np.allclose(P[:2, 3] + (T_world_query - submap.pose)[:2, 3], T[:2, 3])
+        )
+        rel = np.linalg.inv(original) @ T
+        assert np.rad2deg(np.arctan2(rel[1, 0], rel[0, 0])) == pytest.approx(30.0)
+    world_pts = query @ T_world_query[:3, :3].T + T_world_query[:3, 3]
+    d, _ = cKDTree(world).query(world_pts)
+    assert np.median(d) < 0.5 and len(query) > 500
+    assert np.linalg.norm(query, axis=1).max() <= 30.0 + 1e-3

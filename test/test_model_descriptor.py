@@ -4,11 +4,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
 from spherevlad_ros.errors import ModelFileError, PointCloudError
-from spherevlad_ros.model import default_model_path, export_untrained_model, load_model
+from spherevlad_ros.model import (
+    ProjectionConfig,
+    build_model,
+    default_model_path,
+    export_model,
+    export_untrained_model,
+    load_model,
+)
+
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +33,7 @@ def test_descriptor_interface(model_path):
     descriptor = SphereVladDescriptor(model_path, device="cpu")
     assert isinstance(descriptor, Descriptor)
     assert descriptor.name == "spherevlad" and descriptor.dim == 512
-    assert descriptor.identity == load_model(model_path, device="cpu").sha256
+    assert descriptor.identity == load_model(model_path, device="cpu").identity
     rng = np.random.default_rng(0)
     clouds = [rng.uniform(-30, 30, size=(2000, 3)).astype(np.float32) for _ in range(3)]
     rows = descriptor.compute_batch(clouds)
@@ -51,3 +62,13 @@ def test_missing_default_model_is_a_clear_error():
     else:
         with pytest.raises(ModelFileError, match="not installed"):
             SphereVladDescriptor()
+
+
+def test_identity_covers_weights_and_projection(model_path, tmp_path):
+    torch.manual_seed(1)
+    net = build_model("spherevlad", 16)
+    export_model(net, tmp_path / "r50.pt", name="spherevlad", projection=ProjectionConfig(16, 50.0))
+    export_model(net, tmp_path / "r80.pt", name="spherevlad", projection=ProjectionConfig(16, 80.0))
+    a, b = load_model(tmp_path / "r50.pt", device="cpu"), load_model(tmp_path / "r80.pt", device="cpu")
+    assert a.sha256 == b.sha256 and a.identity != b.identity
+    assert SphereVladDescriptor(a).identity != SphereVladDescriptor(load_model(model_path, device="cpu")).identity

@@ -233,6 +233,8 @@ def test_export_validation(tmp_path):
         export_model(net, tmp_path / "x.pt", name="spherevlad", projection=ProjectionConfig(bandwidth=32))
     with pytest.raises(ValueError, match="unknown model name"):
         export_model(net, tmp_path / "x.pt", name="other")
+    with pytest.raises(ValueError, match="does not match the network"):
+        export_model(net, tmp_path / "x.pt", name="spherevlad++")
     with pytest.raises(ValueError, match="JSON"):
         export_model(net, tmp_path / "x.pt", name="spherevlad", training={"when": object()})
     assert not (tmp_path / "x.pt").exists()

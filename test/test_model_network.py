@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from spherevlad_ros.model import build_model, export_model, load_model
-from spherevlad_ros.model.network import SphereVLADNet
+from spherevlad_ros.model.network import SphereVLADNet, from_official_state_dict
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 OFFICIAL = [("spherevlad", "spherevlad"), ("spherevlad2", "spherevlad++")]
@@ -63,3 +63,18 @@ def test_reproduces_official_descriptors(golden_path, tmp_path, official, name):
     export_model(net, tmp_path / "official.pt", name=name, training={"data": "official reference weights"})
     loaded = load_model(tmp_path / "official.pt", device="cpu")
     assert relative_error(loaded.encode_panoramas(golden["input"]), reference["descriptor"]) < 1e-4
+
+
+def test_from_official_checkpoint_formats(golden_path):
+    golden = torch.load(golden_path, weights_only=True)
+    state = golden["spherevlad2"]["state_dict"]
+    wrapped = {"state_dict": {f"module.{k}": v for k, v in state.items()}, "epoch": 3}
+    net = from_official_state_dict(wrapped)
+    assert net.use_attention and not net.training
+    plain = from_official_state_dict(golden["spherevlad"]["state_dict"])
+    assert not plain.use_attention
+    with torch.no_grad():
+        out = plain(golden["input"])
+    assert relative_error(out, golden["spherevlad"]["descriptor"]) < 1e-4
+    with pytest.raises(ValueError, match="not an official"):
+        from_official_state_dict(state, name="spherevlad")

@@ -10,6 +10,9 @@ from spherevlad_ros.model import export_untrained_model, load_model
 from spherevlad_ros.model.snr import assignment_statistics, model_statistics, plot_assignment_histogram
 
 
+pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+
+
 def test_statistics_of_known_assignments():
     k, n = 32, 100
     a = torch.zeros(2, k, n)

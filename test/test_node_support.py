@@ -281,3 +281,47 @@ def place_cloud(place: float, stamp: float, n: int = 200, frame_id: str = "lidar
     xyz = rng.normal(size=(n, 3)).astype(np.float32)
     xyz[:, 0] += place - xyz[:, 0].mean()
     return make_cloud(xyz, stamp=stamp, frame_id=frame_id)
+
+
+# --------------------------------------------------------------------------------------------------- simulated drive
+
+# A short drive that revisits its start in the same direction: small enough for CI (65 VLP-16 clouds of ~20k
+# points), long enough for loop closures after the 30 m exclusion.
+DRIVE = {"preset": "urban", "sensor": "vlp16", "seed": 0, "length": 150.0, "revisit": "same", "scan_spacing": 2.0}
+# Pipeline settings that keep the real pipeline fast in tests: Scan Context, coarse KISS-ICP voxels.
+FAST_PIPELINE = {
+    "descriptor.backend": "scancontext",
+    "odometry.voxel_size": 2.0,
+    "odometry.max_threads": 1,
+    "matching.exclude_recent_s": 5.0,
+    "matching.exclude_recent_m": 30.0,
+    "worker.queue_size": 200,
+    "input.reliable": True,
+    "input.qos_depth": 200,
+    "input.queue_size": 200,
+}
+
+
+_DRIVE_CACHE: dict[str, Any] = {}
+
+
+def sim_drive() -> Any:
+    """The simulated drive of DRIVE (made once per test process)."""
+    if "drive" not in _DRIVE_CACHE:
+        from spherevlad_ros.sim.simulation import simulate_drive
+
+        _DRIVE_CACHE["drive"] = simulate_drive(**DRIVE)
+    return _DRIVE_CACHE["drive"]
+
+
+def frame_cloud(frame: Any, stamp: float | None = None, frame_id: str = "velodyne") -> Any:
+    """PointCloud2 of a simulated frame (x, y, z, intensity, Velodyne-style relative `time`)."""
+    from spherevlad_ros.pointcloud import make_cloud
+
+    return make_cloud(
+        frame.points[:, :3],
+        intensity=frame.points[:, 3],
+        times=frame.times,
+        stamp=frame.stamp if stamp is None else stamp,
+        frame_id=frame_id,
+    )

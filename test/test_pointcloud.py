@@ -224,6 +224,8 @@ def test_nonfinite_points_are_removed_keeping_times_aligned(flavour: str) -> Non
     points["x"][::7] = np.nan
     points["z"][3::11] = np.inf
     points["y"][5::13] = -np.inf
+    points["x"][1], points["y"][1], points["z"][1] = 3e38, 3e38, -3e38  # finite, though their sum overflows
+    points["x"][2], points["y"][2], points["z"][2] = np.inf, -np.inf, 0.0  # non-finite, though inf - inf is NaN
     bad = ~(np.isfinite(points["x"]) & np.isfinite(points["y"]) & np.isfinite(points["z"]))
     cloud = read_cloud(make_cloud_structured(points, stamp=STAMP, flavour=flavour))
     good = points[~bad]
@@ -294,7 +296,9 @@ def test_stamp_conversion() -> None:
         for t in (0.0, 1.5, STAMP, 1_700_000_000.999999999, -0.25):
             stamp = sec_to_stamp(t, flavour)
             assert 0 <= stamp.nanosec < 1_000_000_000
-            assert math.isclose(stamp_to_sec(stamp), t, abs_tol=1e-9 * max(1.0, abs(t) * 1e-9) + 2.5e-7)
+            assert math.isclose(stamp_to_sec(stamp), t, abs_tol=2.5e-7)  # float64 resolution at 1.7e9 s
+        assert (sec_to_stamp(STAMP, flavour).sec, sec_to_stamp(STAMP, flavour).nanosec) == (1_700_000_000, 250_000_000)
+        assert (sec_to_stamp(-0.25, flavour).sec, sec_to_stamp(-0.25, flavour).nanosec) == (-1, 750_000_000)
         assert (sec_to_stamp(2.0000000004, flavour).sec, sec_to_stamp(2.0000000004, flavour).nanosec) == (2, 0)
         assert (sec_to_stamp(2.9999999996, flavour).sec, sec_to_stamp(2.9999999996, flavour).nanosec) == (3, 0)
     with pytest.raises(ValueError, match="flavour"):

@@ -11,6 +11,7 @@ import torch
 from spherevlad_ros.errors import PointCloudError
 from spherevlad_ros.model.projection import ProjectionConfig, project_numpy, project_points, project_tensor
 
+pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 RAW = ProjectionConfig(normalisation="none")
 
 
@@ -152,3 +153,28 @@ def test_official_projection_of_kitti_scan_matches_golden_input(golden_path, kit
     scan = np.fromfile(kitti_root / "00" / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
     image = project_numpy(scan)
     assert np.abs(image - golden).max() < 1e-6
+
+
+def official_numpy_projection(points: np.ndarray, size: int = 64, radius: float = 50.0) -> np.ndarray:
+    """The official LaserProjection.do_sph_projection (FOV [-90, 90]) after the radius cut, plus (x - 0.5) / 0.5."""
+    depth = np.linalg.norm(points, 2, axis=1)
+    points, depth = points[(depth > 0) & (depth <= radius)], depth[(depth > 0) & (depth <= radius)]
+    yaw = -np.arctan2(points[:, 1], points[:, 0])
+    pitch = np.arcsin(points[:, 2] / depth)
+    proj_x = np.clip(np.floor(0.5 * (yaw / np.pi + 1.0) * size), 0, size - 1).astype(np.int32)
+    proj_y = np.clip(np.floor((1.0 - (pitch + np.pi / 2) / np.pi) * size), 0, size - 1).astype(np.int32)
+    grid = np.zeros((size, size), dtype=np.float32)
+    order = np.argsort(depth)[::-1]
+    grid[proj_y[order], proj_x[order]] = depth[order]
+    grid = (grid - grid.min()) / (grid.max() - grid.min())
+    return (grid - 0.5) / 0.5
+
+
+def test_matches_official_numpy_formula_on_random_clouds():
+    rng = np.random.default_rng(4)
+    differing = 0
+    for _ in range(5):
+        points = (rng.normal(size=(20000, 3)) * [20.0, 20.0, 5.0]).astype(np.float32)
+        ours = project_numpy(points)
+        differing += int(np.count_nonzero(np.abs(ours - official_numpy_projection(points)) > 1e-6))
+    assert differing <= 5  # float rounding at pixel borders only

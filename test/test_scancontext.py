@@ -47,21 +47,22 @@ def test_grid_holds_max_height_above_reference():
         sc.compute(np.zeros((4, 2)))
 
 
-@pytest.mark.parametrize("k", [0, 1, 7, 15, 29, 30, 31, 45, 59])
-def test_rotation_by_sector_multiple_same_distance_and_right_yaw(k: int):
+def test_rotation_by_any_sector_multiple_same_distance_and_right_yaw():
     sc = ScanContextDescriptor()
     cloud, other = scene(0), scene(1)
-    base = sc.compute(cloud)
-    angle = np.deg2rad(6.0 * k)
-    rotated = sc.compute(rotz(cloud, angle))
-    dist, yaw = sc.distance_and_yaw(rotated, np.stack([base, sc.compute(other)]))
-    assert dist[0] == pytest.approx(0.0, abs=1e-9)
-    # The yaw maps the query (rotated) frame back into the database frame.
-    expected = np.mod(-angle + np.pi, 2 * np.pi) - np.pi
-    assert np.cos(yaw[0] - expected) == pytest.approx(1.0, abs=1e-9)
-    # Distance to any other entry is unchanged by rotating the query.
-    assert dist[1] == pytest.approx(sc.distance(base, sc.compute(other)[None])[0], abs=1e-9)
-    np.testing.assert_allclose(sc.ring_key(rotated), sc.ring_key(base))
+    base, other_desc = sc.compute(cloud), sc.compute(other)
+    to_other = sc.distance(base, other_desc[None])[0]
+    for k in range(60):
+        angle = np.deg2rad(6.0 * k)
+        rotated = sc.compute(rotz(cloud, angle))
+        dist, yaw = sc.distance_and_yaw(rotated, np.stack([base, other_desc]))
+        assert dist[0] == pytest.approx(0.0, abs=1e-9), k
+        # The yaw maps the query (rotated) frame back into the database frame.
+        assert np.cos(yaw[0] + angle) == pytest.approx(1.0, abs=1e-9), k
+        assert -np.pi < yaw[0] <= np.pi
+        # Distance to any other entry is unchanged by rotating the query.
+        assert dist[1] == pytest.approx(to_other, abs=1e-9), k
+        np.testing.assert_allclose(sc.ring_key(rotated), sc.ring_key(base))
 
 
 def test_yaw_aligns_points():

@@ -167,11 +167,11 @@ class TinyNet(nn.Module):
         super().__init__()
         self.conv = nn.Conv2d(1, 4, 3, padding=1)
         self.bn = nn.BatchNorm2d(4)
-        self.fc = nn.Linear(4 * 4, 8)
+        self.fc = nn.Linear(4 * 16, 8)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = torch.relu(self.bn(self.conv(x)))
-        h = nn.functional.adaptive_avg_pool2d(h, (2, 2)).flatten(1)
+        h = nn.functional.adaptive_avg_pool2d(h, (4, 4)).flatten(1)
         return nn.functional.normalize(self.fc(h), dim=1)
 
 

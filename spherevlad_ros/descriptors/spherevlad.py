@@ -12,7 +12,10 @@ from spherevlad_ros.model.model_file import LoadedModel, default_model_path, loa
 
 
 class SphereVladDescriptor:
-    """512-D unit descriptors of submaps compared by L2 distance; identity = the weights' sha256.
+    """512-D unit descriptors of submaps compared by L2 distance.
+
+    identity: sha256 of the weights' sha256 and the projection settings (LoadedModel.identity), so databases
+    built with the same weights but another radius or bandwidth are told apart.
 
     `model` is a LoadedModel, a model file path, or None for the shipped ``spherevlad++`` file.
     """
@@ -28,7 +31,7 @@ class SphereVladDescriptor:
         self.model = model
         self.name: str = model.name
         self.dim: int = model.dim
-        self.identity: str = model.sha256
+        self.identity: str = model.identity
 
     def __repr__(self) -> str:
         return f"SphereVladDescriptor({self.model!r})"

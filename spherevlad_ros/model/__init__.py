@@ -11,7 +11,7 @@ from spherevlad_ros.model.model_file import (
     load_model,
     resolve_device,
 )
-from spherevlad_ros.model.network import MODEL_NAMES, SphereVLADNet, build_model
+from spherevlad_ros.model.network import MODEL_NAMES, SphereVLADNet, build_model, from_official_state_dict
 from spherevlad_ros.model.projection import ProjectionConfig, project_numpy, project_points
 
 __all__ = [
@@ -23,6 +23,7 @@ __all__ = [
     "default_model_path",
     "export_model",
     "export_untrained_model",
+    "from_official_state_dict",
     "load_model",
     "project_numpy",
     "project_points",

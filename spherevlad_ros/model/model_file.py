@@ -124,6 +124,8 @@ def export_model(
         raise ValueError(f"unknown model name {name!r}; choose one of {MODEL_NAMES}")
     if getattr(model, "bandwidth", projection.bandwidth) != projection.bandwidth:
         raise ValueError(f"projection bandwidth {projection.bandwidth} != model bandwidth {model.bandwidth}")
+    if bool(getattr(model, "use_attention", name == "spherevlad++")) != (name == "spherevlad++"):
+        raise ValueError(f"model name {name!r} does not match the network (spherevlad++ is the one with attention)")
     net = copy.deepcopy(model).to("cpu").eval()
     state_keys = list(net.state_dict().keys())
     wrapper = ScriptedSphereVlad(net, projection).eval()
@@ -245,6 +247,11 @@ class LoadedModel:
         self.name: str = metadata["name"]
         self.dim: int = int(metadata["descriptor_dim"])
         self.projection = ProjectionConfig(metadata["bandwidth"], metadata["radius"], metadata["normalisation"])
+        # what makes descriptors comparable: the weights AND the projection (same weights, other radius: other space)
+        settings = (
+            f"{self.sha256}|b={self.projection.bandwidth}|r={self.projection.radius!r}|{self.projection.normalisation}"
+        )
+        self.identity: str = hashlib.sha256(settings.encode()).hexdigest()
 
     def __repr__(self) -> str:
         return f"LoadedModel({self.name!r}, {str(self.path)!r}, device={self.device}, sha256={self.sha256[:12]})"
@@ -343,6 +350,8 @@ def load_model(
     module.eval()
     loaded = LoadedModel(module, metadata, target, path, _file_sha256(path))
     try:
+        # two runs: TorchScript's profiling executor optimises on the second call, so pay that here
+        loaded.encode_points(np.zeros((0, 3), dtype=np.float32))
         probe = loaded.encode_points(np.zeros((0, 3), dtype=np.float32))
     except Exception as exc:  # the archive's code failed to run: as unusable as a corrupt file
         raise ModelFileError(f"{path}: model failed to run: {exc}".splitlines()[0]) from exc

@@ -89,3 +89,24 @@ def build_model(
     if attention is None:
         attention = name == "spherevlad++"
     return SphereVLADNet(bandwidth, batch_norm=batch_norm, attention=attention)
+
+
+def from_official_state_dict(state: dict, name: str | None = None, bandwidth: int = 32) -> SphereVLADNet:
+    """Network (eval mode) holding official SphereVLAD(++) weights.
+
+    Accepts a bare state_dict or a checkpoint dict with a "state_dict"/"model" entry, with or without the
+    "module." prefix of DataParallel; `name` defaults to "spherevlad++" when attention weights are present.
+    """
+    for key in ("state_dict", "model", "model_state_dict"):
+        if isinstance(state.get(key), dict):
+            state = state[key]
+            break
+    state = {k.removeprefix("module."): v for k, v in state.items()}
+    if name is None:
+        name = "spherevlad++" if any(k.startswith("attention.") for k in state) else "spherevlad"
+    net = build_model(name, bandwidth, batch_norm=any(k.startswith("conv1.1.") for k in state))
+    try:
+        net.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ValueError(f"not an official {name} state_dict at bandwidth {bandwidth}: {exc}") from exc
+    return net.eval()

@@ -4,7 +4,10 @@ Rows are the grid's beta (colatitude) samples, row 0 at the zenith, the field of
 elevation spread over 2b rows; columns are its alpha samples with the official SphereVLAD azimuth formula
 ``col = floor(0.5 * (-atan2(y, x) / pi + 1) * 2b)``. Each pixel holds the range of the NEAREST point that falls
 in it (an explicit scatter-min, so the result never depends on point order). Points beyond ``radius``, at the
-origin or with non-finite coordinates are dropped.
+origin or with non-finite coordinates are dropped. Row index: ``floor(colatitude / pi * 2b)``, the official
+``floor((1 - (asin(z / r) + pi / 2) / pi) * 2b)``. On the 60 kitti_mini scans the float32 evaluation here puts
+2 of 245760 pixels on the other side of a border than the literal official formula (and reproduces the official
+reference panorama of KITTI 00/000000 exactly).
 
 Normalisations:
 
@@ -106,13 +109,14 @@ def project_tensor(points: torch.Tensor, bandwidth: int, radius: float, normalis
 
 
 def project_points(points: torch.Tensor, config: ProjectionConfig | None = None) -> torch.Tensor:
-    """Panorama (2b, 2b) of points (N, 3) in the submap frame, computed with torch on the points' device."""
+    """Panorama (2b, 2b) float32 of points (N, 3) in the submap frame, computed with torch on the points' device."""
     config = config or ProjectionConfig()
     if not isinstance(points, torch.Tensor):
         raise PointCloudError(f"points must be a torch.Tensor, got {type(points).__name__}")
     if points.dim() != 2 or points.size(1) < 3:
         raise PointCloudError(f"points must have shape (N, 3), got {tuple(points.shape)}")
-    return project_tensor(points, config.bandwidth, config.radius, config.normalisation)
+    # float32 like the model file's own projection, so training and deployment see identical panoramas
+    return project_tensor(points.to(torch.float32), config.bandwidth, config.radius, config.normalisation)
 
 
 def as_points_array(points: np.ndarray) -> np.ndarray:

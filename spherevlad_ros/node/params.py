@@ -53,7 +53,14 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
         "Subscribe to `points` with reliable QoS (bag playback, `ros2 bag play`); false = sensor-data QoS "
         "(best effort), what LiDAR drivers publish.",
     ),
-    ParamSpec("input.qos_depth", 5, "History depth of the `points` subscription (DDS keeps the newest N).", 1, 1000),
+    ParamSpec(
+        "input.qos_depth",
+        10,
+        "History depth of the `points` subscription: DDS keeps the newest N clouds while the node is busy (KISS-ICP "
+        "holds Python's GIL during a registration); older ones are lost and counted as stamp gaps.",
+        1,
+        1000,
+    ),
     ParamSpec(
         "input.queue_size",
         4,

@@ -59,14 +59,16 @@ class VerificationConfig:
     """Accept when the RMSE (metres) of the inlier correspondences is at most this..."""
     min_fitness: float = 0.6
     """...and at least this fraction of the query submap's points have a correspondence."""
-    icp_max_iter: int = 30
+    icp_max_iter: int = 20
     max_correspondence: float = 1.0
     """Largest point-to-point distance (metres) counted as a correspondence at the final iteration."""
     voxel_size: float = 0.8
     """Submaps are downsampled to this voxel size (metres) before ICP and when stored for verification."""
     yaw_candidates: int = 2
     """How many best yaw hypotheses from the descriptor are tried."""
-    max_points: int = 4000
+    max_candidates: int = 3
+    """At most this many of the top-k database hits are verified (closest first; the first accepted wins)."""
+    max_points: int = 2500
     """The query submap is randomly subsampled to at most this many points for ICP (bounds the latency)."""
     ground_clearance: float = 0.5
     """Fitness counts only query points this far (metres) above the estimated ground."""
@@ -75,7 +77,9 @@ class VerificationConfig:
 @dataclass
 class WorkerConfig:
     queue_size: int = 4
-    """Submaps waiting for encoding; when full the oldest waiting one is dropped (counted)."""
+    """Submaps waiting for encoding; when full the oldest waiting one is dropped (counted)..."""
+    block_when_full: bool = False
+    """...unless this is set (offline replay): then `process_scan` waits for room instead of dropping."""
 
 
 @dataclass
@@ -130,6 +134,7 @@ class PipelineConfig:
             (self.matching.index in ("exact", "faiss"), "matching.index must be 'exact' or 'faiss'"),
             (self.worker.queue_size >= 1, "worker.queue_size must be >= 1"),
             (self.verification.icp_max_iter >= 1, "verification.icp_max_iter must be >= 1"),
+            (self.verification.max_candidates >= 1, "verification.max_candidates must be >= 1"),
             (0.0 <= self.verification.min_fitness <= 1.0, "verification.min_fitness must be in [0, 1]"),
             (self.descriptor.backend in BACKENDS, f"descriptor.backend must be one of {BACKENDS}"),
         ]

@@ -210,6 +210,9 @@ class PlaceRecognitionPipeline:
             except Exception:
                 self.log.exception("on_submap callback failed")
         with self._cv:
+            if self.config.worker.block_when_full:
+                while len(self._queue) >= self.config.worker.queue_size and not self._closed:
+                    self._cv.wait(0.5)
             if len(self._queue) >= self.config.worker.queue_size:
                 self._queue.popleft()
                 with self._lock:
@@ -230,6 +233,7 @@ class PlaceRecognitionPipeline:
                     return
                 job = self._queue.popleft()
                 self._busy = True
+                self._cv.notify_all()  # a producer may be waiting for room
             try:
                 self._handle(job)
             except Exception:
@@ -261,7 +265,7 @@ class PlaceRecognitionPipeline:
             )
             hits = [(m, self.db.entry(m.row)) for m in matches]
         candidate = None
-        for match, entry in hits:
+        for match, entry in hits[: self.config.verification.max_candidates]:
             candidate = self._verify(submap, cloud, match, entry, job)
             if candidate is not None:
                 break

@@ -45,9 +45,16 @@ def _legs_length(roads: RoadGraph, legs: list[Leg]) -> float:
 
 
 def _random_walk(
-    roads: RoadGraph, node: int, prev_edge: int, target: float, rng: np.random.Generator, avoid: set[int]
+    roads: RoadGraph,
+    node: int,
+    prev_edge: int,
+    target: float,
+    rng: np.random.Generator,
+    avoid: set[int],
+    strict: bool = False,
 ) -> list[Leg]:
-    """Legs from node for about target metres, never turning back, preferring streets not driven yet."""
+    """Legs from node for at least target metres (at most, if strict, but one leg at least), never turning back
+    unless at a dead end, preferring streets not driven yet."""
     legs: list[Leg] = []
     used = set(avoid)
     total = 0.0
@@ -58,6 +65,8 @@ def _random_walk(
         fresh = [o for o in options if o[0] not in used]
         pool = fresh or options
         e, nb = pool[int(rng.integers(len(pool)))]
+        if strict and legs and total + roads.edge_length(e) > target:
+            break
         leg = _leg_from(roads, node, e)
         if e == prev_edge:
             leg = Leg(leg.edge, leg.forward, uturn_before=True)
@@ -101,6 +110,15 @@ def _reverse(legs: list[Leg]) -> list[Leg]:
     return [Leg(leg.edge, not leg.forward) for leg in legs[::-1]]
 
 
+def _extend(roads: RoadGraph, plan: list[Leg], length: float, rng: np.random.Generator) -> list[Leg]:
+    """The plan followed by a random walk to make it at least length (+ 20 m for smoothing) metres long."""
+    rest = length + 20.0 - _legs_length(roads, plan)
+    if rest <= 0:
+        return plan
+    used = {leg.edge for leg in plan}
+    return plan + _random_walk(roads, _end(roads, plan[-1]), plan[-1].edge, rest, rng, used)
+
+
 def plan_route(roads: RoadGraph, length: float, revisit: str, rng: np.random.Generator) -> tuple[list[Leg], dict]:
     """Legs covering at least `length` metres, with the revisits asked for, and a description of the plan."""
     if revisit not in REVISIT_MODES:
@@ -110,7 +128,7 @@ def plan_route(roads: RoadGraph, length: float, revisit: str, rng: np.random.Gen
         return _random_walk(roads, start, -1, length, rng, set()), {"revisit": "none", "loop": "none"}
     target = length / 3.0
     for _attempt in range(8):
-        core = _random_walk(roads, start, -1, target, rng, set())
+        core = _random_walk(roads, start, -1, target, rng, set(), strict=True)
         s_edges = {leg.edge for leg in core}
         first, last = core[0], core[-1]
         plan: list[Leg] = list(core)
@@ -124,17 +142,18 @@ def plan_route(roads: RoadGraph, length: float, revisit: str, rng: np.random.Gen
             ok &= bool(loop)
             plan += loop + _reverse(core)
         if ok and _legs_length(roads, plan) <= length:
-            return plan, {"revisit": revisit, "loop": "detour", "core_legs": len(core)}
+            return _extend(roads, plan, length, rng), {"revisit": revisit, "loop": "detour", "core_legs": len(core)}
         target = max(target * 0.7, 1.0)
     # Too short for detours: turn around at the ends of the core instead.
-    core = _random_walk(roads, start, -1, max(length / (3.0 if revisit == "both" else 2.0) - 1.0, 1.0), rng, set())
+    n_pass = 3.0 if revisit in ("same", "both") else 2.0
+    core = _random_walk(roads, start, -1, length / n_pass - 8.0, rng, set(), strict=True)
     rev = _reverse(core)
     rev[0] = Leg(rev[0].edge, rev[0].forward, uturn_before=True)
     plan = list(core) + rev
     if revisit in ("same", "both"):
         # Same direction after a second U-turn (this fallback always contains the reverse pass too).
         plan += [Leg(core[0].edge, core[0].forward, uturn_before=True), *core[1:]]
-    return plan, {"revisit": revisit, "loop": "uturn", "core_legs": len(core)}
+    return _extend(roads, plan, length, rng), {"revisit": revisit, "loop": "uturn", "core_legs": len(core)}
 
 
 @dataclass

@@ -42,7 +42,9 @@ def render_scan(
     n_beams = model.beams
     if pose_at is None:
         origins = np.broadcast_to(T[:3, 3], dirs.shape)
-        world_dirs = dirs @ T[:3, :3].T
+        R = T[:3, :3]
+        # Explicit sums: a BLAS matmul of a tall (N,3) array is slow (thread start-up) on a busy machine.
+        world_dirs = dirs[:, 0:1] * R[:, 0] + dirs[:, 1:2] * R[:, 1] + dirs[:, 2:3] * R[:, 2]
     else:
         col_times = times[::n_beams]
         poses = np.asarray(pose_at(col_times), dtype=np.float64)
@@ -88,7 +90,7 @@ def render_scan(
     f = face[sel]
     m = mat[sel]
     refl = world.face_reflectivity[f].astype(np.float64)
-    cos_inc = np.abs(np.einsum("ij,ij->i", caster.face_normals[f], world_dirs[sel]))
+    cos_inc = np.abs((caster.face_normals[f] * world_dirs[sel]).sum(axis=1))
     # Detection: weak (dark, grazing, far) returns fall below the receiver threshold.
     r50 = model.detection_range * np.sqrt(refl / 0.1) * np.maximum(cos_inc, 0.02) ** 0.3
     p_detect = (1.0 - model.dropout) / (1.0 + (r / r50) ** 4)

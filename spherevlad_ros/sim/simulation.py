@@ -38,6 +38,8 @@ class SimDrive:
     sensor: SensorModel
     trajectory: Trajectory
     metadata: dict[str, Any] = field(default_factory=dict)
+    start_stamp: float = 0.0
+    """Stamp of trajectory time 0: frame stamp = start_stamp + trajectory time."""
 
     @property
     def poses(self) -> np.ndarray:
@@ -151,4 +153,6 @@ def simulate_drive(
         "pose_frame": "world (z up); T_world_lidar at the start of each sweep",
         "point_time": "seconds after the frame stamp (sweep start)",
     }
-    return SimDrive(frames=frames, world=world, sensor=model, trajectory=traj, metadata=metadata)
+    return SimDrive(
+        frames=frames, world=world, sensor=model, trajectory=traj, metadata=metadata, start_stamp=float(start_stamp)
+    )

@@ -18,7 +18,7 @@ from .grids import (
     soft_alphas,
     soft_betas,
 )
-from .wigner import wigner_d_matrix, wigner_D_matrix
+from .wigner import wigner_D_matrix, wigner_d_matrix
 
 __all__ = [
     "S2Convolution",

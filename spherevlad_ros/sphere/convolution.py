@@ -43,24 +43,40 @@ def _pack_mn(dense: np.ndarray, n_l: int) -> np.ndarray:
 
 
 def _synthesis_matrix(b_out: int, n_l: int) -> np.ndarray:
-    """(2l + 1) d^l_{mn}(beta_j) packed as [(m >= 0, n slot), beta, l] for the inverse SO(3) transform."""
+    """(2l + 1) d^l_{mn}(beta_j) as [(m >= 0, n slot), l, beta, 2] in complex layout (imaginary part 0)."""
     d = wigner_block(b_out, n_l) * (2 * np.arange(n_l) + 1)[None, :, None, None]  # [j, l, m, n]
-    packed = _pack_mn(d, n_l)  # [j, l, m, n]
-    return packed.transpose(2, 3, 0, 1).reshape(n_l * 2 * n_l, 2 * b_out, n_l)
+    packed = _pack_mn(d, n_l).transpose(2, 3, 1, 0).reshape(n_l * 2 * n_l, n_l, 2 * b_out)
+    return np.stack([packed, np.zeros_like(packed)], -1)
 
 
 def _buffer(a: np.ndarray) -> torch.Tensor:
     return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.get_default_dtype())
 
 
-def _so3_synthesis(z: torch.Tensor, d_inv: torch.Tensor, n_l: int, batch: int, nf: int) -> torch.Tensor:
-    """Real signal [B, F, 2L, 2L, 2L] from the packed spectrum z [l, m*B, n*F] (complex)."""
-    b2 = d_inv.shape[1]
-    zr = torch.view_as_real(z).reshape(n_l, n_l, batch, 2 * n_l, nf, 2)
-    zr = zr.permute(1, 3, 0, 2, 4, 5).reshape(n_l * 2 * n_l, n_l, batch * nf * 2)
-    f = torch.bmm(d_inv, zr)  # [(m, n), beta, B*F*2]
-    f = f.reshape(n_l, 2 * n_l, b2, batch, nf, 2).permute(3, 4, 2, 0, 1, 5).contiguous()
-    return torch.fft.irfftn(torch.view_as_complex(f), s=(b2, b2), dim=(-1, -2), norm="forward")
+def _complex(a: np.ndarray) -> np.ndarray:
+    """Complex array as a real array with a trailing (re, im) axis, the layout torch.view_as_complex reads."""
+    return np.stack([a.real, a.imag], -1)
+
+
+def _so3_synthesis(z: torch.Tensor, d_syn: torch.Tensor, n_l: int, batch: int, nf: int) -> torch.Tensor:
+    """Real signal [B, F, 2L, 2L, 2L] from the packed spectrum z [l, m*B, n*F] (complex, m >= 0, n in slots)."""
+    b2 = d_syn.shape[2]
+    zc = z.reshape(n_l, n_l, batch, 2 * n_l, nf).permute(1, 3, 2, 4, 0).reshape(n_l * 2 * n_l, batch * nf, n_l)
+    f = torch.bmm(zc, torch.view_as_complex(d_syn))  # [(m, n), B*F, beta]
+    # One 2D transpose brings (B, F, beta) to the front, then the inverse FFT over (alpha, gamma).
+    f = f.reshape(n_l * 2 * n_l, batch * nf * b2).t().contiguous().reshape(batch, nf, b2, n_l, 2 * n_l)
+    return torch.fft.irfftn(f, s=(b2, b2), dim=(-1, -2), norm="forward")
+
+
+def _add_bias(z: torch.Tensor, bias: torch.Tensor, batch: int, nf: int) -> torch.Tensor:
+    """Add bias [1, F, 1, 1, 1] to the signal through its (l, m, n) = (0, 0, 0) coefficient, as d^0 = 1.
+
+    z [l, m*B, n*F] is a fresh matmul output, so updating it in place is safe for autograd and saves a full pass
+    over the (much larger) output.
+    """
+    b = bias.reshape(1, nf)
+    z[0, :batch, :nf] += torch.complex(b, torch.zeros_like(b)).to(z.dtype)
+    return z
 
 
 class S2Convolution(nn.Module):
@@ -90,7 +106,14 @@ class S2Convolution(nn.Module):
         self.scaling = 1.0 / math.sqrt(len(grid) * nfeature_in * (b_out**4.0) / (b_in**2.0))
 
         n_l = self.b_out
-        # Analysis: 2 b_in w_j d^l_{m0}(beta_j) as [m >= 0, l, beta].
+        # DFT over alpha for m = 0..L-1 as a real matmul with (re, im) interleaved columns.
+        alpha = np.arange(2 * self.b_in) * (np.pi / self.b_in)
+        self.register_buffer(
+            "e_alpha",
+            _buffer(_complex(np.exp(-1j * np.outer(alpha, np.arange(n_l)))).reshape(2 * self.b_in, -1)),
+            persistent=False,
+        )
+        # Analysis over beta: 2 b_in w_j d^l_{m0}(beta_j) as [m >= 0, l, beta].
         d = wigner_block(self.b_in, n_l)[:, :, n_l - 1 :, n_l - 1]  # [j, l, m >= 0]
         w = d * (quadrature_weights(self.b_in) * 2 * self.b_in)[:, None, None]
         self.register_buffer("w_analysis", _buffer(w.transpose(2, 1, 0)), persistent=False)
@@ -99,7 +122,7 @@ class S2Convolution(nn.Module):
         kp = np.zeros((len(grid), n_l, 2 * n_l), dtype=complex)
         slots = _fft_slots(n_l)
         kp[:, :, slots > -n_l] = k[:, :, slots[slots > -n_l] + n_l - 1]
-        self.register_buffer("k_spectrum", _buffer(np.stack([kp.real, kp.imag], -1).reshape(len(grid), -1)), False)
+        self.register_buffer("k_spectrum", _buffer(_complex(kp).reshape(len(grid), -1)), persistent=False)
         self.register_buffer("d_synthesis", _buffer(_synthesis_matrix(self.b_out, n_l)), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -108,18 +131,18 @@ class S2Convolution(nn.Module):
                 f"S2Convolution expects [B, {self.nfeature_in}, {2 * self.b_in}, {2 * self.b_in}], got {list(x.shape)}"
             )
         n_l = self.b_out
+        b2 = 2 * self.b_in
         nb = x.shape[0]
         fi, fo = self.nfeature_in, self.nfeature_out
-        xf = torch.fft.rfft(x, dim=-1)[..., :n_l]  # [B, I, beta, m]
-        xr = torch.view_as_real(xf).permute(3, 2, 0, 1, 4).reshape(n_l, 2 * self.b_in, nb * fi * 2)
-        xh = torch.bmm(self.w_analysis, xr)  # [m, l, B*I*2]
-        xh = xh.reshape(n_l, n_l, nb, fi, 2).permute(1, 0, 2, 3, 4).contiguous()
-        xh = torch.view_as_complex(xh).reshape(n_l, n_l * nb, fi)  # [l, m*B, I]
+        xf = torch.mm(x.reshape(nb * fi * b2, b2), self.e_alpha)  # [(B, I, beta), (m, re/im)]
+        xf = torch.view_as_complex(xf.reshape(nb * fi, b2, n_l, 2)).permute(2, 1, 0).contiguous()  # [m, beta, B*I]
+        xh = torch.bmm(self.w_analysis, torch.view_as_real(xf).reshape(n_l, b2, nb * fi * 2))  # [m, l, B*I*2]
+        xh = torch.view_as_complex(xh.reshape(n_l, n_l, nb * fi, 2)).transpose(0, 1).reshape(n_l, n_l * nb, fi)
         ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
-        ys = ys.reshape(fi, fo, n_l, 2 * n_l, 2).permute(2, 0, 3, 1, 4).contiguous()
-        ys = torch.view_as_complex(ys).reshape(n_l, fi, 2 * n_l * fo)  # [l, I, n*O]
-        z = torch.bmm(xh, ys)  # [l, m*B, n*O]
-        return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo) + self.bias
+        ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, 2 * n_l, 2)).permute(2, 0, 3, 1)
+        z = torch.bmm(xh, ys.reshape(n_l, fi, 2 * n_l * fo))  # [l, m*B, n*O]
+        z = _add_bias(z, self.bias, nb, fo)
+        return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo)
 
     def extra_repr(self) -> str:
         return f"{self.nfeature_in}, {self.nfeature_out}, b_in={self.b_in}, b_out={self.b_out}, grid={len(self.grid)}"
@@ -151,9 +174,19 @@ class SO3Convolution(nn.Module):
         self.scaling = 1.0 / math.sqrt(len(grid) * nfeature_in * (b_out**3.0) / (b_in**3.0))
 
         n_l = self.b_out
-        # Analysis: w_j d^l_{mp}(beta_j) as [(m >= 0, p slot), l, beta].
+        b2 = 2 * self.b_in
+        ang = np.arange(b2) * (np.pi / self.b_in)
+        # DFT over alpha for m = 0..L-1: rows (m, cos/sin); then over gamma for every p slot, combining
+        # X = sum_gamma (Yc - i Ys) e^{-i p gamma} into (re, im) interleaved columns.
+        e_a = np.stack([np.cos(np.outer(np.arange(n_l), ang)), np.sin(np.outer(np.arange(n_l), ang))], 1)
+        self.register_buffer("e_alpha", _buffer(e_a.reshape(2 * n_l, b2)), persistent=False)
+        pg = np.exp(-1j * np.outer(ang, _fft_slots(n_l)))  # [gamma, p]
+        pg[:, n_l] = 0.0
+        e_g = np.stack([_complex(pg), _complex(-1j * pg)], 0)  # [cos/sin, gamma, p, re/im]
+        self.register_buffer("e_gamma", _buffer(e_g.reshape(2 * b2, 4 * n_l)), persistent=False)
+        # Analysis over beta: w_j d^l_{mp}(beta_j) as [(m >= 0, p slot), l, beta].
         d = wigner_block(self.b_in, n_l) * quadrature_weights(self.b_in)[:, None, None, None]
-        w = _pack_mn(d, n_l).transpose(2, 3, 1, 0).reshape(n_l * 2 * n_l, n_l, 2 * self.b_in)
+        w = _pack_mn(d, n_l).transpose(2, 3, 1, 0).reshape(n_l * 2 * n_l, n_l, b2)
         self.register_buffer("w_analysis", _buffer(w), persistent=False)
         # conj(kernel spectrum) D^l_{np}(g) * scaling as [g, l, p slot, n slot, re/im] flattened.
         k = so3_kernel_matrix(n_l, grid, self.scaling)  # [g, l, n, p]
@@ -162,7 +195,7 @@ class SO3Convolution(nn.Module):
         kp = np.zeros((len(grid), n_l, 2 * n_l, 2 * n_l), dtype=complex)  # [g, l, p, n]
         kt = k.transpose(0, 1, 3, 2)[:, :, slots[valid] + n_l - 1][:, :, :, slots[valid] + n_l - 1]
         kp[:, :, valid[:, None] & valid[None, :]] = kt.reshape(len(grid), n_l, -1)
-        self.register_buffer("k_spectrum", _buffer(np.stack([kp.real, kp.imag], -1).reshape(len(grid), -1)), False)
+        self.register_buffer("k_spectrum", _buffer(_complex(kp).reshape(len(grid), -1)), persistent=False)
         self.register_buffer("d_synthesis", _buffer(_synthesis_matrix(self.b_out, n_l)), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -172,18 +205,17 @@ class SO3Convolution(nn.Module):
         n_l = self.b_out
         nb = x.shape[0]
         fi, fo = self.nfeature_in, self.nfeature_out
-        xf = torch.fft.rfftn(x, dim=(-1, -2))[..., :n_l, :]  # [B, I, beta, m >= 0, p]
-        if b2 > 2 * n_l:
-            xf = torch.cat([xf[..., :n_l], xf[..., b2 - n_l :]], dim=-1)
-        xr = torch.view_as_real(xf).permute(3, 4, 2, 0, 1, 5).reshape(n_l * 2 * n_l, b2, nb * fi * 2)
-        xh = torch.bmm(self.w_analysis, xr)  # [(m, p), l, B*I*2]
-        xh = xh.reshape(n_l, 2 * n_l, n_l, nb, fi, 2).permute(2, 0, 3, 1, 4, 5).contiguous()
-        xh = torch.view_as_complex(xh).reshape(n_l, n_l * nb, 2 * n_l * fi)  # [l, m*B, p*I]
+        y = torch.matmul(self.e_alpha, x.reshape(nb * fi * b2, b2, b2))  # [(B, I, beta), (m, cos/sin), gamma]
+        y = torch.mm(y.reshape(nb * fi * b2 * n_l, 2 * b2), self.e_gamma)  # [(B, I, beta, m), (p, re/im)]
+        xf = torch.view_as_complex(y.reshape(nb * fi, b2, n_l * 2 * n_l, 2)).permute(2, 1, 0).contiguous()
+        xh = torch.bmm(self.w_analysis, torch.view_as_real(xf).reshape(n_l * 2 * n_l, b2, nb * fi * 2))
+        xh = torch.view_as_complex(xh.reshape(n_l, 2 * n_l, n_l, nb, fi, 2)).permute(2, 0, 3, 1, 4)
+        xh = xh.reshape(n_l, n_l * nb, 2 * n_l * fi)  # [l, m*B, p*I]
         ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
-        ys = ys.reshape(fi, fo, n_l, 2 * n_l, 2 * n_l, 2).permute(2, 3, 0, 4, 1, 5).contiguous()
-        ys = torch.view_as_complex(ys).reshape(n_l, 2 * n_l * fi, 2 * n_l * fo)  # [l, p*I, n*O]
-        z = torch.bmm(xh, ys)  # [l, m*B, n*O]
-        return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo) + self.bias
+        ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, 2 * n_l, 2 * n_l, 2)).permute(2, 3, 0, 4, 1)
+        z = torch.bmm(xh, ys.reshape(n_l, 2 * n_l * fi, 2 * n_l * fo))  # [l, m*B, n*O]
+        z = _add_bias(z, self.bias, nb, fo)
+        return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo)
 
     def extra_repr(self) -> str:
         return f"{self.nfeature_in}, {self.nfeature_out}, b_in={self.b_in}, b_out={self.b_out}, grid={len(self.grid)}"

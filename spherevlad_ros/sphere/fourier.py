@@ -120,7 +120,10 @@ def s2_kernel_matrix(n_l: int, grid: Sequence[Sequence[float]], scale: float = 1
 
 
 def so3_kernel_matrix(n_l: int, grid: Sequence[Sequence[float]], scale: float = 1.0) -> np.ndarray:
-    """conj(s2cnn's so3_rft matrix): [len(grid), L, 2L-1, 2L-1] complex128, entry scale * D^l_{np}(alpha, beta, gamma)."""
+    """conj(s2cnn's so3_rft matrix): [len(grid), L, 2L-1, 2L-1] complex128, entry scale * D^l_{np}(a, b, c).
+
+    (a, b, c) = (alpha, beta, gamma) of each grid point; the convolution multiplies by this conjugate directly.
+    """
     g = np.asarray(grid, dtype=np.float64).reshape(-1, 3)
     d = wigner_d_dense(n_l, g[:, 0])  # [g, l, n, p]
     k = np.arange(-(n_l - 1), n_l)

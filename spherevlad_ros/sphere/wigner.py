@@ -79,14 +79,17 @@ def iter_wigner_d(l_max: int, beta: np.ndarray | float) -> Iterator[tuple[int, n
 def wigner_d_matrix(l: int, beta: float | np.ndarray) -> np.ndarray:
     """d^l(beta) as [2l+1, 2l+1] (scalar beta) or [len(beta), 2l+1, 2l+1], index [l + m, l + n]."""
     scalar = np.ndim(beta) == 0
-    d = np.empty(0)
-    for _, d in iter_wigner_d(l, beta):
+    out = np.empty(0)
+    for _, out in iter_wigner_d(l, beta):  # noqa: B007 - the last degree is the one asked for
         pass
-    return d[0] if scalar else d
+    return out[0] if scalar else out
 
 
 def wigner_d_dense(n_l: int, beta: np.ndarray) -> np.ndarray:
-    """All degrees l < n_l packed densely: out[k, l, m + n_l - 1, n + n_l - 1] = d^l_{mn}(beta[k]), 0 for |m|,|n| > l."""
+    """All degrees l < n_l packed densely: out[k, l, m + n_l - 1, n + n_l - 1] = d^l_{mn}(beta[k]).
+
+    Entries with |m| > l or |n| > l are zero.
+    """
     beta = np.atleast_1d(np.asarray(beta, dtype=np.float64))
     size = 2 * n_l - 1
     out = np.zeros((beta.size, n_l, size, size))

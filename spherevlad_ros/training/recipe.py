@@ -84,7 +84,10 @@ class Source:
 
 def sim_frames(spec: dict) -> Any:
     """The frames of the simulated drive a recipe entry describes (keys as `simulate_drive`'s arguments)."""
-    from spherevlad_ros.sim import simulate_drive
+    try:
+        from spherevlad_ros.sim import simulate_drive
+    except ImportError:  # older layout: not re-exported by the package
+        from spherevlad_ros.sim.simulation import simulate_drive
 
     return simulate_drive(**spec).frames
 

@@ -1,0 +1,51 @@
+# The default-model recipe: `make model` (= spherevlad train-default --config config/default_model.yaml).
+# Trains SphereVLAD++ and SphereVLAD from scratch on CPU, evaluates them on held-out drives, and writes
+# spherevlad_ros/models/<name>.pt (+ <name>.json). Relative paths are resolved from the repository root.
+# Interrupted runs resume from runs/default_model/<name>/last.pt (delete it, or pass --restart, to start over).
+seed: 0
+models: [spherevlad++, spherevlad]
+
+projection: {bandwidth: 32, radius: 50.0, normalisation: official}   # the official network size and projection
+submap: {spacing: 3.0, window: 20.0, radius: 50.0, voxel_size: 0.4, max_scans: 40}
+
+data:
+  # Simulated drives: three town presets x four sensors, same- and reverse-direction revisits.
+  # scan_spacing 2 m keeps every 2nd metre's sweep: 10 sweeps per 20 m submap, halving the rendering time;
+  # a 64 x 64 panorama (5.6 deg pixels) of the voxelised submap hardly changes with denser sweeps.
+  sim:
+    - {preset: urban, sensor: hdl64, seed: 1, length: 500, revisit: both, scan_spacing: 2.0}
+    - {preset: suburban, sensor: vlp16, seed: 2, length: 500, revisit: both, scan_spacing: 2.0}
+    - {preset: campus, sensor: os1_64, seed: 3, length: 500, revisit: both, scan_spacing: 2.0}
+    - {preset: urban, sensor: os1_128, seed: 4, length: 500, revisit: both, scan_spacing: 2.0}
+    - {preset: suburban, sensor: hdl64, seed: 5, length: 500, revisit: both, scan_spacing: 2.0}
+    - {preset: campus, sensor: vlp16, seed: 6, length: 500, revisit: both, scan_spacing: 2.0}
+  # Real KITTI scans (skipped with a warning when ../shared is absent): sequences 00-02 for training; 03-05
+  # stay held out for the evaluation. Each sequence gives its accumulated submaps plus every single scan;
+  # a place seen once gets its positives from yaw / translation augmentation of itself.
+  kitti: {root: ../shared/data/kitti_mini/sequences, sequences: ["00", "01", "02"], scans: true}
+  reproject_max_points: 20000
+
+tuples: {positive_radius: 8.0, negative_radius: 16.0, num_positives: 2, num_negatives: 18}
+augment: {roll: true, reproject_probability: 0.15, max_translation: 1.0}
+
+train:
+  lr: 1.0e-4
+  lr_step: 100000
+  lr_gamma: 0.5
+  batch_tuples: 4
+  epochs: 1000
+  max_time_s: 2700
+  reduction: max
+  mining: cached
+  cache_refresh: 150
+  threads: 1
+  checkpoint_every: 25
+  log_every: 25
+
+# Monitor only (not used for model selection): a held-out drive checked during training.
+validation:
+  every: 150
+  sim:
+    - {preset: urban, sensor: vlp16, seed: 201, length: 400, revisit: both, scan_spacing: 2.0}
+
+output: {dir: spherevlad_ros/models, checkpoint_dir: runs/default_model, cache_dir: cache/submaps}

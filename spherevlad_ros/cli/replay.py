@@ -1,0 +1,109 @@
+"""`spherevlad replay BAG --topic /points`: run the place-recognition pipeline over a rosbag."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "replay",
+        help="replay a rosbag2 (MCAP/sqlite3) or ROS 1 bag through the pipeline",
+        description="Replay a bag through the pipeline; write closures (CSV/JSON), and with ground truth report "
+        "loop-closure precision/recall, ATE before/after a pose graph, and a PNG of the trajectory.",
+    )
+    p.add_argument("bag", type=Path, help="bag directory (rosbag2) or .bag file (ROS 1)")
+    p.add_argument("--topic", default="/points", help="sensor_msgs/PointCloud2 topic (default /points)")
+    p.add_argument("--poses", default=None, help="ground truth: TUM/KITTI pose file or a nav_msgs/Odometry topic")
+    p.add_argument("--database", type=Path, default=None, help="prior database directory to load first")
+    p.add_argument("--localisation", action="store_true", help="match against --database without adding to it")
+    p.add_argument("--out", type=Path, default=Path("replay_out"), help="output directory (default replay_out)")
+    p.add_argument("--rate", type=float, default=None, help="real-time factor (default: as fast as possible)")
+    p.add_argument("--config", type=Path, default=None, help="pipeline parameters, YAML or JSON (nested or dotted)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one parameter")
+    p.add_argument("--gt-radius", type=float, default=8.0, help="metres within which a closure counts as correct")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def load_config(path: Path | None, overrides: list[str]):
+    """PipelineConfig from an optional YAML/JSON file plus KEY=VALUE overrides."""
+    from spherevlad_ros.pipeline.config import PipelineConfig
+
+    data: dict = {}
+    if path is not None:
+        text = path.read_text()
+        if path.suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text) or {}
+        else:
+            data = json.loads(text)
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+        data[key.strip()] = value.strip()
+    return PipelineConfig.from_dict(data)
+
+
+def run(args: argparse.Namespace) -> int:
+    from spherevlad_ros.errors import SphereVladError
+    from spherevlad_ros.pipeline.replay import replay
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.rate is not None and not args.rate > 0:
+        print("error: --rate must be > 0", file=sys.stderr)
+        return 2
+    try:
+        config = load_config(args.config, args.set)
+        result = replay(
+            args.bag,
+            args.topic,
+            config,
+            poses=args.poses,
+            database=args.database,
+            localisation_only=args.localisation,
+            out=args.out,
+            rate=args.rate,
+            progress=not args.no_progress,
+            gt_radius=args.gt_radius,
+        )
+    except (SphereVladError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print_summary(result)
+    return 0
+
+
+def print_summary(result) -> None:
+    """Human-readable summary of a ReplayResult."""
+    st = result.stats
+    print(
+        f"{result.scans} scans in {result.wall_s:.1f} s ({result.unreadable} unreadable, "
+        f"{st['frames_dropped']} rejected), {st['submaps']} submaps, {len(result.candidates)} loop closures"
+    )
+    if not st.get("model_trained", 1):
+        print("WARNING: the model is UNTRAINED (no shipped model file): closures are not meaningful")
+    for c in result.candidates:
+        print(
+            f"  closure {c.query_id:4d} -> {c.match_id:4d}  t=[{c.query_stamp:.3f}, {c.match_stamp:.3f}]  "
+            f"desc {c.descriptor_distance:.3f}  fitness {c.fitness:.2f}  rmse {c.rmse:.2f} m"
+        )
+    if result.evaluation:
+        ev = result.evaluation
+        print(
+            f"precision {ev['precision']:.3f} ({ev['true_positives']}/{ev['true_positives'] + ev['false_positives']}), "
+            f"recall {ev['recall']:.3f} of {ev['positives']} revisited submaps (within {ev['radius_m']:g} m)"
+        )
+    if result.ate:
+        print(f"ATE odometry {result.ate['ate_before_m']:.3f} m -> pose graph {result.ate['ate_after_m']:.3f} m")
+    warnings = {k: v for k, v in st.items() if k.startswith("warnings.")}
+    if warnings:
+        print("warnings: " + ", ".join(f"{k[9:]}={v}" for k, v in warnings.items()))
+    for f in result.files:
+        print(f"wrote {f}")
