@@ -330,8 +330,8 @@ class FolderDataset(_ListDataset):
 class BagDataset:
     """PointCloud2 messages of one topic of a rosbag, with LiDAR poses from `poses`:
 
-    - a topic name of the bag (nav_msgs/Odometry; its pose, times `extrinsic` T_child_lidar, interpolated at
-      each cloud's header stamp),
+    - a topic name of the bag (nav_msgs/Odometry, or geometry_msgs/PoseStamped / PoseWithCovarianceStamped; its
+      pose, times `extrinsic` T_child_lidar, interpolated at each cloud's header stamp),
     - a pose file path (KITTI or TUM format; TUM interpolated at the header stamps, KITTI paired by order),
     - "kiss-icp" (the default): KISS-ICP odometry run on the fly (the pipeline's guarded wrapper); frames it
       cannot register are skipped and counted in `.skipped`.
@@ -400,17 +400,27 @@ class BagDataset:
         from spherevlad_ros.pointcloud import stamp_to_sec
 
         stamps, t, q = [], [], []
+        bad = 0
         conns = [c for c in reader.connections if c.topic == topic]
         for conn, _, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
-            pose = getattr(getattr(msg, "pose", None), "pose", None)
-            if pose is None:
-                raise DatasetError(f"topic {topic} ({conn.msgtype}) is not nav_msgs/Odometry")
+            # nav_msgs/Odometry and PoseWithCovarianceStamped nest pose.pose; PoseStamped has pose directly.
+            pose = getattr(msg, "pose", None)
+            pose = getattr(pose, "pose", pose)
+            if pose is None or not hasattr(pose, "position") or not hasattr(msg, "header"):
+                raise DatasetError(f"topic {topic} ({conn.msgtype}) carries no stamped pose")
+            tq = [pose.position.x, pose.position.y, pose.position.z]
+            tq += [pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w]
+            if not np.all(np.isfinite(tq)) or np.linalg.norm(tq[3:]) < 1e-9:
+                bad += 1
+                continue
             stamps.append(stamp_to_sec(msg.header.stamp))
-            t.append([pose.position.x, pose.position.y, pose.position.z])
-            q.append([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w])
+            t.append(tq[:3])
+            q.append(tq[3:])
+        if bad:
+            LOG.warning("pose topic %s: %d messages with non-finite or zero-quaternion poses ignored", topic, bad)
         if not stamps:
-            raise DatasetError(f"odometry topic {topic} is empty")
+            raise DatasetError(f"pose topic {topic} holds no usable pose")
         order = np.argsort(stamps, kind="stable")
         st = np.asarray(stamps)[order]
         keep = np.r_[True, np.diff(st) > 0]

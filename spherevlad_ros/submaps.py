@@ -81,6 +81,22 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return out
 
 
+def thin_scan(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """One point per voxel of a single scan, float32 (N, 3): the per-scan step of the submap builder.
+
+    This runs for every scan in the live callback, so it uses KISS-ICP's C++ voxel filter (first point of each
+    voxel, about twice as fast as `voxel_downsample` on a 120k-point scan) when kiss-icp is installed; the
+    submap itself is then averaged per voxel by `voxel_downsample`.
+    """
+    try:
+        from kiss_icp.voxelization import voxel_down_sample
+    except ImportError:  # kiss-icp is a dependency of the pipeline, not of the offline tools
+        return voxel_downsample(points[:, :3], voxel_size)
+    if len(points) == 0:
+        return np.zeros((0, 3), np.float32)
+    return np.asarray(voxel_down_sample(np.asarray(points[:, :3], np.float64), voxel_size), dtype=np.float32)
+
+
 def crop_radius(points: np.ndarray, radius: float) -> np.ndarray:
     """Points within `radius` metres (3-D distance) of the origin."""
     if radius <= 0:
@@ -266,7 +282,7 @@ class SubmapBuilder:
         # A point further than radius + window/2 from its sensor can never fall inside a submap's radius.
         xyz = crop_radius(xyz, self.config.radius + self.config.window / 2.0)
         if self.config.voxel_size > 0:
-            xyz = voxel_downsample(xyz, self.config.voxel_size)
+            xyz = thin_scan(xyz, self.config.voxel_size)
         return xyz
 
     def _prune(self) -> None:

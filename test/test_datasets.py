@@ -280,3 +280,42 @@ def test_bag_with_kiss_icp_on_the_fly(tmp_path):
     frames = list(ds)
     assert len(frames) + ds.skipped == 8 and len(frames) >= 7
     np.testing.assert_allclose(frames[-1].pose[:3, 3], [0.5 * 7, 0, 0], atol=0.2)
+
+
+def test_ros1_bag_with_pose_file(tmp_path):
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    T = ts.types
+    stamps = [5.0, 5.1, 5.2]
+    with Writer(tmp_path / "drive.bag") as writer:
+        conn = writer.add_connection("/velodyne_points", "sensor_msgs/msg/PointCloud2", typestore=ts)
+        for i, stamp in enumerate(stamps):
+            xyz = scan(i)[:, :3]
+            data = np.c_[xyz, np.full(len(xyz), 7.0, np.float32)].astype("<f4")
+            fields = [
+                T["sensor_msgs/msg/PointField"](name=n, offset=4 * k, datatype=7, count=1)
+                for k, n in enumerate(("x", "y", "z", "intensity"))
+            ]
+            msg = T["sensor_msgs/msg/PointCloud2"](
+                header=T["std_msgs/msg/Header"](
+                    seq=i,
+                    stamp=T["builtin_interfaces/msg/Time"](sec=int(stamp), nanosec=round(stamp % 1 * 1e9)),
+                    frame_id="velodyne",
+                ),
+                height=1,
+                width=len(xyz),
+                fields=fields,
+                is_bigendian=False,
+                point_step=16,
+                row_step=16 * len(xyz),
+                data=np.frombuffer(data.tobytes(), np.uint8),
+                is_dense=True,
+            )
+            writer.write(conn, int(stamp * 1e9), ts.serialize_ros1(msg, "sensor_msgs/msg/PointCloud2"))
+    (tmp_path / "gt.txt").write_text("\n".join(f"{s} {3.0 * i} 0 0 0 0 0 1" for i, s in enumerate(stamps)))
+    frames = list(BagDataset(tmp_path / "drive.bag", "/velodyne_points", poses=tmp_path / "gt.txt"))
+    assert [f.pose[0, 3] for f in frames] == pytest.approx([0.0, 3.0, 6.0])
+    np.testing.assert_allclose(frames[1].points[:, :3], scan(1)[:, :3])
+    assert np.all(frames[2].points[:, 3] == 7.0)

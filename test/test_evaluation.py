@@ -312,3 +312,23 @@ def test_render_source_moves_the_scans_and_frames_the_query(monkeypatch):
     d, _ = cKDTree(world).query(world_pts)
     assert np.median(d) < 0.5 and len(query) > 500
     assert np.linalg.norm(query, axis=1).max() <= 30.0 + 1e-3
+
+
+def test_plots_including_cluster_histogram(tmp_path):
+    import torch
+
+    from spherevlad_ros.evaluation.plots import plot_all
+    from spherevlad_ros.model.snr import assignment_statistics
+
+    recall = {"recall_at_1": 0.5, "recall_1pct": 0.6, "recall": [0.5 + 0.02 * i for i in range(25)], "queries": 10}
+    snr = assignment_statistics(torch.softmax(torch.randn(2, 8, 50), dim=1))
+    report = {
+        "descriptors": {
+            "a": {"sets": {"perturbed": recall, "sweep_0": recall}, "recall_at_1_vs_yaw": {"0": 0.5, "180": 0.4}},
+            "b": {"sets": {"perturbed": recall}, "_snr_report": snr},
+        }
+    }
+    written = plot_all(report, tmp_path)
+    assert {p.name for p in written} == {"recall_at_n.png", "recall_vs_yaw.png", "cluster_assignment.png"}
+    assert all(p.stat().st_size > 1000 for p in written)
+    assert plot_all({"descriptors": {"a": {"sets": {}}}}, tmp_path / "empty") == []

@@ -18,7 +18,6 @@ from spherevlad_ros.model import (
     load_model,
 )
 
-
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 
 
@@ -65,7 +64,7 @@ def test_missing_default_model_is_a_clear_error():
 
 
 def test_identity_covers_weights_and_projection(model_path, tmp_path):
-    torch.manual_seed(1)
+    torch.manual_seed(2)  # the fixture's file holds seed 1
     net = build_model("spherevlad", 16)
     export_model(net, tmp_path / "r50.pt", name="spherevlad", projection=ProjectionConfig(16, 50.0))
     export_model(net, tmp_path / "r80.pt", name="spherevlad", projection=ProjectionConfig(16, 80.0))

@@ -9,7 +9,6 @@ import torch
 from spherevlad_ros.model import export_untrained_model, load_model
 from spherevlad_ros.model.snr import assignment_statistics, model_statistics, plot_assignment_histogram
 
-
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 
 

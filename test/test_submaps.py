@@ -207,3 +207,17 @@ def test_cache_content_fingerprint_without_dataset_identity(tmp_path):
     b = cache.get_or_build(moved, config, progress=False)
     assert len(list(tmp_path.iterdir())) == 2
     assert not np.array_equal(a[0].points, b[0].points)
+
+
+def test_thin_scan_keeps_one_original_point_per_voxel():
+    from spherevlad_ros.submaps import thin_scan
+
+    rng = np.random.default_rng(3)
+    cloud = rng.uniform(-10, 10, (4000, 3)).astype(np.float32)
+    thin = thin_scan(cloud, 2.0)
+    assert thin.dtype == np.float32 and thin.shape[1] == 3
+    assert len(thin) == len(np.unique(np.floor(cloud / 2.0), axis=0))
+    assert len(np.unique(np.floor(thin / 2.0), axis=0)) == len(thin)
+    originals = {tuple(p) for p in cloud.round(4)}
+    assert all(tuple(p) in originals for p in thin.round(4))
+    assert thin_scan(np.zeros((0, 3), np.float32), 1.0).shape == (0, 3)

@@ -83,8 +83,15 @@ def cmd_train_default(args: argparse.Namespace) -> int:
     """Train, evaluate and ship the default models described by the committed recipe."""
     from spherevlad_ros.training.default_model import train_default
 
-    summary = train_default(args.config, models=args.models, resume=not args.restart, log=_log,
-                            overrides=_overrides(args), evaluate=not args.no_eval)  # fmt: skip
+    summary = train_default(
+        args.config,
+        models=args.models,
+        resume=not args.restart,
+        log=_log,
+        overrides=_overrides(args),
+        evaluate=not args.no_eval,
+        train=not args.eval_only,
+    )
     _log(json.dumps(summary, indent=2))
     return 0
 
@@ -117,4 +124,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--device")
     d.add_argument("--restart", action="store_true", help="ignore existing checkpoints")
     d.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
+    d.add_argument("--eval-only", action="store_true", help="evaluate the model files already written")
     d.set_defaults(func=cmd_train_default)

@@ -293,6 +293,16 @@ def render_yaml(specs: tuple[ParamSpec, ...] | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def render_markdown(specs: tuple[ParamSpec, ...] | None = None) -> str:
+    """The parameter table of docs/node.md (between its BEGIN/END PARAMETERS markers; a test keeps it current)."""
+    rows = ["| parameter | type | default | allowed | description |", "| --- | --- | --- | --- | --- |"]
+    for spec in specs or all_params():
+        allowed = spec.constraints.replace("one of: ", "").replace("range ", "") or "any"
+        text = spec.description.replace("|", "\\|")
+        rows.append(f"| `{spec.name}` | {spec.type_name} | `{yaml_scalar(spec.default)}` | {allowed} | {text} |")
+    return "\n".join(rows) + "\n"
+
+
 def _wrap(text: str, width: int) -> list[str]:
     import textwrap
 
@@ -300,4 +310,6 @@ def _wrap(text: str, width: int) -> list[str]:
 
 
 if __name__ == "__main__":
-    print(render_yaml(), end="")
+    import sys
+
+    print(render_markdown() if "--markdown" in sys.argv else render_yaml(), end="")

@@ -170,6 +170,8 @@ class DriveStyle:
     stop_duration: tuple[float, float] = (1.0, 4.0)
     smoothing: float = 3.0
     """Gaussian smoothing of the path (m): rounds corners into turns."""
+    start_moving: bool = True
+    """Start at cruising speed (as KITTI sequences do) rather than from rest."""
 
 
 class Trajectory:
@@ -225,7 +227,8 @@ class Trajectory:
         # Speed profile: per-street cruising speed, curvature limit, stops, acceleration limits.
         cruise = rng.uniform(style.speed[0], style.speed[1], len(legs))[lid_s]
         v = np.minimum(cruise, np.sqrt(style.lateral_accel / np.maximum(curvature, 1e-6)))
-        v[0] = 0.0
+        if not style.start_moving:
+            v[0] = 0.0
         stop_idx, dwell = [], []
         for k in stops:
             idx = int(np.searchsorted(lid_s, k + 1)) - 1

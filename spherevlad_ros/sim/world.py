@@ -79,6 +79,7 @@ class TownPreset:
     park_tree_density: float
     terrain_amplitude: float
     ground: Material
+    ground_roughness: float = 0.025
 
 
 PRESETS: dict[str, TownPreset] = {
@@ -421,13 +422,18 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
         return bool(np.any(np.linalg.norm(open_c - pt, axis=1) < open_r))
 
     # --- terrain with road surface and raised sidewalks --------------------------------------------------------
-    cell = 2.0 if size <= 700 else 3.0
+    cell = 1.0 if size <= 700 else 2.0
     gxs = np.arange(-half, half + cell, cell)
     gx, gy = np.meshgrid(gxs, gxs)
     gz = terrain.height(gx, gy)
     d_road, idx = road_tree.query(np.stack([gx.ravel(), gy.ravel()], 1), k=1)
     excess = (d_road - sample_hw[idx]).reshape(gx.shape)
     gz = gz + np.where(excess > 0.0, 0.14, 0.0)  # sidewalks and verges sit at curb height
+    # Road camber (the crown drains to the curbs) and surface roughness fixed in the world: a perfectly smooth
+    # plane is not what real ground looks like, and it lets scan matching drift in height.
+    hw_grid = sample_hw[idx].reshape(gx.shape)
+    gz = gz + np.where(excess < 0.0, 0.015 * (hw_grid + excess), 0.0)
+    gz = gz + rng.normal(0.0, p.ground_roughness, gz.shape)
     cx = (gx[:-1, :-1] + gx[1:, 1:]) / 2
     cy = (gy[:-1, :-1] + gy[1:, 1:]) / 2
     dc, ic = road_tree.query(np.stack([cx.ravel(), cy.ravel()], 1), k=1)

@@ -1,22 +1,25 @@
 """S2 and SO(3) convolutions (spherical correlations) with s2cnn's semantics, in plain torch operations.
 
-Each layer is: real FFT over the azimuthal angles, a batched matmul with Wigner-d matrices over beta (forward
-transform), a batched complex matmul with the kernel's spectrum per degree l (s2cnn's s2_mm / so3_mm), a batched
-matmul back to beta (inverse transform) and an inverse real FFT. Everything constant (Wigner-d with quadrature
-weights, the kernel grid's spectra with the scaling) is precomputed in float64 and kept in non-persistent buffers,
-so the state_dict holds only `kernel` and `bias` exactly as s2cnn's, and the forward is autograd-, TorchScript- and
-torch.export-friendly, on any device, float32 or float64.
+Each layer is: a partial DFT over the azimuthal angles (only |m|, |p| < b_out are needed, so small matmuls beat a
+full FFT), a batched matmul with Wigner-d over beta (forward transform), a batched complex matmul with the kernel's
+spectrum per degree l (s2cnn's s2_mm / so3_mm), a batched matmul back to beta (inverse transform) and an inverse
+real FFT over (alpha, gamma). Everything constant (Wigner-d with quadrature weights, DFT matrices, the kernel grid's
+spectra with the scaling) is computed once in float64 numpy and kept in non-persistent buffers, so the state_dict
+holds only `kernel` and `bias` exactly as s2cnn's; the forward is autograd-, TorchScript- and torch.export-friendly,
+on any device, in float32 or float64 (casting a module to float64 rebuilds the buffers from the float64 constants).
 
 Packing: only degrees l < L = b_out are used. The output's alpha frequency m is kept for m >= 0 only (the output is
 real, so irfftn restores m < 0); the gamma frequency n (and the contracted p of SO(3) inputs) runs over 2L slots in
-FFT order 0..L-1, -L..-1 where the Nyquist slot -L has zero coefficients, which makes the packed layout match the
-FFT grids without any scatter.
+FFT order 0..L-1, -L..-1 whose Nyquist slot -L has zero coefficients, so the packed layout is the FFT grid itself.
+Complex constants are stored as real tensors with a trailing (re, im) axis and viewed as complex in forward, because
+nn.Module.to(dtype) would drop the imaginary part of complex buffers.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -25,7 +28,7 @@ from torch import nn
 from .fourier import s2_kernel_matrix, so3_kernel_matrix, wigner_block
 from .grids import check_bandwidth, quadrature_weights
 
-_W_CACHE: dict[tuple, np.ndarray] = {}
+Constants = dict[str, np.ndarray]
 
 
 def _fft_slots(n_l: int) -> np.ndarray:
@@ -34,7 +37,7 @@ def _fft_slots(n_l: int) -> np.ndarray:
 
 
 def _pack_mn(dense: np.ndarray, n_l: int) -> np.ndarray:
-    """From dense [..., L, 2L-1 (m), 2L-1 (n)] to [..., L (m >= 0), 2L (n slots)], zero in the Nyquist slot."""
+    """From dense [..., 2L-1 (m), 2L-1 (n)] to [..., L (m >= 0), 2L (n slots)], zero in the Nyquist slot."""
     out = np.zeros((*dense.shape[:-2], n_l, 2 * n_l), dtype=dense.dtype)
     slots = _fft_slots(n_l)
     valid = slots > -n_l
@@ -42,20 +45,70 @@ def _pack_mn(dense: np.ndarray, n_l: int) -> np.ndarray:
     return out
 
 
-def _synthesis_matrix(b_out: int, n_l: int) -> np.ndarray:
-    """(2l + 1) d^l_{mn}(beta_j) as [(m >= 0, n slot), l, beta, 2] in complex layout (imaginary part 0)."""
-    d = wigner_block(b_out, n_l) * (2 * np.arange(n_l) + 1)[None, :, None, None]  # [j, l, m, n]
-    packed = _pack_mn(d, n_l).transpose(2, 3, 1, 0).reshape(n_l * 2 * n_l, n_l, 2 * b_out)
-    return np.stack([packed, np.zeros_like(packed)], -1)
-
-
-def _buffer(a: np.ndarray) -> torch.Tensor:
-    return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.get_default_dtype())
-
-
 def _complex(a: np.ndarray) -> np.ndarray:
     """Complex array as a real array with a trailing (re, im) axis, the layout torch.view_as_complex reads."""
-    return np.stack([a.real, a.imag], -1)
+    return np.stack([np.real(a), np.imag(a)], -1)
+
+
+def _synthesis_matrix(b_out: int, n_l: int) -> np.ndarray:
+    """(2l + 1) d^l_{mn}(beta_j) as [(m >= 0, n slot), l, beta] in complex layout (imaginary part 0)."""
+    d = wigner_block(b_out, n_l) * (2 * np.arange(n_l) + 1)[None, :, None, None]  # [j, l, m, n]
+    return _complex(_pack_mn(d, n_l).transpose(2, 3, 1, 0).reshape(n_l * 2 * n_l, n_l, 2 * b_out))
+
+
+@lru_cache(maxsize=32)
+def _s2_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Constants:
+    n_l = b_out
+    alpha = np.arange(2 * b_in) * (np.pi / b_in)
+    # DFT over alpha for m = 0..L-1 with (re, im) interleaved columns.
+    e_alpha = _complex(np.exp(-1j * np.outer(alpha, np.arange(n_l)))).reshape(2 * b_in, 2 * n_l)
+    # Forward transform over beta: 2 b_in w_j d^l_{m0}(beta_j) as [m >= 0, l, beta].
+    d = wigner_block(b_in, n_l)[:, :, n_l - 1 :, n_l - 1]
+    w = (d * (quadrature_weights(b_in) * 2 * b_in)[:, None, None]).transpose(2, 1, 0)
+    # conj(kernel spectrum) per grid point, scaling included: [g, (l, n slot, re/im)].
+    k = s2_kernel_matrix(n_l, grid, scaling)  # [g, l, n]
+    slots = _fft_slots(n_l)
+    valid = slots > -n_l
+    kp = np.zeros((len(grid), n_l, 2 * n_l), dtype=complex)
+    kp[:, :, valid] = k[:, :, slots[valid] + n_l - 1]
+    return {
+        "e_alpha": e_alpha,
+        "w_analysis": w,
+        "k_spectrum": _complex(kp).reshape(len(grid), -1),
+        "d_synthesis": _synthesis_matrix(b_out, n_l),
+    }
+
+
+@lru_cache(maxsize=32)
+def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Constants:
+    n_l = b_out
+    b2 = 2 * b_in
+    ang = np.arange(b2) * (np.pi / b_in)
+    # DFT over alpha for m = 0..L-1 as rows (m, cos/sin); then over gamma for every p slot, combining
+    # X = sum_gamma (Yc - i Ys) e^{-i p gamma} into (re, im) interleaved columns.
+    m = np.arange(n_l)
+    e_alpha = np.stack([np.cos(np.outer(m, ang)), np.sin(np.outer(m, ang))], 1).reshape(2 * n_l, b2)
+    pg = np.exp(-1j * np.outer(ang, _fft_slots(n_l)))  # [gamma, p]
+    pg[:, n_l] = 0.0
+    e_gamma = np.stack([_complex(pg), _complex(-1j * pg)], 0).reshape(2 * b2, 4 * n_l)
+    # Forward transform over beta: w_j d^l_{mp}(beta_j) as [(m >= 0, p slot), l, beta].
+    d = wigner_block(b_in, n_l) * quadrature_weights(b_in)[:, None, None, None]
+    w = _pack_mn(d, n_l).transpose(2, 3, 1, 0).reshape(n_l * 2 * n_l, n_l, b2)
+    # conj(kernel spectrum) = scaling * D^l_{np}(g) as [g, (l, p slot, n slot, re/im)].
+    k = so3_kernel_matrix(n_l, grid, scaling).transpose(0, 1, 3, 2)  # [g, l, p, n]
+    slots = _fft_slots(n_l)
+    valid = slots > -n_l
+    kp = np.zeros((len(grid), n_l, 2 * n_l, 2 * n_l), dtype=complex)
+    kp[:, :, np.ix_(valid, valid)[0], np.ix_(valid, valid)[1]] = k[:, :, slots[valid] + n_l - 1][
+        :, :, :, slots[valid] + n_l - 1
+    ]
+    return {
+        "e_alpha": e_alpha,
+        "e_gamma": e_gamma,
+        "w_analysis": w,
+        "k_spectrum": _complex(kp).reshape(len(grid), -1),
+        "d_synthesis": _synthesis_matrix(b_out, n_l),
+    }
 
 
 def _so3_synthesis(z: torch.Tensor, d_syn: torch.Tensor, n_l: int, batch: int, nf: int) -> torch.Tensor:
@@ -69,26 +122,29 @@ def _so3_synthesis(z: torch.Tensor, d_syn: torch.Tensor, n_l: int, batch: int, n
 
 
 def _add_bias(z: torch.Tensor, bias: torch.Tensor, batch: int, nf: int) -> torch.Tensor:
-    """Add bias [1, F, 1, 1, 1] to the signal through its (l, m, n) = (0, 0, 0) coefficient, as d^0 = 1.
+    """Add bias [1, F, 1, 1, 1] to the signal through its (l, m, n) = (0, 0, 0) coefficient (d^0 = 1).
 
     z [l, m*B, n*F] is a fresh matmul output, so updating it in place is safe for autograd and saves a full pass
-    over the (much larger) output.
+    over the much larger output.
     """
     b = bias.reshape(1, nf)
     z[0, :batch, :nf] += torch.complex(b, torch.zeros_like(b)).to(z.dtype)
     return z
 
 
-class S2Convolution(nn.Module):
-    """Spherical correlation of [B, nfeature_in, 2b_in, 2b_in] signals on S2 with kernels on `grid`.
+class _SphericalConvolution(nn.Module):
+    """Shared parameters, argument checks and float64-exact constant buffers of the two layers."""
 
-    Returns [B, nfeature_out, 2b_out, 2b_out, 2b_out] on the SO(3) grid (beta, alpha, gamma), as s2cnn's
-    S2Convolution, with the same parameters (`kernel` [in, out, len(grid)] ~ U(-1, 1), `bias` [1, out, 1, 1, 1])
-    and scaling 1 / sqrt(len(grid) * nfeature_in * b_out^4 / b_in^2).
-    """
+    _grid_arity = 0
 
     def __init__(
-        self, nfeature_in: int, nfeature_out: int, b_in: int, b_out: int, grid: Sequence[Sequence[float]]
+        self,
+        nfeature_in: int,
+        nfeature_out: int,
+        b_in: int,
+        b_out: int,
+        grid: Sequence[Sequence[float]],
+        scaling: Callable[[int], float],
     ) -> None:
         super().__init__()
         self.nfeature_in = check_bandwidth(nfeature_in, "nfeature_in")
@@ -98,40 +154,62 @@ class S2Convolution(nn.Module):
         if self.b_out > self.b_in:
             raise ValueError(f"b_out={b_out} must not exceed b_in={b_in}")
         grid = tuple(tuple(float(v) for v in g) for g in grid)
-        if not grid or any(len(g) != 2 for g in grid):
-            raise ValueError("grid must be a non-empty sequence of (beta, alpha) pairs")
+        if not grid or any(len(g) != self._grid_arity for g in grid):
+            names = "(beta, alpha) pairs" if self._grid_arity == 2 else "(beta, alpha, gamma) triples"
+            raise ValueError(f"grid must be a non-empty sequence of {names}")
         self.grid = grid
         self.kernel = nn.Parameter(torch.empty(nfeature_in, nfeature_out, len(grid)).uniform_(-1, 1))
         self.bias = nn.Parameter(torch.zeros(1, nfeature_out, 1, 1, 1))
-        self.scaling = 1.0 / math.sqrt(len(grid) * nfeature_in * (b_out**4.0) / (b_in**2.0))
+        self.scaling = scaling(len(grid))
+        for name, value in self._constants().items():
+            self.register_buffer(name, torch.as_tensor(value, dtype=torch.get_default_dtype()), persistent=False)
 
-        n_l = self.b_out
-        # DFT over alpha for m = 0..L-1 as a real matmul with (re, im) interleaved columns.
-        alpha = np.arange(2 * self.b_in) * (np.pi / self.b_in)
-        self.register_buffer(
-            "e_alpha",
-            _buffer(_complex(np.exp(-1j * np.outer(alpha, np.arange(n_l)))).reshape(2 * self.b_in, -1)),
-            persistent=False,
+    def _constants(self) -> Constants:
+        raise NotImplementedError
+
+    def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True) -> _SphericalConvolution:
+        # Casting float32 buffers up to float64 would keep float32 accuracy: rebuild them from the constants.
+        super()._apply(fn, recurse)
+        for name, value in self._constants().items():
+            buf = getattr(self, name)
+            if buf.dtype == torch.float64:
+                setattr(self, name, torch.as_tensor(value, dtype=torch.float64, device=buf.device))
+        return self
+
+    def extra_repr(self) -> str:
+        return f"{self.nfeature_in}, {self.nfeature_out}, b_in={self.b_in}, b_out={self.b_out}, grid={len(self.grid)}"
+
+
+class S2Convolution(_SphericalConvolution):
+    """Spherical correlation of [B, nfeature_in, 2b_in, 2b_in] signals on S2 with kernels on `grid`.
+
+    Returns [B, nfeature_out, 2b_out, 2b_out, 2b_out] on the SO(3) grid (beta, alpha, gamma), as s2cnn's
+    S2Convolution, with the same parameters (`kernel` [in, out, len(grid)] ~ U(-1, 1), `bias` [1, out, 1, 1, 1])
+    and scaling 1 / sqrt(len(grid) * nfeature_in * b_out^4 / b_in^2). `grid` holds (beta, alpha) pairs.
+    """
+
+    _grid_arity = 2
+
+    def __init__(
+        self, nfeature_in: int, nfeature_out: int, b_in: int, b_out: int, grid: Sequence[Sequence[float]]
+    ) -> None:
+        super().__init__(
+            nfeature_in,
+            nfeature_out,
+            b_in,
+            b_out,
+            grid,
+            lambda n: 1.0 / math.sqrt(n * nfeature_in * (b_out**4.0) / (b_in**2.0)),
         )
-        # Analysis over beta: 2 b_in w_j d^l_{m0}(beta_j) as [m >= 0, l, beta].
-        d = wigner_block(self.b_in, n_l)[:, :, n_l - 1 :, n_l - 1]  # [j, l, m >= 0]
-        w = d * (quadrature_weights(self.b_in) * 2 * self.b_in)[:, None, None]
-        self.register_buffer("w_analysis", _buffer(w.transpose(2, 1, 0)), persistent=False)
-        # conj(kernel spectrum) per grid point, scaling included: [g, l, n slot, re/im] flattened.
-        k = s2_kernel_matrix(n_l, grid, self.scaling)  # [g, l, n]
-        kp = np.zeros((len(grid), n_l, 2 * n_l), dtype=complex)
-        slots = _fft_slots(n_l)
-        kp[:, :, slots > -n_l] = k[:, :, slots[slots > -n_l] + n_l - 1]
-        self.register_buffer("k_spectrum", _buffer(_complex(kp).reshape(len(grid), -1)), persistent=False)
-        self.register_buffer("d_synthesis", _buffer(_synthesis_matrix(self.b_out, n_l)), persistent=False)
+
+    def _constants(self) -> Constants:
+        return _s2_constants(self.b_in, self.b_out, self.grid, self.scaling)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dim() != 4 or x.shape[1] != self.nfeature_in or x.shape[2] != 2 * self.b_in or x.shape[3] != 2 * self.b_in:
-            raise ValueError(
-                f"S2Convolution expects [B, {self.nfeature_in}, {2 * self.b_in}, {2 * self.b_in}], got {list(x.shape)}"
-            )
-        n_l = self.b_out
         b2 = 2 * self.b_in
+        if x.dim() != 4 or x.shape[1] != self.nfeature_in or x.shape[2] != b2 or x.shape[3] != b2:
+            raise ValueError(f"S2Convolution expects [B, {self.nfeature_in}, {b2}, {b2}], got {list(x.shape)}")
+        n_l = self.b_out
         nb = x.shape[0]
         fi, fo = self.nfeature_in, self.nfeature_out
         xf = torch.mm(x.reshape(nb * fi * b2, b2), self.e_alpha)  # [(B, I, beta), (m, re/im)]
@@ -144,59 +222,30 @@ class S2Convolution(nn.Module):
         z = _add_bias(z, self.bias, nb, fo)
         return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo)
 
-    def extra_repr(self) -> str:
-        return f"{self.nfeature_in}, {self.nfeature_out}, b_in={self.b_in}, b_out={self.b_out}, grid={len(self.grid)}"
 
-
-class SO3Convolution(nn.Module):
+class SO3Convolution(_SphericalConvolution):
     """Group correlation of [B, nfeature_in, 2b_in, 2b_in, 2b_in] signals on SO(3) with kernels on `grid`.
 
     Returns [B, nfeature_out, 2b_out, 2b_out, 2b_out], as s2cnn's SO3Convolution, with the same parameters and
-    scaling 1 / sqrt(len(grid) * nfeature_in * b_out^3 / b_in^3).
+    scaling 1 / sqrt(len(grid) * nfeature_in * b_out^3 / b_in^3). `grid` holds (beta, alpha, gamma) triples.
     """
+
+    _grid_arity = 3
 
     def __init__(
         self, nfeature_in: int, nfeature_out: int, b_in: int, b_out: int, grid: Sequence[Sequence[float]]
     ) -> None:
-        super().__init__()
-        self.nfeature_in = check_bandwidth(nfeature_in, "nfeature_in")
-        self.nfeature_out = check_bandwidth(nfeature_out, "nfeature_out")
-        self.b_in = check_bandwidth(b_in, "b_in")
-        self.b_out = check_bandwidth(b_out, "b_out")
-        if self.b_out > self.b_in:
-            raise ValueError(f"b_out={b_out} must not exceed b_in={b_in}")
-        grid = tuple(tuple(float(v) for v in g) for g in grid)
-        if not grid or any(len(g) != 3 for g in grid):
-            raise ValueError("grid must be a non-empty sequence of (beta, alpha, gamma) triples")
-        self.grid = grid
-        self.kernel = nn.Parameter(torch.empty(nfeature_in, nfeature_out, len(grid)).uniform_(-1, 1))
-        self.bias = nn.Parameter(torch.zeros(1, nfeature_out, 1, 1, 1))
-        self.scaling = 1.0 / math.sqrt(len(grid) * nfeature_in * (b_out**3.0) / (b_in**3.0))
+        super().__init__(
+            nfeature_in,
+            nfeature_out,
+            b_in,
+            b_out,
+            grid,
+            lambda n: 1.0 / math.sqrt(n * nfeature_in * (b_out**3.0) / (b_in**3.0)),
+        )
 
-        n_l = self.b_out
-        b2 = 2 * self.b_in
-        ang = np.arange(b2) * (np.pi / self.b_in)
-        # DFT over alpha for m = 0..L-1: rows (m, cos/sin); then over gamma for every p slot, combining
-        # X = sum_gamma (Yc - i Ys) e^{-i p gamma} into (re, im) interleaved columns.
-        e_a = np.stack([np.cos(np.outer(np.arange(n_l), ang)), np.sin(np.outer(np.arange(n_l), ang))], 1)
-        self.register_buffer("e_alpha", _buffer(e_a.reshape(2 * n_l, b2)), persistent=False)
-        pg = np.exp(-1j * np.outer(ang, _fft_slots(n_l)))  # [gamma, p]
-        pg[:, n_l] = 0.0
-        e_g = np.stack([_complex(pg), _complex(-1j * pg)], 0)  # [cos/sin, gamma, p, re/im]
-        self.register_buffer("e_gamma", _buffer(e_g.reshape(2 * b2, 4 * n_l)), persistent=False)
-        # Analysis over beta: w_j d^l_{mp}(beta_j) as [(m >= 0, p slot), l, beta].
-        d = wigner_block(self.b_in, n_l) * quadrature_weights(self.b_in)[:, None, None, None]
-        w = _pack_mn(d, n_l).transpose(2, 3, 1, 0).reshape(n_l * 2 * n_l, n_l, b2)
-        self.register_buffer("w_analysis", _buffer(w), persistent=False)
-        # conj(kernel spectrum) D^l_{np}(g) * scaling as [g, l, p slot, n slot, re/im] flattened.
-        k = so3_kernel_matrix(n_l, grid, self.scaling)  # [g, l, n, p]
-        slots = _fft_slots(n_l)
-        valid = slots > -n_l
-        kp = np.zeros((len(grid), n_l, 2 * n_l, 2 * n_l), dtype=complex)  # [g, l, p, n]
-        kt = k.transpose(0, 1, 3, 2)[:, :, slots[valid] + n_l - 1][:, :, :, slots[valid] + n_l - 1]
-        kp[:, :, valid[:, None] & valid[None, :]] = kt.reshape(len(grid), n_l, -1)
-        self.register_buffer("k_spectrum", _buffer(_complex(kp).reshape(len(grid), -1)), persistent=False)
-        self.register_buffer("d_synthesis", _buffer(_synthesis_matrix(self.b_out, n_l)), persistent=False)
+    def _constants(self) -> Constants:
+        return _so3_constants(self.b_in, self.b_out, self.grid, self.scaling)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b2 = 2 * self.b_in
@@ -216,9 +265,6 @@ class SO3Convolution(nn.Module):
         z = torch.bmm(xh, ys.reshape(n_l, 2 * n_l * fi, 2 * n_l * fo))  # [l, m*B, n*O]
         z = _add_bias(z, self.bias, nb, fo)
         return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo)
-
-    def extra_repr(self) -> str:
-        return f"{self.nfeature_in}, {self.nfeature_out}, b_in={self.b_in}, b_out={self.b_out}, grid={len(self.grid)}"
 
 
 def so3_integrate(x: torch.Tensor) -> torch.Tensor:

@@ -38,57 +38,60 @@ def train_default(
     log: Callable[[str], None] = LOG.info,
     overrides: dict | None = None,
     evaluate: bool = True,
+    train: bool = True,
 ) -> dict:
-    """Run the recipe for each model; returns {name: {"path", "record", "metrics"}}."""
+    """Run the recipe for each model (train=False: evaluate the files already there); {name: {...}}."""
     import torch
 
-    from spherevlad_ros.model import export_model
+    from spherevlad_ros.model import export_model, load_model
 
     recipe = load_recipe(config)
     threads = recipe["train"].get("threads")
     if threads:
         torch.set_num_threads(int(threads))
-    t0 = time.time()
-    data = load_data(recipe, "data", log=log)
-    if data is None:
-        raise ValueError(f"{config}: the recipe yields no training submaps")
-    val = load_data(recipe, "validation", log=log)
-    log(f"data: {len(data)} training submaps, {0 if val is None else len(val)} validation ({time.time() - t0:.0f} s)")
     out_dir = Path(recipe["output"]["dir"])
+    names = models or recipe["models"]
     command = f"spherevlad train-default --config {config}"
-    summary: dict = {}
-    for name in models or recipe["models"]:
-        net, record = train_model(name, recipe, data, val, resume=resume, log=log, overrides=overrides)
-        path = out_dir / f"{name}.pt"
-        training = training_metadata(recipe, data, record, command)
-        export_model(net, path, name=name, projection=projection_of(recipe), training=training)
-        log(f"{name}: wrote {path}")
-        summary[name] = {"path": str(path), "record": record}
+    summary: dict = {name: {"path": str(out_dir / f"{name}.pt")} for name in names}
+    if train:
+        t0 = time.time()
+        data = load_data(recipe, "data", log=log)
+        if data is None:
+            raise ValueError(f"{config}: the recipe yields no training submaps")
+        val = load_data(recipe, "validation", log=log)
+        n_val = 0 if val is None else len(val)
+        log(f"data: {len(data)} training submaps, {n_val} validation ({time.time() - t0:.0f} s)")
+        for name in names:
+            net, record = train_model(name, recipe, data, val, resume=resume, log=log, overrides=overrides)
+            training = training_metadata(recipe, data, record, command)
+            export_model(net, summary[name]["path"], name=name, projection=projection_of(recipe), training=training)
+            log(f"{name}: wrote {summary[name]['path']}")
     if evaluate and recipe.get("evaluation"):
         from spherevlad_ros.training.report import evaluate_models
 
         metrics = evaluate_models(recipe, {n: Path(s["path"]) for n, s in summary.items()}, log=log)
+        reports = metrics.pop("reports", {})
+        write_json(out_dir / "evaluation_reports.json", reports)
         for name, s in summary.items():
-            s["metrics"] = metrics.get(name, {})
-        for name, s in summary.items():
-            # re-export with the metrics inside the metadata (same weights, so the same weights_sha256)
-            net_meta = training_metadata(recipe, data, s["record"], command)
-            net_meta["metrics"] = s["metrics"]
-            net_meta["metrics_all_models"] = metrics
-            from spherevlad_ros.model import load_model
-
             loaded = load_model(s["path"], device="cpu")
-            _reexport(loaded, Path(s["path"]), name, recipe, net_meta)
+            training = dict(loaded.metadata["training"])
+            training["metrics"] = metrics
+            _reexport(loaded, Path(s["path"]), name, recipe, training)
+            s["metrics"] = metrics
     for name, s in summary.items():
-        write_json(out_dir / f"{name}.json", {"model": name, "record": s["record"], "metrics": s.get("metrics", {})})
+        meta = load_model(s["path"], device="cpu").metadata
+        s["record"] = meta["training"].get("record", {})
+        metrics = meta["training"].get("metrics", {})
+        card = {"model": name, "weights_sha256": meta["weights_sha256"], "record": s["record"], "metrics": metrics}
+        write_json(out_dir / f"{name}.json", card)
     return summary
 
 
 def _reexport(loaded, path: Path, name: str, recipe: dict, training: dict) -> None:
-    """Re-export the weights of a loaded model file with new training metadata."""
+    """Re-export the weights of a loaded model file with new training metadata (same weights, same sha256)."""
     from spherevlad_ros.model import build_model, export_model
 
     net = build_model(name, projection_of(recipe).bandwidth)
-    state = {k.removeprefix("net."): v for k, v in loaded.module.state_dict().items() if k.startswith("net.")}
-    net.load_state_dict(state)
+    scripted = loaded.module.state_dict()
+    net.load_state_dict({k: scripted[f"net.{k}"] for k in net.state_dict()})
     export_model(net.eval(), path, name=name, projection=projection_of(recipe), training=training)

@@ -1,0 +1,154 @@
+"""Soak benchmark (not run in tests): place_node fed a simulated drive at real time for --minutes, memory over time.
+
+The drive (one lap of --length metres through a procedural town, revisiting itself) is rendered once and then
+replayed lap after lap with increasing stamps, best effort like a LiDAR driver, to an in-process place_node that
+runs the real pipeline. Every --sample seconds it prints resident memory, database size, clouds in / processed /
+dropped, stamp gaps, loop closures and warnings; at the end the memory growth split into the database's share
+and the rest (which should be flat).
+
+    .venv/bin/python bench/soak.py --minutes 30
+    .venv/bin/python bench/soak.py --minutes 5 --sensor hdl64 --backend scancontext --csv /tmp/soak.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import random
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(101, 200)))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def _parse() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--minutes", type=float, default=30.0, help="how long to run (default 30)")
+    p.add_argument("--sensor", default="vlp16", help="vlp16 | hdl64 | os1_64 | os1_128 (default vlp16)")
+    p.add_argument("--backend", default="spherevlad++", help="descriptor back end (default spherevlad++)")
+    p.add_argument("--length", type=float, default=400.0, help="metres of one lap of the drive (default 400)")
+    p.add_argument("--rate", type=float, default=1.0, help="replay speed, 1 = real time")
+    p.add_argument("--sample", type=float, default=10.0, help="seconds between samples (default 10)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--csv", type=Path, default=None, help="also write the samples here")
+    return p.parse_args()
+
+
+def main() -> int:
+    args = _parse()
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+
+    from spherevlad_ros.node.place_node import PlaceNode
+    from spherevlad_ros.pointcloud import make_cloud
+    from spherevlad_ros.sim.simulation import simulate_drive
+
+    t = time.perf_counter()
+    drive = simulate_drive("urban", args.sensor, seed=args.seed, length=args.length, revisit="both")
+    frames = drive.frames
+    period = float(np.median(np.diff(drive.stamps)))
+    lap = frames[-1].stamp - frames[0].stamp + period
+    print(
+        f"drive: {len(frames)} {args.sensor} clouds ({np.mean([len(f.points) for f in frames]):.0f} points), "
+        f"{drive.metadata['length_driven_m']:.0f} m, {lap:.1f} s a lap, rendered in {time.perf_counter() - t:.0f} s",
+        flush=True,
+    )
+
+    rclpy.init()
+    node = PlaceNode(parameter_overrides=[Parameter("descriptor.backend", value=args.backend)])
+    player = rclpy.create_node("soak_player")
+    pub = player.create_publisher(PointCloud2, "points", qos_profile_sensor_data)
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    executor.add_node(player)
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    spin.start()
+
+    stop = threading.Event()
+    published = [0]
+
+    def play() -> None:
+        start = time.monotonic()
+        k = 0
+        while not stop.is_set():
+            frame = frames[k % len(frames)]
+            stamp = 1.0e9 + (k // len(frames)) * lap + (frame.stamp - frames[0].stamp)
+            due = start + (stamp - 1.0e9) / args.rate
+            delay = due - time.monotonic()
+            if delay > 0:
+                stop.wait(delay)
+            msg = make_cloud(frame.points[:, :3], intensity=frame.points[:, 3], times=frame.times, stamp=stamp)
+            pub.publish(msg)
+            published[0] += 1
+            k += 1
+
+    proc = psutil.Process()
+    rows: list[dict] = []
+    threading.Thread(target=play, daemon=True).start()
+    t0 = time.monotonic()
+    end = t0 + args.minutes * 60.0
+    header = "t_s  rss_mb  db_size  published  messages_in  processed  intake_dropped  stamp_gaps  loops  warnings"
+    print(header, flush=True)
+    try:
+        while time.monotonic() < end:
+            time.sleep(min(args.sample, max(0.0, end - time.monotonic())))
+            s = node.stats()
+            warnings = {k[len("warnings.") :]: v for k, v in s.items() if k.startswith("warnings.")}
+            row = {
+                "t_s": round(time.monotonic() - t0, 1),
+                "rss_mb": round(proc.memory_info().rss / 2**20, 1),
+                "db_size": s.get("database_size", 0),
+                "published": published[0],
+                "messages_in": s["messages_in"],
+                "processed": s["scans_processed"],
+                "intake_dropped": s["intake_dropped"],
+                "stamp_gaps": s["stamp_gaps"],
+                "loops": s["candidates_published"],
+                "warnings": ";".join(f"{k}={v}" for k, v in sorted(warnings.items())),
+            }
+            rows.append(row)
+            print("  ".join(str(v) for v in row.values()), flush=True)
+    finally:
+        stop.set()
+        node.close()
+        executor.shutdown()
+        node.destroy_node()
+        player.destroy_node()
+        rclpy.try_shutdown()
+
+    if args.csv:
+        with args.csv.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+    if len(rows) >= 2:
+        first, last = rows[0], rows[-1]
+        growth = last["rss_mb"] - first["rss_mb"]
+        db_growth = last["db_size"] - first["db_size"]
+        # A fit of RSS against database size separates the database's memory from any other growth.
+        rss = np.array([r["rss_mb"] for r in rows])
+        db = np.array([r["db_size"] for r in rows], dtype=float)
+        per_entry = float(np.polyfit(db, rss, 1)[0]) if np.ptp(db) > 0 else 0.0
+        print(
+            f"summary: {args.minutes:g} min, {last['published']} clouds published, {last['processed']} processed, "
+            f"{last['intake_dropped']} dropped in the node, {last['stamp_gaps']} stamp gaps, {last['loops']} loop "
+            f"closures; RSS {first['rss_mb']:.0f} -> {last['rss_mb']:.0f} MB ({growth:+.0f} MB) while the database "
+            f"grew by {db_growth} submaps (~{per_entry * 1024:.0f} KB per submap by fit; the rest "
+            f"{growth - per_entry * db_growth:+.0f} MB); warnings: {last['warnings'] or 'none'}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

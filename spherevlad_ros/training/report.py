@@ -1,0 +1,128 @@
+"""Held-out evaluation of the default models with the evaluation toolkit (`spherevlad_ros.evaluation`).
+
+SphereVLAD++, SphereVLAD and Scan Context run through the same protocol on the same data:
+
+- one simulated drive per sensor from seeds never used in training: natural revisits (same / reverse
+  direction) and the paper's viewpoint sweep (yaw 0 ... 180 deg, translation in [-1, 1] m);
+- the real KITTI sequences held out from training, queries at a random yaw in [0, 360) deg and a translation
+  in [-2, 2] m (when ../shared is present);
+- the SNR diagnostic of both SphereVLAD models.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from spherevlad_ros.training.recipe import merge
+
+LOG = logging.getLogger(__name__)
+
+
+def _descriptors(paths: dict[str, Path]) -> dict[str, Any]:
+    from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
+    from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
+
+    out: dict[str, Any] = {name: SphereVladDescriptor(str(path), device="cpu") for name, path in paths.items()}
+    out["scancontext"] = ScanContextDescriptor()
+    return out
+
+
+def _summary(report: dict) -> dict[str, dict[str, float]]:
+    """Recall@1 per query set per descriptor (and SNR), from a protocol report."""
+    out: dict[str, dict[str, float]] = {}
+    for label, entry in report["descriptors"].items():
+        row = {name: r["recall_at_1"] for name, r in entry["sets"].items()}
+        row.update({f"{name}_queries": r["queries"] for name, r in entry["sets"].items()})
+        if "snr" in entry:
+            snr = entry["snr"]
+            row["snr"] = snr.get("snr") if isinstance(snr, dict) else snr
+        out[label] = row
+    return out
+
+
+def evaluate_models(
+    recipe: dict, paths: dict[str, Path], *, log: Callable[[str], None] = LOG.info, with_untrained: bool = True
+) -> dict[str, Any]:
+    """Run the recipe's `evaluation` section; returns {"sim": {drive: summary}, "kitti": summary, ...}."""
+    from spherevlad_ros.evaluation.protocol import ProtocolConfig, run_protocol, strip_private
+    from spherevlad_ros.evaluation.sources import datasets_source, sim_source
+
+    ev = recipe["evaluation"]
+    cache = ev.get("cache_dir", "cache/eval")
+    descriptors = _descriptors(paths)
+    if with_untrained:
+        from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
+        from spherevlad_ros.model import export_untrained_model
+
+        tmp = Path(recipe["output"].get("checkpoint_dir") or "runs") / "untrained_spherevlad++.pt"
+        export_untrained_model(tmp, "spherevlad++", seed=int(recipe["seed"]))
+        descriptors["untrained spherevlad++"] = SphereVladDescriptor(str(tmp), device="cpu")
+    result: dict[str, Any] = {"sim": {}, "reports": {}}
+    sim_cfg = ProtocolConfig(**merge({"sets": ["sweep", "revisits"]}, ev.get("sim_protocol", {})))
+    for spec in ev.get("sim", []):
+        t0 = time.time()
+        src = sim_source(**spec)
+        report = run_protocol(descriptors, src.frames, sim_cfg, cache_dir=cache, fingerprint=src.fingerprint,
+                              renderer_factory=src.renderer_factory, progress=False)  # fmt: skip
+        key = f"{spec.get('preset')}/{spec.get('sensor')}/seed{spec.get('seed')}"
+        result["sim"][key] = _summary(report)
+        result["reports"][key] = strip_private(report)
+        log(f"evaluation {key} ({time.time() - t0:.0f} s): {result['sim'][key]}")
+    kitti = ev.get("kitti")
+    if kitti and Path(kitti["root"]).is_dir():
+        from spherevlad_ros.datasets import KittiDataset
+
+        repeats = int(kitti.get("repeats", 1))
+        for label, seqs in (("kitti_heldout", kitti.get("sequences", [])), ("kitti_all", kitti.get("all", []))):
+            if not seqs:
+                continue
+            t0 = time.time()
+            ds = [KittiDataset(kitti["root"], s) for s in seqs]
+            src = datasets_source(ds, {"kind": "kitti", "sequences": list(seqs)})
+            # a few database submaps per sequence: the perturbed queries are drawn `repeats` times (new seeds)
+            runs = []
+            for rep in range(repeats):
+                cfg = ProtocolConfig(**merge({"sets": ["perturbed"], "seed": rep}, ev.get("kitti_protocol", {})))
+                report = run_protocol(descriptors, src.frames, cfg, cache_dir=cache, fingerprint=src.fingerprint,
+                                      progress=False)  # fmt: skip
+                runs.append(_summary(report))
+            result[label] = _pool(runs)
+            result["reports"][label] = strip_private(report)
+            log(f"evaluation {label} x{repeats} ({time.time() - t0:.0f} s): {result[label]}")
+    elif kitti:
+        result["kitti_heldout"] = "skipped: KITTI root absent"
+    result["mean_over_sim"] = _mean_over_drives(result["sim"])
+    return result
+
+
+def _pool(runs: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
+    """Query-weighted Recall@1 over repeated runs of the same query sets (query counts summed)."""
+    out: dict[str, dict[str, float]] = {}
+    for label in runs[0]:
+        row: dict[str, float] = {}
+        for key in runs[0][label]:
+            if key.endswith("_queries") or key == "snr":
+                continue
+            n = np.array([r[label].get(f"{key}_queries", 0) for r in runs], float)
+            v = np.array([r[label][key] for r in runs], float)
+            row[key] = float((v * n).sum() / n.sum()) if n.sum() else float("nan")
+            row[f"{key}_queries"] = int(n.sum())
+        out[label] = row
+    return out
+
+
+def _mean_over_drives(sim: dict[str, dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
+    """Per descriptor, the mean over drives of each Recall@1 figure."""
+    out: dict[str, dict[str, float]] = {}
+    for summary in sim.values():
+        for label, row in summary.items():
+            for k, v in row.items():
+                if isinstance(v, (int, float)) and not k.endswith("_queries") and np.isfinite(v):
+                    out.setdefault(label, {}).setdefault(k, []).append(float(v))  # type: ignore[arg-type]
+    return {label: {k: float(np.mean(v)) for k, v in row.items()} for label, row in out.items()}

@@ -1,0 +1,85 @@
+"""Overload: the simulated drive at 5x real time and in bursts, best effort like a driver. Memory stays bounded
+(bounded queues), every loss is counted in /diagnostics (intake drops, stamp gaps), and the node recovers."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+pytest.importorskip("rclpy")
+psutil = pytest.importorskip("psutil")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
+from test_node_support import FAST_PIPELINE, frame_cloud, ros_harness, sim_drive, wait_until  # noqa: E402
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+def _rss_mb() -> float:
+    return psutil.Process().memory_info().rss / 2**20
+
+
+def test_overload_is_counted_bounded_and_recovered_from():
+    drive = sim_drive()
+    frames = drive.frames
+    params = dict(
+        FAST_PIPELINE,
+        **{
+            "input.reliable": False,
+            "input.qos_depth": 10,
+            "input.queue_size": 4,
+            "worker.queue_size": 4,
+            "diagnostics.period": 0.2,
+        },
+    )
+    with ros_harness(params) as h:
+        diags = h.record(DiagnosticArray, "/diagnostics")
+        odom = h.record(Odometry, "/place_node/odometry")
+        node = h.node
+
+        def publish(frame):
+            h.publish(frame_cloud(frame), reliable=False)
+
+        # 5x real time: the sweeps' own spacing in time, divided by five.
+        t0 = time.monotonic()
+        for frame in frames[:30]:
+            delay = t0 + (frame.stamp - frames[0].stamp) / 5.0 - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            publish(frame)
+        # Two equal bursts, back to back: memory after the second is no higher than after the first.
+        rss = []
+        for burst in (frames[30:45], frames[45:60]):
+            for frame in burst:
+                publish(frame)
+            wait_until(lambda: len(node._intake) == 0 and node.pipeline.stats()["queue_depth"] == 0, 120.0)
+            node.pipeline.wait_idle(60.0)
+            rss.append(_rss_mb())
+        stats = node.stats()
+        assert stats["intake_queue_max_depth"] <= 4
+        lost = stats["intake_dropped"] + stats["frames_missing_estimate"] + (h.published - stats["messages_in"])
+        assert lost > 0, stats  # the node could not keep up ...
+        assert stats["intake_dropped"] + stats["stamp_gaps"] > 0, stats  # ... and says so
+        assert rss[1] - rss[0] < 100.0, rss
+
+        def reported():
+            msg = diags.last()
+            values = {kv.key: kv.value for kv in msg.status[0].values} if msg else {}
+            return values.get("intake_dropped") == str(stats["intake_dropped"]) and "stamp_gaps" in values
+
+        assert wait_until(reported, 10.0)
+
+        # Recovery: at a pace the node can follow, every cloud is processed again, none dropped.
+        dropped = node._intake.dropped
+        for frame in frames[60:]:
+            n = len(odom)
+            processed = node.scans_processed
+            publish(frame)
+            assert wait_until(lambda p=processed: node.scans_processed == p + 1, 60.0), node.stats()
+            assert wait_until(lambda n=n: len(odom) == n + 1, 10.0)
+        assert node._intake.dropped == dropped
+        assert len(node._intake) == 0 and node._thread.is_alive()
+        level = diags.last().status[0].level
+        assert level in (b"\x00", b"\x01", 0, 1)
