@@ -1,7 +1,8 @@
 """Soak benchmark (not run in tests): place_node fed a simulated drive at real time for --minutes, memory over time.
 
 The drive (one lap of --length metres through a procedural town, revisiting itself) is rendered once and then
-replayed lap after lap with increasing stamps, best effort like a LiDAR driver, to an in-process place_node that
+replayed lap after lap (alternately forwards and backwards, so the trajectory never jumps) with increasing stamps,
+best effort like a LiDAR driver, to an in-process place_node that
 runs the real pipeline. Every --sample seconds it prints resident memory, database size, clouds in / processed /
 dropped, stamp gaps, loop closures and warnings; at the end the memory growth split into the database's share
 and the rest (which should be flat).
@@ -58,7 +59,7 @@ def main() -> int:
     drive = simulate_drive("urban", args.sensor, seed=args.seed, length=args.length, revisit="both")
     frames = drive.frames
     period = float(np.median(np.diff(drive.stamps)))
-    lap = frames[-1].stamp - frames[0].stamp + period
+    lap = len(frames) * period
     print(
         f"drive: {len(frames)} {args.sensor} clouds ({np.mean([len(f.points) for f in frames]):.0f} points), "
         f"{drive.metadata['length_driven_m']:.0f} m, {lap:.1f} s a lap, rendered in {time.perf_counter() - t:.0f} s",
@@ -78,12 +79,16 @@ def main() -> int:
     stop = threading.Event()
     published = [0]
 
+    # Laps alternate forward and backward, so the trajectory is continuous (no jump back to the start).
+    n = len(frames)
+    order = list(range(n)) + list(range(n - 1, -1, -1))
+
     def play() -> None:
         start = time.monotonic()
         k = 0
         while not stop.is_set():
-            frame = frames[k % len(frames)]
-            stamp = 1.0e9 + (k // len(frames)) * lap + (frame.stamp - frames[0].stamp)
+            frame = frames[order[k % len(order)]]
+            stamp = 1.0e9 + k * period
             due = start + (stamp - 1.0e9) / args.rate
             delay = due - time.monotonic()
             if delay > 0:
@@ -98,7 +103,10 @@ def main() -> int:
     threading.Thread(target=play, daemon=True).start()
     t0 = time.monotonic()
     end = t0 + args.minutes * 60.0
-    header = "t_s  rss_mb  db_size  published  messages_in  processed  intake_dropped  stamp_gaps  loops  warnings"
+    header = (
+        "t_s  rss_mb  db_size  published  messages_in  processed  intake_dropped  stamp_gaps  loops  process_ms  "
+        "encode_ms_mean  warnings"
+    )
     print(header, flush=True)
     try:
         while time.monotonic() < end:
@@ -115,10 +123,14 @@ def main() -> int:
                 "intake_dropped": s["intake_dropped"],
                 "stamp_gaps": s["stamp_gaps"],
                 "loops": s["candidates_published"],
+                "process_ms": round(s["process_ms_last"], 1),
+                "encode_ms_mean": s.get("encode_ms_mean", 0.0),
                 "warnings": ";".join(f"{k}={v}" for k, v in sorted(warnings.items())),
             }
             rows.append(row)
             print("  ".join(str(v) for v in row.values()), flush=True)
+    except KeyboardInterrupt:
+        print("interrupted: summary of the samples so far", flush=True)
     finally:
         stop.set()
         node.close()

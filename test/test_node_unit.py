@@ -35,7 +35,7 @@ def test_every_pipeline_key_is_a_documented_parameter():
 
 def test_params_file_is_current_and_loads_as_the_defaults():
     text = (CONFIG / "place_node.yaml").read_text()
-    assert text == params.render_yaml(), "regenerate: python -m spherevlad_ros.node.params > config/place_node.yaml"
+    assert text == params.render_yaml(), "regenerate: python -m spherevlad_ros.node.params --write"
     values = yaml.safe_load(text)["/**"]["ros__parameters"]
     flat = {f"{sec}.{key}": v for sec, group in values.items() for key, v in group.items()}
     for spec in params.all_params():
@@ -218,3 +218,10 @@ def test_help_exits_zero_without_ros():
     from spherevlad_ros.node.place_node import main
 
     assert main(["--help"]) == 0
+
+
+def test_docs_parameter_table_is_current():
+    text = (REPO / "docs" / "node.md").read_text()
+    begin = text.index("<!-- BEGIN PARAMETERS")
+    table = text[text.index("\n", begin) + 1 : text.index("<!-- END PARAMETERS -->")]
+    assert table == params.render_markdown(), "regenerate: python -m spherevlad_ros.node.params --write"

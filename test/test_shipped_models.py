@@ -58,7 +58,7 @@ def _held_out_queries() -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray],
     from spherevlad_ros.submaps import SubmapConfig, build_submaps, crop_radius, voxel_downsample
     from spherevlad_ros.training.augment import transform_points
 
-    drive = simulate_drive("suburban", "os1_64", seed=4242, length=260.0, revisit="none", scan_spacing=2.0)
+    drive = simulate_drive("suburban", "vlp16", seed=4242, length=240.0, revisit="none", scan_spacing=2.0)
     big = build_submaps(drive.frames, SubmapConfig(spacing=5.0, radius=53.0))
     rng = np.random.default_rng(0)
     db, queries, q_pos = [], [], []

@@ -7,7 +7,7 @@ import pytest
 import scipy.special as sp
 
 from spherevlad_ros.sphere.grids import quadrature_weights, soft_betas
-from spherevlad_ros.sphere.wigner import iter_wigner_d, wigner_D_matrix, wigner_d_dense, wigner_d_matrix
+from spherevlad_ros.sphere.wigner import iter_wigner_d, wigner_d_dense, wigner_D_matrix, wigner_d_matrix
 
 L_MAX = 63
 

@@ -57,7 +57,7 @@ class VerificationConfig:
     enabled: bool = True
     max_icp_rmse: float = 0.7
     """Accept when the RMSE (metres) of the inlier correspondences is at most this..."""
-    min_fitness: float = 0.6
+    min_fitness: float = 0.75
     """...and at least this fraction of the query submap's points have a correspondence."""
     icp_max_iter: int = 20
     max_correspondence: float = 1.0

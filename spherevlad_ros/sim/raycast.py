@@ -35,7 +35,12 @@ class Raycaster:
 
         directions must be unit vectors.
         """
-        o = np.ascontiguousarray(np.asarray(origins, dtype=np.float64) - self.origin, dtype=np.float32)
+        origins = np.asarray(origins, dtype=np.float64)
+        if origins.ndim == 2 and origins.strides[0] == 0:  # one origin broadcast to all rays
+            o = np.empty(origins.shape, dtype=np.float32)
+            o[:] = (origins[0] - self.origin).astype(np.float32)
+        else:
+            o = np.ascontiguousarray(origins - self.origin, dtype=np.float32)
         d = np.ascontiguousarray(directions, dtype=np.float32)
         if o.shape != d.shape or o.ndim != 2 or o.shape[1] != 3:
             raise ValueError(f"origins {o.shape} and directions {d.shape} must both be (N, 3)")

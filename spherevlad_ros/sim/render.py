@@ -7,6 +7,7 @@ pose at its own time and reported in that moving frame, which is the motion dist
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import lru_cache
 
 import numpy as np
 
@@ -16,6 +17,11 @@ from .world import N_MATERIALS, PASS_THROUGH, POROSITY, Material, World
 # Extra range noise of surfaces that are not clean planes (vegetation), metres.
 _EXTRA_NOISE = np.zeros(N_MATERIALS)
 _EXTRA_NOISE[[Material.FOLIAGE, Material.HEDGE, Material.GROUND]] = [0.05, 0.03, 0.01]
+
+
+@lru_cache(maxsize=16)
+def _float32_dirs(sensor: SensorModel) -> np.ndarray:
+    return sensor.ray_table()[0].astype(np.float32)
 
 
 def render_scan(
@@ -44,7 +50,8 @@ def render_scan(
         origins = np.broadcast_to(T[:3, 3], dirs.shape)
         R = T[:3, :3]
         # Explicit sums: a BLAS matmul of a tall (N,3) array is slow (thread start-up) on a busy machine.
-        world_dirs = dirs[:, 0:1] * R[:, 0] + dirs[:, 1:2] * R[:, 1] + dirs[:, 2:3] * R[:, 2]
+        d32, R32 = _float32_dirs(model), R.astype(np.float32)
+        world_dirs = d32[:, 0:1] * R32[:, 0] + d32[:, 1:2] * R32[:, 1] + d32[:, 2:3] * R32[:, 2]
     else:
         col_times = times[::n_beams]
         poses = np.asarray(pose_at(col_times), dtype=np.float64)
@@ -98,7 +105,7 @@ def render_scan(
     r = r + gen.normal(0.0, 1.0, sel.size) * (model.range_noise + _EXTRA_NOISE[m])
     keep &= (r >= model.min_range) & (r <= model.max_range)
     sel, r, refl, cos_inc = sel[keep], r[keep], refl[keep], cos_inc[keep]
-    intensity = refl * (0.35 + 0.65 * cos_inc) * np.exp(-r / 200.0) + gen.normal(0.0, 0.02, sel.size)
+    intensity = refl * (0.6 + 0.4 * cos_inc) * np.exp(-r / 200.0) + gen.normal(0.0, 0.02, sel.size)
     points = np.empty((sel.size, 4), dtype=np.float32)
     points[:, :3] = dirs[sel] * r[:, None]
     points[:, 3] = np.clip(intensity, 0.0, 1.0)

@@ -94,13 +94,15 @@ def simulate_drive(
     world_size: float | None = None,
     style: DriveStyle | None = None,
     start_stamp: float = 0.0,
+    render: bool = True,
     progress: Callable[[int, int], None] | None = None,
 ) -> SimDrive:
     """Simulate a drive of about `length` metres through a procedural town.
 
     frame_rate (Hz) sets the sweep rate (default: the sensor's, 10 Hz); scan_spacing (m), if given, keeps only
     sweeps at least that far apart (a sparser drive, same timing per sweep). motion_distortion fires each column
-    from the pose at its own time. progress(done, total) is called after each frame.
+    from the pose at its own time. render=False plans the drive only (frames with no points: fast, for poses).
+    progress(done, total) is called after each frame.
     """
     if not np.isfinite(length) or length <= 0:
         raise ValueError(f"length must be a positive number of metres, got {length}")
@@ -133,7 +135,10 @@ def simulate_drive(
     for k, (t, d, T) in enumerate(zip(stamps, dist, poses)):
         frame_rng = np.random.default_rng([int(seed), 1, k])
         pose_at = (lambda tt, t0=t: traj.pose_at(t0 + tt)) if motion_distortion else None
-        pts, times = render_scan(world, model, T, rng=frame_rng, pose_at=pose_at, return_times=True)
+        if render:
+            pts, times = render_scan(world, model, T, rng=frame_rng, pose_at=pose_at, return_times=True)
+        else:
+            pts, times = np.zeros((0, 4), np.float32), np.zeros(0)
         frames.append(SimFrame(stamp=float(start_stamp + t), points=pts, pose=T, times=times, index=k, distance=d))
         if progress is not None:
             progress(k + 1, len(stamps))

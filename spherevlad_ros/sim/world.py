@@ -80,6 +80,10 @@ class TownPreset:
     terrain_amplitude: float
     ground: Material
     ground_roughness: float = 0.025
+    clutter_spacing: float = 10.0
+    """Mean spacing of small street objects (bins, bollards, benches, boxes) along each sidewalk, metres."""
+    garden_bushes: float = 0.0
+    """Mean number of bushes in front of each building."""
 
 
 PRESETS: dict[str, TownPreset] = {
@@ -104,9 +108,9 @@ PRESETS: dict[str, TownPreset] = {
         street_tree_spacing=12.0,
         street_tree_prob=0.45,
         pole_spacing=25.0,
-        parked_car_prob=0.6,
+        parked_car_prob=0.75,
         curb_parking=True,
-        hedge_prob=0.05,
+        hedge_prob=0.15,
         fence_prob=0.05,
         wall_prob=0.15,
         park_tree_density=0.004,
@@ -142,6 +146,8 @@ PRESETS: dict[str, TownPreset] = {
         park_tree_density=0.006,
         terrain_amplitude=1.5,
         ground=Material.GROUND,
+        clutter_spacing=14.0,
+        garden_bushes=2.0,
     ),
     "campus": TownPreset(
         name="campus",
@@ -172,6 +178,8 @@ PRESETS: dict[str, TownPreset] = {
         park_tree_density=0.008,
         terrain_amplitude=1.0,
         ground=Material.GROUND,
+        clutter_spacing=18.0,
+        garden_bushes=1.0,
     ),
 }
 
@@ -349,30 +357,29 @@ class _Occupancy:
     """A 1 m grid of taken ground, so objects never overlap each other or the streets."""
 
     def __init__(self, size: float) -> None:
-        self.half = size / 2.0 + 40.0
+        self.half = size / 2.0 + 10.0
         self.n = int(2 * self.half) + 1
         self.grid = np.zeros((self.n, self.n), dtype=bool)
 
-    def _cells(self, centre: np.ndarray, length: float, width: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    def _window(self, centre: np.ndarray, length: float, width: float, yaw: float) -> tuple[slice, slice, np.ndarray]:
         r = 0.5 * np.hypot(length, width)
-        i0, i1 = int(centre[0] - r + self.half), int(centre[0] + r + self.half) + 1
-        j0, j1 = int(centre[1] - r + self.half), int(centre[1] + r + self.half) + 1
-        i0, j0, i1, j1 = max(i0, 0), max(j0, 0), min(i1, self.n), min(j1, self.n)
-        if i1 <= i0 or j1 <= j0:
-            return np.zeros(0, int), np.zeros(0, int)
-        ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij")
-        dx, dy = ii + 0.5 - self.half - centre[0], jj + 0.5 - self.half - centre[1]
+        i0, i1 = max(int(centre[0] - r + self.half), 0), min(int(centre[0] + r + self.half) + 1, self.n)
+        j0, j1 = max(int(centre[1] - r + self.half), 0), min(int(centre[1] + r + self.half) + 1, self.n)
+        dx = np.arange(max(i0, 0), max(i1, i0)) + 0.5 - self.half - centre[0]
+        dy = np.arange(max(j0, 0), max(j1, j0)) + 0.5 - self.half - centre[1]
         c, s = np.cos(yaw), np.sin(yaw)
-        inside = (np.abs(c * dx + s * dy) <= length / 2) & (np.abs(-s * dx + c * dy) <= width / 2)
-        return ii[inside], jj[inside]
+        inside = (np.abs(c * dx[:, None] + s * dy[None, :]) <= length / 2) & (
+            np.abs(-s * dx[:, None] + c * dy[None, :]) <= width / 2
+        )
+        return slice(i0, max(i1, i0)), slice(j0, max(j1, j0)), inside
 
     def free(self, centre: np.ndarray, length: float, width: float, yaw: float) -> bool:
-        ii, jj = self._cells(centre, length, width, yaw)
-        return ii.size > 0 and not self.grid[ii, jj].any()
+        si, sj, inside = self._window(centre, length, width, yaw)
+        return bool(inside.any()) and not self.grid[si, sj][inside].any()
 
     def take(self, centre: np.ndarray, length: float, width: float, yaw: float) -> None:
-        ii, jj = self._cells(centre, length, width, yaw)
-        self.grid[ii, jj] = True
+        si, sj, inside = self._window(centre, length, width, yaw)
+        self.grid[si, sj] |= inside
 
 
 def _rect_corners(centre: np.ndarray, length: float, width: float, yaw: float) -> np.ndarray:
@@ -411,8 +418,9 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
         d, idx = road_tree.query(pts, k=6)
         return bool(np.all(d > sample_hw[idx] + margin))
 
-    occ = _Occupancy(size)
-    half = size / 2.0 + 30.0
+    # Ground and objects reach 60 m past the outermost street, so no sensor ever sees the edge of the world nearby.
+    half = float(np.abs(roads.nodes).max()) + 60.0
+    occ = _Occupancy(2.0 * half)
     # Open areas (parks, plazas, parking lots): no buildings inside these discs.
     n_open = max(1, int(p.open_fraction * (size / np.mean(p.block)) ** 2))
     open_c = rng.uniform(-size / 2, size / 2, (n_open, 2))
@@ -434,13 +442,11 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
     hw_grid = sample_hw[idx].reshape(gx.shape)
     gz = gz + np.where(excess < 0.0, 0.015 * (hw_grid + excess), 0.0)
     gz = gz + rng.normal(0.0, p.ground_roughness, gz.shape)
-    cx = (gx[:-1, :-1] + gx[1:, 1:]) / 2
-    cy = (gy[:-1, :-1] + gy[1:, 1:]) / 2
-    dc, ic = road_tree.query(np.stack([cx.ravel(), cy.ravel()], 1), k=1)
-    ex = (dc - sample_hw[ic]).reshape(cx.shape)
+    ex = 0.25 * (excess[:-1, :-1] + excess[1:, :-1] + excess[:-1, 1:] + excess[1:, 1:])
     mat = np.where(ex < 0.0, int(Material.ROAD), np.where(ex < p.sidewalk, int(Material.SIDEWALK), int(p.ground)))
-    refl_table = {int(Material.ROAD): 0.12, int(Material.SIDEWALK): 0.3, int(Material.GROUND): 0.4}
-    refl = np.vectorize(refl_table.get)(mat).astype(np.float32) * rng.uniform(0.85, 1.15, mat.shape)
+    refl_table = np.zeros(N_MATERIALS)
+    refl_table[[Material.ROAD, Material.SIDEWALK, Material.GROUND]] = [0.2, 0.3, 0.38]
+    refl = refl_table[mat] * rng.uniform(0.85, 1.15, mat.shape)
     mb.add_grid(gxs, gxs, gz, mat, refl)
 
     # --- along every street side: curbs, buildings, trees, poles, cars, hedges, fences -------------------------
@@ -454,6 +460,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
     signs: dict[str, list] = {k: [] for k in ("b", "s", "y")}
     cars: dict[str, list] = {k: [] for k in ("b", "s", "y", "r")}
     hedges: dict[str, list] = {k: [] for k in ("b", "s", "y")}
+    clutter: dict[str, list] = {k: [] for k in ("b", "s", "y", "r")}
     fences: dict[str, list] = {k: [] for k in ("b", "s", "y", "m")}
 
     def ground_z(pt: np.ndarray) -> float:
@@ -551,6 +558,13 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                             cars["s"].append([1.9, 4.5, 1.5])
                             cars["y"].append(yaw + np.pi / 2)
                             cars["r"].append(rng.uniform(0.1, 0.8))
+                    for _ in range(int(rng.poisson(p.garden_bushes)) if sb > 2.5 else 0):
+                        br = rng.uniform(0.5, 1.4)
+                        bc = pt + nrm * (hw + p.sidewalk + rng.uniform(1.0, sb - 0.5)) + tg * rng.uniform(-w / 2, w / 2)
+                        if occ.free(bc, 2 * br, 2 * br, 0.0):
+                            occ.take(bc, 2 * br, 2 * br, 0.0)
+                            crowns["c"].append([bc[0], bc[1], ground_z(bc) + 0.5 * br])
+                            crowns["r"].append([br, br * rng.uniform(0.7, 1.3), br * rng.uniform(0.6, 1.0)])
                     # Hedge or fence along the front of the plot.
                     r_front = rng.random()
                     if sb > 2.0 and r_front < p.hedge_prob + p.fence_prob:
@@ -590,6 +604,21 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                         crowns["c"].append([c[0], c[1], ground_z(c) + th + cr * 0.8])
                         crowns["r"].append([cr, cr * rng.uniform(0.8, 1.2), cr * rng.uniform(0.7, 1.1)])
                 s_tree += p.street_tree_spacing * rng.uniform(0.7, 1.3)
+            s_cl = hw + 3.0 + rng.exponential(p.clutter_spacing)
+            while s_cl < total - hw - 3.0:
+                pt, tg = at(s_cl)
+                nrm = np.array([-tg[1], tg[0]]) * side
+                c = pt + nrm * (hw + rng.uniform(0.5, max(p.sidewalk - 0.4, 0.6)))
+                dims = rng.choice(np.array([[0.6, 0.6, 1.1], [0.25, 0.25, 0.9], [1.8, 0.6, 0.5], [1.2, 1.0, 1.4]]))
+                dims = dims * rng.uniform(0.8, 1.2, 3)
+                yaw = float(np.arctan2(tg[1], tg[0]))
+                if occ.free(c, dims[0], dims[1], yaw) and road_clear(c[None], 0.3):
+                    occ.take(c, dims[0], dims[1], yaw)
+                    clutter["b"].append([c[0], c[1], ground_z(c) - 0.1])
+                    clutter["s"].append(dims + [0.0, 0.0, 0.1])
+                    clutter["y"].append(yaw)
+                    clutter["r"].append(rng.uniform(0.15, 0.7))
+                s_cl += rng.exponential(p.clutter_spacing) + 1.0
             s_pole = hw + 3.0 + rng.uniform(0, p.pole_spacing)
             while s_pole < total - hw - 3.0:
                 pt, tg = at(s_pole)
@@ -662,6 +691,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
     mb.add_blobs(arr(crowns["c"], 3), arr(crowns["r"], 3), rng, Material.FOLIAGE, 0.45)
     mb.add_boxes(arr(poles["b"], 3), arr(poles["s"], 3), arr(poles["y"]), Material.POLE, 0.5)
     mb.add_boxes(arr(signs["b"], 3), arr(signs["s"], 3), arr(signs["y"]), Material.SIGN, 0.95)
+    mb.add_boxes(arr(clutter["b"], 3), arr(clutter["s"], 3), arr(clutter["y"]), Material.WALL, arr(clutter["r"]))
     mb.add_boxes(arr(hedges["b"], 3), arr(hedges["s"], 3), arr(hedges["y"]), Material.HEDGE, 0.4)
     fm = np.asarray(fences["m"], np.int64)
     for m in (Material.FENCE, Material.WALL):
@@ -686,6 +716,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
         poles=len(poles["b"]),
         cars=len(cars["b"]),
         hedges=len(hedges["b"]),
+        street_objects=len(clutter["b"]),
         fences_walls=len(fences["b"]),
     )
     verts, faces, material, reflectivity = mb.build()

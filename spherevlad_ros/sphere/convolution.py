@@ -51,9 +51,9 @@ def _complex(a: np.ndarray) -> np.ndarray:
 
 
 def _synthesis_matrix(b_out: int, n_l: int) -> np.ndarray:
-    """(2l + 1) d^l_{mn}(beta_j) as [(m >= 0, n slot), l, beta] in complex layout (imaginary part 0)."""
+    """(2l + 1) d^l_{mn}(beta_j) as [(m >= 0, n slot), beta, l] for the inverse transform."""
     d = wigner_block(b_out, n_l) * (2 * np.arange(n_l) + 1)[None, :, None, None]  # [j, l, m, n]
-    return _complex(_pack_mn(d, n_l).transpose(2, 3, 1, 0).reshape(n_l * 2 * n_l, n_l, 2 * b_out))
+    return _pack_mn(d, n_l).transpose(2, 3, 0, 1).reshape(n_l * 2 * n_l, 2 * b_out, n_l)
 
 
 @lru_cache(maxsize=32)
@@ -113,11 +113,12 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
 
 def _so3_synthesis(z: torch.Tensor, d_syn: torch.Tensor, n_l: int, batch: int, nf: int) -> torch.Tensor:
     """Real signal [B, F, 2L, 2L, 2L] from the packed spectrum z [l, m*B, n*F] (complex, m >= 0, n in slots)."""
-    b2 = d_syn.shape[2]
-    zc = z.reshape(n_l, n_l, batch, 2 * n_l, nf).permute(1, 3, 2, 4, 0).reshape(n_l * 2 * n_l, batch * nf, n_l)
-    f = torch.bmm(zc, torch.view_as_complex(d_syn))  # [(m, n), B*F, beta]
-    # One 2D transpose brings (B, F, beta) to the front, then the inverse FFT over (alpha, gamma).
-    f = f.reshape(n_l * 2 * n_l, batch * nf * b2).t().contiguous().reshape(batch, nf, b2, n_l, 2 * n_l)
+    b2 = d_syn.shape[1]
+    zc = z.reshape(n_l, n_l, batch, 2 * n_l, nf).permute(1, 3, 0, 2, 4).contiguous()  # [m, n, l, B, F]
+    # Real batched matmul over (m, n) with (re, im) as columns: torch's complex bmm loops over the batch on CPU.
+    f = torch.bmm(d_syn, torch.view_as_real(zc).reshape(n_l * 2 * n_l, n_l, batch * nf * 2))  # [(m, n), beta, B*F*2]
+    f = torch.view_as_complex(f.reshape(n_l * 2 * n_l, b2, batch * nf, 2)).permute(2, 1, 0).contiguous()
+    f = f.reshape(batch, nf, b2, n_l, 2 * n_l)
     return torch.fft.irfftn(f, s=(b2, b2), dim=(-1, -2), norm="forward")
 
 
@@ -207,7 +208,9 @@ class S2Convolution(_SphericalConvolution):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b2 = 2 * self.b_in
-        if x.dim() != 4 or x.shape[1] != self.nfeature_in or x.shape[2] != b2 or x.shape[3] != b2:
+        if not torch.jit.is_tracing() and (
+            x.dim() != 4 or x.shape[1] != self.nfeature_in or x.shape[2] != b2 or x.shape[3] != b2
+        ):
             raise ValueError(f"S2Convolution expects [B, {self.nfeature_in}, {b2}, {b2}], got {list(x.shape)}")
         n_l = self.b_out
         nb = x.shape[0]
@@ -249,7 +252,9 @@ class SO3Convolution(_SphericalConvolution):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b2 = 2 * self.b_in
-        if x.dim() != 5 or x.shape[1] != self.nfeature_in or x.shape[2] != b2 or x.shape[3] != b2 or x.shape[4] != b2:
+        if not torch.jit.is_tracing() and (
+            x.dim() != 5 or x.shape[1] != self.nfeature_in or x.shape[2] != b2 or x.shape[3] != b2 or x.shape[4] != b2
+        ):
             raise ValueError(f"SO3Convolution expects [B, {self.nfeature_in}, {b2}, {b2}, {b2}], got {list(x.shape)}")
         n_l = self.b_out
         nb = x.shape[0]

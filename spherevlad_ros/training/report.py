@@ -126,3 +126,42 @@ def _mean_over_drives(sim: dict[str, dict[str, dict[str, float]]]) -> dict[str, 
                 if isinstance(v, (int, float)) and not k.endswith("_queries") and np.isfinite(v):
                     out.setdefault(label, {}).setdefault(k, []).append(float(v))  # type: ignore[arg-type]
     return {label: {k: float(np.mean(v)) for k, v in row.items()} for label, row in out.items()}
+
+
+def _pct(v: Any) -> str:
+    return "n/a" if not isinstance(v, (int, float)) or not np.isfinite(v) else f"{100 * v:.1f}"
+
+
+def markdown_tables(metrics: dict[str, Any]) -> str:
+    """The model card's tables (Recall@1 in %) from the metrics of `evaluate_models`."""
+    labels = ["spherevlad++", "spherevlad", "scancontext", "untrained spherevlad++"]
+    lines = ["| drive | set | " + " | ".join(labels) + " | queries |", "|---|---|" + "---|" * (len(labels) + 1)]
+    for drive, summary in metrics.get("sim", {}).items():
+        sets = [k for k in next(iter(summary.values())) if not k.endswith("_queries") and k != "snr"]
+        for name in sorted(sets, key=lambda k: (not k.startswith("revisits"), k)):
+            row = [_pct(summary.get(lab, {}).get(name)) for lab in labels]
+            n = next(iter(summary.values())).get(f"{name}_queries", "")
+            lines.append(f"| {drive} | {name} | " + " | ".join(row) + f" | {n} |")
+    mean = metrics.get("mean_over_sim", {})
+    if mean:
+        for name in ("revisits_same", "revisits_reverse", "sweep_0", "sweep_180"):
+            row = [_pct(mean.get(lab, {}).get(name)) for lab in labels]
+            lines.append(f"| mean of drives | {name} | " + " | ".join(row) + " | |")
+    for key in ("kitti_heldout", "kitti_all"):
+        summary = metrics.get(key)
+        if isinstance(summary, dict):
+            row = [_pct(summary.get(lab, {}).get("perturbed")) for lab in labels]
+            n = summary.get("spherevlad++", {}).get("perturbed_queries", "")
+            lines.append(f"| {key} | random yaw, +-2 m | " + " | ".join(row) + f" | {n} |")
+    snr = {lab: mean.get(lab, {}).get("snr") for lab in labels if "snr" in mean.get(lab, {})}
+    if snr:
+        lines.append("")
+        lines.append("SNR (mean over drives): " + ", ".join(f"{k} {v:.3f}" for k, v in snr.items()))
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # print the tables of a shipped model's metrics JSON
+    import json
+    import sys
+
+    print(markdown_tables(json.loads(Path(sys.argv[1]).read_text())["metrics"]))

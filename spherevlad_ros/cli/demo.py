@@ -1,0 +1,80 @@
+"""`spherevlad demo`: simulate a drive with same- and reverse-direction revisits, write it as a rosbag2, replay it
+through the pipeline with the shipped model, and report the loop closures, their precision/recall and the ATE
+before/after the pose graph, with a PNG of the trajectory. Needs nothing outside the repository; minutes."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import sys
+import time
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="simulate a drive with revisits, replay it through the pipeline, report closures and ATE",
+        description=__doc__,
+    )
+    p.add_argument("--out", type=Path, default=Path("demo_out"), help="output directory (default demo_out)")
+    p.add_argument("--length", type=float, default=350.0, help="metres to drive (default 350)")
+    p.add_argument("--sensor", default="vlp16", help="vlp16 (default), hdl64, os1_64, os1_128")
+    p.add_argument("--preset", default="urban", help="town preset: urban (default), suburban, campus")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", default="spherevlad++", help="spherevlad++ (default), spherevlad, scancontext")
+    p.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"))
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from spherevlad_ros.cli.replay import print_summary
+    from spherevlad_ros.errors import SphereVladError
+    from spherevlad_ros.model.model_file import default_model_path
+    from spherevlad_ros.pipeline.config import PipelineConfig
+    from spherevlad_ros.pipeline.replay import replay
+    from spherevlad_ros.sim.simulation import simulate_drive
+    from spherevlad_ros.sim.writers import write_rosbag
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    if args.backend != "scancontext" and not default_model_path(args.backend).is_file():
+        print(
+            "\n"
+            + "!" * 100
+            + f"\n!!! NO SHIPPED MODEL {default_model_path(args.backend)}: this demo runs an UNTRAINED "
+            f"{args.backend} network.\n!!! Closures then come from geometric verification alone; the figures below "
+            "say nothing about SphereVLAD++.\n" + "!" * 100 + "\n",
+            flush=True,
+        )
+    t0 = time.perf_counter()
+    print(
+        f"simulating a {args.length:g} m {args.preset} drive ({args.sensor}, revisits: same + reverse) ...", flush=True
+    )
+    try:
+        drive = simulate_drive(
+            args.preset, args.sensor, seed=args.seed, length=args.length, revisit="both", motion_distortion=True
+        )
+        bag = out / f"drive_{args.storage}"
+        if bag.exists():
+            shutil.rmtree(bag)
+        write_rosbag(drive, bag, storage=args.storage, topic="/points", odom_topic="/ground_truth/odom")
+        revisits = drive.revisits()
+        print(
+            f"  {len(drive.frames)} scans, {drive.metadata['length_driven_m']:.0f} m, "
+            f"{sum(s for *_, s in revisits)} same- and {sum(not s for *_, s in revisits)} reverse-direction revisit "
+            f"scans; bag {bag} ({time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
+        config = PipelineConfig.from_dict({"descriptor.backend": args.backend})
+        print(f"replaying through the pipeline ({args.backend}) ...", flush=True)
+        result = replay(bag, "/points", config, poses="/ground_truth/odom", out=out, progress=not args.no_progress)
+    except (SphereVladError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print_summary(result)
+    print(f"demo finished in {time.perf_counter() - t0:.0f} s")
+    return 0

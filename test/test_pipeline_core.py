@@ -1,0 +1,190 @@
+"""Pipeline pieces: config, bad input, the bounded queue, verification, yaw from panoramas, the pose graph."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from test_pipeline_support import loop_drive
+
+from spherevlad_ros.pipeline.config import PipelineConfig, VerificationConfig
+from spherevlad_ros.pipeline.pipeline import PlaceRecognitionPipeline, Scan
+from spherevlad_ros.pipeline.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
+from spherevlad_ros.pipeline.verification import panorama_yaws, prepare_cloud, verify, yaw_matrix
+
+
+class TinyDescriptor:
+    """A fast stand-in descriptor (a height histogram), optionally slow, for queue and input tests."""
+
+    name = "tiny"
+    dim = 8
+    identity = "tiny-v1"
+
+    def __init__(self, delay: float = 0.0) -> None:
+        self.delay = delay
+        self.calls = 0
+        self.threads: set[str] = set()
+
+    def compute(self, points):
+        self.calls += 1
+        self.threads.add(threading.current_thread().name)
+        time.sleep(self.delay)
+        h, _ = np.histogram(np.asarray(points)[:, 2], bins=8, range=(-2, 10))
+        v = h.astype(np.float32) + 1.0
+        return v / np.linalg.norm(v)
+
+    def compute_batch(self, clouds):
+        return np.stack([self.compute(c) for c in clouds])
+
+    def distance(self, query, database):
+        return np.linalg.norm(np.asarray(database) - query, axis=1)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return loop_drive(laps=0.35, step=1.5, density=0.08)
+
+
+def test_config_from_nested_and_flat_dicts():
+    cfg = PipelineConfig.from_dict(
+        {"submap.spacing": "5", "odometry": {"deskew": "false", "voxel_size": "auto"}, "worker.queue_size": 2.0}
+    )
+    assert cfg.submap.spacing == 5.0 and cfg.odometry.deskew is False and cfg.odometry.voxel_size is None
+    assert cfg.worker.queue_size == 2 and isinstance(cfg.worker.queue_size, int)
+    back = PipelineConfig.from_dict(cfg.to_dict())
+    assert back.to_flat() == cfg.to_flat()
+    assert PipelineConfig.from_dict(cfg.to_flat()).to_dict() == cfg.to_dict()
+    for bad in ({"nope.x": 1}, {"submap.nope": 1}, {"submap": 3}, {"submap.spacing": -1}, {"worker.queue_size": 1.5}):
+        with pytest.raises(ValueError):
+            PipelineConfig.from_dict(bad)
+    with pytest.raises(ValueError, match=r"odometry\.deskew"):
+        PipelineConfig.from_dict({"odometry.deskew": "maybe"})
+    with pytest.raises(ValueError, match="backend"):
+        PipelineConfig.from_dict({"descriptor.backend": "resnet"})
+
+
+def test_process_scan_never_raises_and_counts_warnings(frames):
+    pipeline = PlaceRecognitionPipeline(PipelineConfig(), descriptor=TinyDescriptor())
+    good = frames[0].points
+    bad = [
+        Scan(1.0, None),
+        Scan(1.1, "points"),
+        Scan(1.2, np.zeros((10, 2))),
+        Scan(1.3, np.arange(30.0)),
+        Scan(1.4, np.zeros((0, 3))),
+        Scan(1.5, np.full((1000, 3), np.nan)),
+        Scan(1.6, np.full((1000, 3), np.inf)),
+        Scan(1.7, good * 1e9),
+        Scan(float("nan"), good),
+        Scan("soon", good),
+        Scan(None, good),
+    ]
+    for scan in bad:
+        result = pipeline.process_scan(scan)
+        assert not result.accepted and result.warning, scan.stamp
+    assert pipeline.process_scan(Scan(2.0, good, np.zeros(len(good)))).warning == "times_constant"
+    assert pipeline.process_scan(Scan(2.0, good)).warning == "stamp_repeated"
+    assert pipeline.process_scan(Scan(1.9, good)).warning == "stamp_backwards"
+    accepted = pipeline.process_scan(Scan(2.1, frames[1].points, np.full(len(frames[1].points), np.nan)))
+    assert accepted.accepted and accepted.warning == "times_nonfinite"
+    stats = pipeline.stats()
+    assert stats["frames_in"] == len(bad) + 4
+    assert stats["frames_dropped"] == len(bad) + 2
+    assert stats["warnings.stamp_invalid"] == 3 and stats["warnings.too_few_points"] >= 3
+    assert stats["warnings_total"] == len(bad) + 4
+    pipeline.close()
+
+
+def fast_config(**extra) -> PipelineConfig:
+    """Every scan completes a submap at once (window 0), so the worker is the bottleneck."""
+    return PipelineConfig.from_dict(
+        {"submap.spacing": 1.0, "submap.window": 0.0, "odometry.deskew": False, "odometry.max_threads": 1, **extra}
+    )
+
+
+def test_full_queue_drops_the_oldest_and_counts_it(frames):
+    slow = TinyDescriptor(delay=0.3)
+    pipeline = PlaceRecognitionPipeline(fast_config(**{"worker.queue_size": 1}), descriptor=slow)
+    for f in frames[:12]:
+        pipeline.process_scan(Scan(f.stamp, f.points))
+        assert pipeline.stats()["queue_depth"] <= 1
+    assert pipeline.wait_idle(30)
+    stats = pipeline.stats()
+    assert stats["submaps_dropped"] > 0 and stats["warnings.submap_queue_full"] == stats["submaps_dropped"]
+    assert stats["database_size"] + stats["submaps_dropped"] == stats["submaps"]
+    assert slow.threads == {"spherevlad-worker"}  # encoding never runs in the calling thread
+    pipeline.close()
+
+
+def test_blocking_queue_drops_nothing(frames):
+    slow = TinyDescriptor(delay=0.1)
+    config = fast_config(**{"worker.queue_size": 1, "worker.block_when_full": True})
+    with PlaceRecognitionPipeline(config, descriptor=slow) as pipeline:
+        for f in frames[:8]:
+            pipeline.process_scan(Scan(f.stamp, f.points))
+        assert pipeline.wait_idle(30)
+        stats = pipeline.stats()
+        assert stats["submaps_dropped"] == 0 and stats["database_size"] == stats["submaps"] == 8
+
+
+def test_callback_errors_do_not_stop_the_pipeline(frames):
+    def boom(_):
+        raise RuntimeError("callback bug")
+
+    with PlaceRecognitionPipeline(fast_config(), descriptor=TinyDescriptor(), on_submap=boom) as pipeline:
+        for f in frames[:4]:
+            assert pipeline.process_scan(Scan(f.stamp, f.points)).accepted
+        assert pipeline.wait_idle(30) and pipeline.stats()["database_size"] == 4
+
+
+def test_verification_recovers_a_known_transform_and_rejects_another_place(frames):
+    a = prepare_cloud(frames[0].points)
+    T = yaw_matrix(0.7)
+    T[:3, 3] = [1.2, -0.8, 0.05]
+    # The query frame sees the same points: p_query = inv(T) p_match.
+    Ti = np.linalg.inv(T)
+    q = (a @ Ti[:3, :3].T + Ti[:3, 3]).astype(np.float32)
+    result = verify(q, a, [0.7 + 0.05, -2.0], VerificationConfig())
+    assert result.accepted and result.fitness > 0.95
+    np.testing.assert_allclose(result.relative_pose, T, atol=0.05)
+    assert result.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(result.covariance) > 0)
+    other = loop_drive(laps=0.05, step=1.5, density=0.08, seed=7)[0].points
+    rejected = verify(prepare_cloud(other), a, [0.0, np.pi / 2, np.pi], VerificationConfig(yaw_candidates=3))
+    assert not rejected.accepted and rejected.reason
+
+
+def test_verification_degenerate_inputs():
+    assert not verify(np.zeros((5, 3)), np.zeros((5, 3)), [0.0]).accepted
+    flat = np.c_[np.random.default_rng(0).uniform(-20, 20, (3000, 2)), np.zeros(3000)].astype(np.float32)
+    assert "structure" in verify(flat, flat, [0.0]).reason
+
+
+def test_panorama_yaw_from_the_spherevlad_projection(frames):
+    from spherevlad_ros.model.projection import project_numpy
+
+    pts = frames[0].points
+    for yaw in (0.4, -1.9, 3.0):
+        q = (pts @ yaw_matrix(-yaw)[:3, :3].T).astype(np.float32)  # T_match_query = Rz(yaw)
+        best = panorama_yaws(project_numpy(q), project_numpy(pts), 1)[0]
+        assert abs(np.angle(np.exp(1j * (best - yaw)))) < 2 * np.pi / 64 + 1e-6
+
+
+def test_pose_graph_removes_drift_with_a_loop():
+    pytest.importorskip("gtsam")
+    n = 40
+    truth = []
+    for i in range(n + 1):
+        theta = 2 * np.pi * i / n
+        T = yaw_matrix(theta + np.pi / 2)
+        T[:3, 3] = [20 * np.cos(theta), 20 * np.sin(theta), 0]
+        truth.append(T)
+    drifted = [truth[0]]
+    for i in range(1, n + 1):  # odometry with a heading bias of 0.01 rad a step
+        drifted.append(drifted[-1] @ np.linalg.inv(truth[i - 1]) @ truth[i] @ yaw_matrix(0.01))
+    loop = LoopConstraint(0, n, np.linalg.inv(truth[0]) @ truth[n], np.eye(6) * 1e-4)
+    optimised = optimise_pose_graph(drifted, [loop])
+    before = absolute_trajectory_error(np.array(drifted), np.array(truth))
+    after = absolute_trajectory_error(optimised, np.array(truth))
+    assert after < 0.3 * before, (before, after)

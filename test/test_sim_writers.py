@@ -1,0 +1,99 @@
+"""KITTI layout and rosbag2 output: the bag plays back through AnyReader and its clouds equal the KITTI scans."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+
+from spherevlad_ros.cli import main as cli_main
+from spherevlad_ros.datasets import KittiDataset
+from spherevlad_ros.pointcloud import read_cloud
+from spherevlad_ros.scan_io import read_kitti_bin
+from spherevlad_ros.sim import simulate_drive, write_kitti, write_rosbag
+
+
+@pytest.fixture(scope="module")
+def drive():
+    return simulate_drive("suburban", "vlp16", seed=4, length=25.0, revisit="none", scan_spacing=1.0)
+
+
+@pytest.fixture(scope="module")
+def kitti_dir(drive, tmp_path_factory):
+    return write_kitti(drive, tmp_path_factory.mktemp("kitti") / "sequences" / "00")
+
+
+def test_kitti_layout_reads_back(drive, kitti_dir):
+    names = sorted(p.name for p in (kitti_dir / "velodyne").iterdir())
+    assert names == [f"{k:06d}.bin" for k in range(len(drive.frames))]
+    for k, frame in enumerate(drive.frames):
+        assert np.array_equal(read_kitti_bin(kitti_dir / "velodyne" / names[k]), frame.points)
+        t = np.fromfile(kitti_dir / "velodyne_times" / names[k], dtype="<f4")
+        assert np.allclose(t, frame.times, atol=1e-7)
+    ds = KittiDataset(kitti_dir.parent.parent, "00")
+    assert len(ds) == len(drive.frames)
+    for f, frame in zip(ds, drive.frames):
+        assert np.allclose(f.pose, frame.pose, atol=1e-6)
+        assert np.array_equal(f.points, frame.points)
+    meta = json.loads((kitti_dir / "sim.json").read_text())
+    assert meta["sensor"] == "vlp16" and meta["frames"] == len(drive.frames)
+
+
+def test_kitti_output_is_byte_identical_for_the_same_seed(drive, kitti_dir, tmp_path):
+    again = simulate_drive("suburban", "vlp16", seed=4, length=25.0, revisit="none", scan_spacing=1.0)
+    other = write_kitti(again, tmp_path / "again")
+    files = sorted(p.relative_to(kitti_dir) for p in kitti_dir.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(other) for p in other.rglob("*") if p.is_file())
+    for rel in files:
+        assert (kitti_dir / rel).read_bytes() == (other / rel).read_bytes(), rel
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_bag_plays_back_and_equals_kitti(drive, kitti_dir, tmp_path, storage):
+    bag = write_rosbag(drive, tmp_path / f"bag_{storage}", storage=storage)
+    with AnyReader([bag]) as reader:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        assert topics == {"/points": "sensor_msgs/msg/PointCloud2", "/ground_truth/odom": "nav_msgs/msg/Odometry"}
+        clouds = [c for c in reader.connections if c.topic == "/points"]
+        k = 0
+        for conn, _t, raw in reader.messages(connections=clouds):
+            msg = reader.deserialize(raw, conn.msgtype)
+            assert {f.name for f in msg.fields} >= {"x", "y", "z", "intensity", "time"}
+            cloud = read_cloud(msg)
+            scan = read_kitti_bin(kitti_dir / "velodyne" / f"{k:06d}.bin")
+            assert np.array_equal(cloud.xyz, scan[:, :3])
+            assert np.array_equal(cloud.intensity, scan[:, 3])
+            assert np.allclose(cloud.times, drive.frames[k].times, atol=1e-6)
+            k += 1
+        assert k == len(drive.frames)
+        odoms = [c for c in reader.connections if c.topic == "/ground_truth/odom"]
+        positions = []
+        for conn, _t, raw in reader.messages(connections=odoms):
+            m = reader.deserialize(raw, conn.msgtype)
+            positions.append([m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z])
+            assert m.twist.twist.linear.x > 0.5  # driving forward
+        assert np.allclose(positions, drive.positions, atol=1e-9)
+
+
+def test_bag_refuses_to_overwrite(drive, tmp_path):
+    (tmp_path / "exists").mkdir()
+    with pytest.raises(FileExistsError):
+        write_rosbag(drive, tmp_path / "exists")
+    with pytest.raises(ValueError, match="storage"):
+        write_rosbag(drive, tmp_path / "x", storage="bag")
+
+
+def test_cli_simulate_writes_all_formats(tmp_path, capsys):
+    out = tmp_path / "sim"
+    rc = cli_main(
+        ["simulate", "--preset", "campus", "--sensor", "vlp16", "--length", "8", "--revisit", "none",
+         "--format", "kitti,mcap,sqlite3", "--out", str(out), "--no-progress"]
+    )  # fmt: skip
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["frames"] > 0
+    assert (out / "sequences" / "00" / "poses.txt").exists()
+    assert (out / "bag_mcap" / "metadata.yaml").exists() and (out / "bag_sqlite3" / "metadata.yaml").exists()
+    assert cli_main(["simulate", "--format", "zip", "--out", str(out), "--no-progress"]) == 2
