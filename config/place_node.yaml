@@ -39,9 +39,9 @@
       # Accept a match only when its descriptor distance is at most this. [range 0 .. 1000000]
       max_distance: 0.9
       # Submaps younger than this (s) before the query are not searched. [range 0 .. 10000000]
-      exclude_recent_s: 30.0
+      exclude_recent_s: 10.0
       # Submaps less than this many metres of travel before the query are not searched. [range 0 .. 10000000]
-      exclude_recent_m: 30.0
+      exclude_recent_m: 40.0
       # Match against the loaded database without adding to it (localisation mode).
       localisation_only: false
       # Database search: 'exact' (numpy) or 'faiss' (flat index). [one of: 'exact', 'faiss']

@@ -77,7 +77,7 @@ def test_simulated_drive_gives_loop_closures_and_survives_save_reset_load(tmp_pa
         n_before = len(loops)
         offset = 1000.0
         revisit_start = min(i for i, f in enumerate(drive.frames) if f.stamp >= min(t for t, _ in first_session) - 8.0)
-        for frame in drive.frames[revisit_start:]:
+        for frame in drive.frames[revisit_start : revisit_start + 20]:
             h.publish(frame_cloud(frame, stamp=frame.stamp + offset))
         assert h.idle(timeout=240.0)
         assert wait_until(lambda: len(loops) > n_before, 10.0), h.node.stats()

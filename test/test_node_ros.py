@@ -137,3 +137,18 @@ def test_effective_parameters_are_declared_with_descriptions():
         assert desc.floating_point_range[0].from_value > 0
         assert np.isclose(node.get_parameter("odometry.voxel_size").value, 0.0)
         assert node.pipeline.config.odometry.voxel_size is None  # 0 = auto
+
+
+def test_autosave_on_shutdown_and_load_on_start_continue_the_session(tmp_path):
+    params = {"database.path": str(tmp_path / "db"), "database.autosave": True, "database.load_on_start": True}
+    with ros_harness(params, FakePipeline) as h:
+        for i, place in enumerate([3, 6]):
+            h.publish(place_cloud(place, 1.0 + i))
+        assert h.idle()
+    assert (tmp_path / "db" / "fake.json").exists()  # saved by close(), the Ctrl-C path
+    with ros_harness(params, FakePipeline) as h:
+        assert len(h.node.pipeline.database) == 2 and h.node.pipeline.next_id == 2
+        loops = h.record(Float64MultiArray, "/lio_loop/loop_closure_detection")
+        h.publish(place_cloud(6, 50.0))
+        assert wait_until(lambda: len(loops) == 1)
+        assert list(loops.last().data) == [50.0, 2.0]

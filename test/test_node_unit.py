@@ -225,3 +225,21 @@ def test_docs_parameter_table_is_current():
     begin = text.index("<!-- BEGIN PARAMETERS")
     table = text[text.index("\n", begin) + 1 : text.index("<!-- END PARAMETERS -->")]
     assert table == params.render_markdown(), "regenerate: python -m spherevlad_ros.node.params --write"
+
+
+def test_pipeline_log_warnings_are_rate_limited():
+    from spherevlad_ros.node.place_node import _python_logger
+
+    lines: list[tuple[str, str]] = []
+    ros = SimpleNamespace(
+        warning=lambda t: lines.append(("warn", t)),
+        error=lambda t: lines.append(("error", t)),
+        info=lambda t: lines.append(("info", t)),
+        debug=lambda t: lines.append(("debug", t)),
+    )
+    log = _python_logger(ros, "unit", period=60.0)
+    for i in range(100):
+        log.warning("encoding queue full: dropped submap %d", i)
+    log.info("hello %s", "world")
+    assert [kind for kind, _ in lines] == ["warn", "info"]
+    assert "dropped submap 0" in lines[0][1] and lines[1][1] == "hello world"

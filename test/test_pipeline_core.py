@@ -188,3 +188,11 @@ def test_pose_graph_removes_drift_with_a_loop():
     before = absolute_trajectory_error(np.array(drifted), np.array(truth))
     after = absolute_trajectory_error(optimised, np.array(truth))
     assert after < 0.3 * before, (before, after)
+
+
+def test_changing_frame_id_is_counted_and_the_cloud_still_used(frames):
+    with PlaceRecognitionPipeline(fast_config(), descriptor=TinyDescriptor()) as pipeline:
+        assert pipeline.process_scan(Scan(1.0, frames[0].points, frame_id="lidar")).warning is None
+        result = pipeline.process_scan(Scan(1.1, frames[1].points, frame_id="velodyne"))
+        assert result.accepted and result.warning == "frame_id_changed"
+        assert pipeline.stats()["warnings.frame_id_changed"] == 1

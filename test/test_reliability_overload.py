@@ -70,6 +70,12 @@ def test_overload_is_counted_bounded_and_recovered_from():
             return values.get("intake_dropped") == str(stats["intake_dropped"]) and "stamp_gaps" in values
 
         assert wait_until(reported, 10.0)
+        print(
+            f"\noverload: {h.published} published, {stats['messages_in']} received, {stats['scans_processed']} "
+            f"processed, {stats['intake_dropped']} dropped in the node, {stats['stamp_gaps']} stamp gaps "
+            f"(~{stats['frames_missing_estimate']} clouds lost before it), intake max depth "
+            f"{stats['intake_queue_max_depth']}, RSS after the bursts {rss[0]:.0f} / {rss[1]:.0f} MB"
+        )
 
         # Recovery: at a pace the node can follow, every cloud is processed again, none dropped.
         dropped = node._intake.dropped

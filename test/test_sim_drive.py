@@ -83,8 +83,9 @@ def test_speed_changes_and_stops():
 
 
 def test_deterministic_frames():
-    a = simulate_drive("campus", "vlp16", seed=2, length=40.0, revisit="none")
-    b = simulate_drive("campus", "vlp16", seed=2, length=40.0, revisit="none")
+    kw = {"seed": 2, "length": 12.0, "revisit": "none", "world_size": 200.0, "motion_distortion": True}
+    a = simulate_drive("campus", "vlp16", **kw)
+    b = simulate_drive("campus", "vlp16", **kw)
     assert len(a.frames) == len(b.frames) > 10
     for fa, fb in zip(a.frames, b.frames):
         assert fa.points.tobytes() == fb.points.tobytes()

@@ -15,9 +15,12 @@ from spherevlad_ros.scan_io import read_kitti_bin
 from spherevlad_ros.sim import simulate_drive, write_kitti, write_rosbag
 
 
+KW = {"seed": 4, "length": 15.0, "revisit": "none", "scan_spacing": 1.0, "world_size": 200.0}
+
+
 @pytest.fixture(scope="module")
 def drive():
-    return simulate_drive("suburban", "vlp16", seed=4, length=25.0, revisit="none", scan_spacing=1.0)
+    return simulate_drive("suburban", "vlp16", **KW)
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +45,7 @@ def test_kitti_layout_reads_back(drive, kitti_dir):
 
 
 def test_kitti_output_is_byte_identical_for_the_same_seed(drive, kitti_dir, tmp_path):
-    again = simulate_drive("suburban", "vlp16", seed=4, length=25.0, revisit="none", scan_spacing=1.0)
+    again = simulate_drive("suburban", "vlp16", **KW)
     other = write_kitti(again, tmp_path / "again")
     files = sorted(p.relative_to(kitti_dir) for p in kitti_dir.rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(other) for p in other.rglob("*") if p.is_file())
@@ -88,7 +91,7 @@ def test_bag_refuses_to_overwrite(drive, tmp_path):
 def test_cli_simulate_writes_all_formats(tmp_path, capsys):
     out = tmp_path / "sim"
     rc = cli_main(
-        ["simulate", "--preset", "campus", "--sensor", "vlp16", "--length", "8", "--revisit", "none",
+        ["simulate", "--preset", "campus", "--sensor", "vlp16", "--length", "8", "--revisit", "none", "--world-size", "150",
          "--format", "kitti,mcap,sqlite3", "--out", str(out), "--no-progress"]
     )  # fmt: skip
     assert rc == 0

@@ -36,6 +36,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--revisit", default="both", choices=("both", "same", "reverse", "none"))
     p.add_argument("--frame-rate", type=float, default=None, help="sweeps per second (default: the sensor's, 10)")
     p.add_argument("--scan-spacing", type=float, default=None, help="keep only sweeps at least N metres apart")
+    p.add_argument("--world-size", type=float, default=None, help="town size, metres (default: from --length)")
     p.add_argument("--motion-distortion", action="store_true", help="move the sensor during each sweep")
     p.add_argument("--format", default="kitti,mcap", help="comma-separated subset of kitti,mcap,sqlite3")
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
@@ -75,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
             frame_rate=args.frame_rate,
             scan_spacing=args.scan_spacing,
             motion_distortion=args.motion_distortion,
+            world_size=args.world_size,
             progress=progress,
         )
     except ValueError as exc:

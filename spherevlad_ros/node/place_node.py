@@ -148,7 +148,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             pipeline_cfg,
             on_candidate=self._on_candidate,
             on_submap=self._on_submap,
-            logger=_python_logger(log, self.get_name()),
+            logger=_python_logger(log, self.get_name(), node_cfg["warnings.period"]),
         )
         if node_cfg["database.load_on_start"]:
             path = self.database_path()
@@ -168,7 +168,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         log.info(
             f"ready: listening on {self._subscription.topic_name} "
             f"({'reliable' if node_cfg['input.reliable'] else 'sensor-data'} QoS), "
-            f"descriptor {self.pipeline.stats().get('descriptor', pipeline_cfg.descriptor.backend)}, "
+            f"descriptor {self.pipeline.stats().get('backend', pipeline_cfg.descriptor.backend)}, "
             f"device {self.pipeline.stats().get('device', '?')}"
         )
 
@@ -522,19 +522,28 @@ def _warning_kind(text: str) -> str:
 
 
 class _RosLogHandler(logging.Handler):
-    """Forwards Python logging records (the pipeline's) to the node's ROS logger."""
+    """Forwards Python logging records (the pipeline's) to the node's ROS logger.
 
-    def __init__(self, ros_logger: Any):
+    Warnings and errors are rate-limited per message template (the pipeline counts them itself; under overload
+    it would otherwise log one line per dropped submap).
+    """
+
+    def __init__(self, ros_logger: Any, period: float):
         super().__init__()
+        from spherevlad_ros.node.ratelimit import WarningCounter
+
         self._ros = ros_logger
+        self._warn = WarningCounter(ros_logger.warning, period=period)
+        self._error = WarningCounter(ros_logger.error, period=period)
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
             text = self.format(record)
+            key = f"pipeline: {str(record.msg)[:80]}"
             if record.levelno >= logging.ERROR:
-                self._ros.error(text)
+                self._error.warn(key, text)
             elif record.levelno >= logging.WARNING:
-                self._ros.warning(text)
+                self._warn.warn(key, text)
             elif record.levelno >= logging.INFO:
                 self._ros.info(text)
             else:
@@ -543,9 +552,9 @@ class _RosLogHandler(logging.Handler):
             self.handleError(record)
 
 
-def _python_logger(ros_logger: Any, name: str) -> logging.Logger:
+def _python_logger(ros_logger: Any, name: str, period: float) -> logging.Logger:
     logger = logging.getLogger(f"spherevlad_ros.node.{name}")
-    logger.handlers = [_RosLogHandler(ros_logger)]
+    logger.handlers = [_RosLogHandler(ros_logger, period)]
     logger.setLevel(logging.DEBUG)
     logger.propagate = False
     return logger

@@ -40,9 +40,9 @@ class MatchingConfig:
     top_k: int = 5
     max_distance: float = 0.9
     """Accept a match only when its descriptor distance is at most this (L2 for SphereVLAD, cosine for Scan Context)."""
-    exclude_recent_s: float = 30.0
+    exclude_recent_s: float = 10.0
     """Submaps younger than this many seconds (before the query) are not searched."""
-    exclude_recent_m: float = 30.0
+    exclude_recent_m: float = 40.0
     """Submaps less than this many metres of travelled distance before the query are not searched."""
     localisation_only: bool = False
     """Match against the loaded database without adding new submaps to it."""

@@ -113,6 +113,7 @@ class PlaceRecognitionPipeline:
         self.on_candidate = on_candidate
         self.on_submap = on_submap
         self._lock = threading.RLock()  # database, candidates, counters
+        self._scan_lock = threading.Lock()  # odometry + builder: one scan at a time, never during reset/load
         self._cv = threading.Condition(threading.Lock())  # the queue
         self._queue: collections.deque[_Job] = collections.deque()
         self._busy = False
@@ -136,6 +137,7 @@ class PlaceRecognitionPipeline:
         self._candidates: list[LoopCandidate] = []
         self._submaps: list[tuple[int, float, np.ndarray]] = []
         self._last_stamp: float | None = None
+        self._frame_id = ""
         self._frames_in = 0
         self._frames_dropped = 0
         self._submaps_dropped = 0
@@ -161,7 +163,8 @@ class PlaceRecognitionPipeline:
         with self._lock:
             self._frames_in += 1
         try:
-            return self._process(scan)
+            with self._scan_lock:
+                return self._process(scan)
         except Exception as exc:  # last line of defence: a bug on odd data must not take the node down
             self.log.exception("scan at %s failed", getattr(scan, "stamp", "?"))
             return self._reject(f"internal_error_{type(exc).__name__}")
@@ -189,6 +192,10 @@ class PlaceRecognitionPipeline:
         if result.pose is None:
             return self._reject(warning or "odometry_skipped")
         self._last_stamp = stamp
+        frame_id = str(getattr(scan, "frame_id", "") or "")
+        if frame_id and self._frame_id and frame_id != self._frame_id:
+            warning = warning or "frame_id_changed"  # counted; the cloud is still used (same sensor, renamed)
+        self._frame_id = frame_id or self._frame_id
         if warning:
             with self._lock:
                 self._warnings[warning] += 1
@@ -198,7 +205,8 @@ class PlaceRecognitionPipeline:
 
     def flush(self) -> list[int]:
         """Complete the pending submaps (end of a bag); returns their ids."""
-        return [self._enqueue(s) for s in self.builder.flush()]
+        with self._scan_lock:
+            return [self._enqueue(s) for s in self.builder.flush()]
 
     def _enqueue(self, submap: Submap) -> int:
         submap = dataclasses.replace(submap, id=self._id_offset + submap.id)
@@ -407,29 +415,31 @@ class PlaceRecognitionPipeline:
             expected_dim=self.descriptor.dim,
             index=self.config.matching.index,
         )
-        with self._cv:
-            self._queue.clear()
-        self.wait_idle()
-        with self._lock:
-            self._generation += 1
-            self.config.matching.localisation_only = bool(localisation_only)
-            self.odometry.reset()
-            self.builder.reset()
-            self._new_session(db)
-            self._warnings.clear()
+        with self._scan_lock:
+            with self._cv:
+                self._queue.clear()
+            self.wait_idle()
+            with self._lock:
+                self._generation += 1
+                self.config.matching.localisation_only = bool(localisation_only)
+                self.odometry.reset()
+                self.builder.reset()
+                self._new_session(db)
+                self._warnings.clear()
         return len(db)
 
     def reset(self) -> None:
         """Forget odometry, submaps, the database and the candidates: a fresh session."""
-        with self._cv:
-            self._queue.clear()
-        self.wait_idle()
-        with self._lock:
-            self._generation += 1
-            self.odometry.reset()
-            self.builder.reset()
-            self._new_session()
-            self._warnings.clear()
+        with self._scan_lock:
+            with self._cv:
+                self._queue.clear()
+            self.wait_idle()
+            with self._lock:
+                self._generation += 1
+                self.odometry.reset()
+                self.builder.reset()
+                self._new_session()
+                self._warnings.clear()
 
     def close(self, timeout: float = 5.0) -> None:
         """Finish the queued work (up to `timeout` s) and stop the worker."""

@@ -24,6 +24,11 @@ def _float32_dirs(sensor: SensorModel) -> np.ndarray:
     return sensor.ray_table()[0].astype(np.float32)
 
 
+@lru_cache(maxsize=16)
+def _ego(sensor: SensorModel) -> np.ndarray:
+    return sensor.ego_mask(sensor.ray_table()[0])
+
+
 def render_scan(
     world: World,
     sensor: str | SensorModel,
@@ -92,6 +97,8 @@ def render_scan(
             hit[pi] = f2 >= 0
             mat[pi] = np.where(f2 >= 0, world.face_material[np.maximum(f2, 0)], -1)
 
+    if model.ego_boxes:
+        hit &= ~_ego(model)
     sel = np.flatnonzero(hit)
     r = dist[sel]
     f = face[sel]
@@ -105,7 +112,7 @@ def render_scan(
     r = r + gen.normal(0.0, 1.0, sel.size) * (model.range_noise + _EXTRA_NOISE[m])
     keep &= (r >= model.min_range) & (r <= model.max_range)
     sel, r, refl, cos_inc = sel[keep], r[keep], refl[keep], cos_inc[keep]
-    intensity = refl * (0.6 + 0.4 * cos_inc) * np.exp(-r / 200.0) + gen.normal(0.0, 0.02, sel.size)
+    intensity = refl * (0.75 + 0.25 * cos_inc) * np.exp(-r / 200.0) + gen.normal(0.0, 0.02, sel.size)
     points = np.empty((sel.size, 4), dtype=np.float32)
     points[:, :3] = dirs[sel] * r[:, None]
     points[:, 3] = np.clip(intensity, 0.0, 1.0)

@@ -39,6 +39,9 @@ class SensorModel:
     """Azimuth of the first firing of a sweep (KITTI sweeps start and end behind the car)."""
     beam_jitter_deg: float = 0.0
     """Fixed per-beam elevation calibration error, standard deviation (drawn once from the sensor name)."""
+    ego_boxes: tuple[tuple[float, float, float, float, float], ...] = ()
+    """The carrying vehicle, as boxes (x_min, x_max, y_min, y_max, z_top) in the sensor frame below the sensor:
+    rays that hit them return nothing (KITTI's car hides the lowest beams ahead and behind)."""
 
     @property
     def beams(self) -> int:
@@ -54,6 +57,16 @@ class SensorModel:
     def vertical_fov_deg(self) -> tuple[float, float]:
         """(lowest, highest) beam elevation, degrees."""
         return float(min(self.elevations_deg)), float(max(self.elevations_deg))
+
+    def ego_mask(self, dirs: np.ndarray) -> np.ndarray:
+        """True for unit rays (N, 3) in the sensor frame that hit the carrying vehicle."""
+        hit = np.zeros(len(dirs), dtype=bool)
+        for x0, x1, y0, y1, z_top in self.ego_boxes:
+            down = dirs[:, 2] < -1e-6
+            t = np.where(down, z_top / np.where(down, dirs[:, 2], -1.0), np.inf)
+            x, y = dirs[:, 0] * t, dirs[:, 1] * t
+            hit |= down & (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+        return hit
 
     def ray_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cached `compute_ray_table()` (read-only arrays)."""
@@ -120,6 +133,9 @@ SENSORS: dict[str, SensorModel] = {
         detection_range=55.0,
         mount_height=1.73,
         beam_jitter_deg=0.03,
+        # KITTI's car as the real scans show it: returns below -17 deg missing behind, below -22 deg ahead, none
+        # missing sideways (measured on ../shared/data/kitti_mini).
+        ego_boxes=((-1.64, 1.24, -0.6, 0.6, -0.5),),
     ),
     "os1_64": SensorModel(
         name="os1_64",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -75,6 +76,12 @@ class SimDrive:
         return out
 
 
+@lru_cache(maxsize=2)
+def _world(preset: str, seed: int, size: float) -> World:
+    # Worlds are deterministic and treated as read-only, so repeated drives in one town share one.
+    return generate_world(preset, seed, size)
+
+
 def world_size_for(length: float) -> float:
     """A town big enough that a drive of this length explores rather than circles (300 m .. 1.2 km)."""
     return float(np.clip(18.0 * np.sqrt(max(length, 1.0)), 300.0, 1200.0))
@@ -114,7 +121,7 @@ def simulate_drive(
     if scan_spacing is not None and (not np.isfinite(scan_spacing) or scan_spacing < 0):
         raise ValueError(f"scan_spacing must be >= 0 metres, got {scan_spacing}")
     if world is None:
-        world = generate_world(preset, seed, world_size or world_size_for(length))
+        world = _world(preset, int(seed), float(world_size or world_size_for(length)))
     style = style or DriveStyle()
     rng = np.random.default_rng([int(seed), 2])
     legs, plan = plan_route(world.roads, length, revisit, rng)

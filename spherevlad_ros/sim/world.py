@@ -79,7 +79,7 @@ class TownPreset:
     park_tree_density: float
     terrain_amplitude: float
     ground: Material
-    ground_roughness: float = 0.025
+    ground_roughness: float = 0.02
     clutter_spacing: float = 10.0
     """Mean spacing of small street objects (bins, bollards, benches, boxes) along each sidewalk, metres."""
     garden_bushes: float = 0.0
@@ -430,7 +430,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
         return bool(np.any(np.linalg.norm(open_c - pt, axis=1) < open_r))
 
     # --- terrain with road surface and raised sidewalks --------------------------------------------------------
-    cell = 1.0 if size <= 700 else 2.0
+    cell = 2.0 if size <= 700 else 3.0
     gxs = np.arange(-half, half + cell, cell)
     gx, gy = np.meshgrid(gxs, gxs)
     gz = terrain.height(gx, gy)
@@ -445,7 +445,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
     ex = 0.25 * (excess[:-1, :-1] + excess[1:, :-1] + excess[:-1, 1:] + excess[1:, 1:])
     mat = np.where(ex < 0.0, int(Material.ROAD), np.where(ex < p.sidewalk, int(Material.SIDEWALK), int(p.ground)))
     refl_table = np.zeros(N_MATERIALS)
-    refl_table[[Material.ROAD, Material.SIDEWALK, Material.GROUND]] = [0.2, 0.3, 0.38]
+    refl_table[[Material.ROAD, Material.SIDEWALK, Material.GROUND]] = [0.36, 0.4, 0.42]
     refl = refl_table[mat] * rng.uniform(0.85, 1.15, mat.shape)
     mb.add_grid(gxs, gxs, gz, mat, refl)
 

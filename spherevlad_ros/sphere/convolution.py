@@ -8,9 +8,10 @@ spectra with the scaling) is computed once in float64 numpy and kept in non-pers
 holds only `kernel` and `bias` exactly as s2cnn's; the forward is autograd-, TorchScript- and torch.export-friendly,
 on any device, in float32 or float64 (casting a module to float64 rebuilds the buffers from the float64 constants).
 
-Packing: only degrees l < L = b_out are used. The output's alpha frequency m is kept for m >= 0 only (the output is
-real, so irfftn restores m < 0); the gamma frequency n (and the contracted p of SO(3) inputs) runs over 2L slots in
-FFT order 0..L-1, -L..-1 whose Nyquist slot -L has zero coefficients, so the packed layout is the FFT grid itself.
+Packing: only degrees l < L = b_out are used. The alpha frequency m (and the contracted p of SO(3) inputs) runs over
+2L slots in FFT order 0..L-1, -L..-1 whose Nyquist slot -L has zero coefficients; the output's gamma frequency n is
+kept for n = 0..L only (the output is real, so irfftn restores n < 0). The packed layouts are thus the FFT grids
+themselves. Inputs are real, so their spectra are computed for m >= 0 and mirrored to m < 0.
 Complex constants are stored as real tensors with a trailing (re, im) axis and viewed as complex in forward, because
 nn.Module.to(dtype) would drop the imaginary part of complex buffers.
 """
@@ -36,13 +37,14 @@ def _fft_slots(n_l: int) -> np.ndarray:
     return np.concatenate([np.arange(n_l), np.arange(-n_l, 0)])
 
 
-def _pack_mn(dense: np.ndarray, n_l: int) -> np.ndarray:
-    """From dense [..., 2L-1 (m), 2L-1 (n)] to [..., L (m >= 0), 2L (n slots)], zero in the Nyquist slot."""
-    out = np.zeros((*dense.shape[:-2], n_l, 2 * n_l), dtype=dense.dtype)
-    slots = _fft_slots(n_l)
-    valid = slots > -n_l
-    out[..., :, valid] = dense[..., n_l - 1 :, :][..., slots[valid] + n_l - 1]
-    return out
+def _to_slots(dense: np.ndarray, n_l: int, axis: int, half: bool) -> np.ndarray:
+    """Re-index one frequency axis from dense -(L-1)..L-1 to FFT slots: 2L slots, or L + 1 slots 0..L if half."""
+    dense = np.moveaxis(dense, axis, -1)
+    freqs = np.arange(n_l + 1) if half else _fft_slots(n_l)
+    out = np.zeros((*dense.shape[:-1], freqs.size), dtype=dense.dtype)
+    valid = np.abs(freqs) < n_l
+    out[..., valid] = dense[..., freqs[valid] + n_l - 1]
+    return np.moveaxis(out, -1, axis)
 
 
 def _complex(a: np.ndarray) -> np.ndarray:
@@ -51,9 +53,10 @@ def _complex(a: np.ndarray) -> np.ndarray:
 
 
 def _synthesis_matrix(b_out: int, n_l: int) -> np.ndarray:
-    """(2l + 1) d^l_{mn}(beta_j) as [(m >= 0, n slot), beta, l] for the inverse transform."""
+    """(2l + 1) d^l_{mn}(beta_j) as [(m slot, n = 0..L), beta, l] for the inverse transform."""
     d = wigner_block(b_out, n_l) * (2 * np.arange(n_l) + 1)[None, :, None, None]  # [j, l, m, n]
-    return _pack_mn(d, n_l).transpose(2, 3, 0, 1).reshape(n_l * 2 * n_l, 2 * b_out, n_l)
+    d = _to_slots(_to_slots(d, n_l, 2, half=False), n_l, 3, half=True)
+    return d.transpose(2, 3, 0, 1).reshape(2 * n_l * (n_l + 1), 2 * b_out, n_l)
 
 
 @lru_cache(maxsize=32)
@@ -65,16 +68,13 @@ def _s2_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Constan
     # Forward transform over beta: 2 b_in w_j d^l_{m0}(beta_j) as [m >= 0, l, beta].
     d = wigner_block(b_in, n_l)[:, :, n_l - 1 :, n_l - 1]
     w = (d * (quadrature_weights(b_in) * 2 * b_in)[:, None, None]).transpose(2, 1, 0)
-    # conj(kernel spectrum) per grid point, scaling included: [g, (l, n slot, re/im)].
-    k = s2_kernel_matrix(n_l, grid, scaling)  # [g, l, n]
-    slots = _fft_slots(n_l)
-    valid = slots > -n_l
-    kp = np.zeros((len(grid), n_l, 2 * n_l), dtype=complex)
-    kp[:, :, valid] = k[:, :, slots[valid] + n_l - 1]
+    # conj(kernel spectrum) per grid point, scaling included: [g, (l, n = 0..L, re/im)].
+    k = _to_slots(s2_kernel_matrix(n_l, grid, scaling), n_l, 2, half=True)  # [g, l, n]
     return {
         "e_alpha": e_alpha,
         "w_analysis": w,
-        "k_spectrum": _complex(kp).reshape(len(grid), -1),
+        "m_sign": (-1.0) ** np.arange(1, n_l)[::-1, None],  # (-1)^m for the m < 0 slots, from m = L-1 down to 1
+        "k_spectrum": _complex(k).reshape(len(grid), -1),
         "d_synthesis": _synthesis_matrix(b_out, n_l),
     }
 
@@ -92,34 +92,45 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
     pg[:, n_l] = 0.0
     e_gamma = np.stack([_complex(pg), _complex(-1j * pg)], 0).reshape(2 * b2, 4 * n_l)
     # Forward transform over beta: w_j d^l_{mp}(beta_j) as [(m >= 0, p slot), l, beta].
-    d = wigner_block(b_in, n_l) * quadrature_weights(b_in)[:, None, None, None]
-    w = _pack_mn(d, n_l).transpose(2, 3, 1, 0).reshape(n_l * 2 * n_l, n_l, b2)
-    # conj(kernel spectrum) = scaling * D^l_{np}(g) as [g, (l, p slot, n slot, re/im)].
+    d = wigner_block(b_in, n_l)[:, :, n_l - 1 :] * quadrature_weights(b_in)[:, None, None, None]
+    w = _to_slots(d, n_l, 3, half=False).transpose(2, 3, 1, 0).reshape(n_l * 2 * n_l, n_l, b2)
+    # (-1)^(m + p) for the m < 0 slots (from m = L-1 down to 1) and every p slot.
+    mp_sign = (-1.0) ** (np.arange(1, n_l)[::-1, None] + _fft_slots(n_l)[None, :])
+    # conj(kernel spectrum) = scaling * D^l_{np}(g) as [g, (l, p slot, n = 0..L, re/im)].
     k = so3_kernel_matrix(n_l, grid, scaling).transpose(0, 1, 3, 2)  # [g, l, p, n]
-    slots = _fft_slots(n_l)
-    valid = slots > -n_l
-    kp = np.zeros((len(grid), n_l, 2 * n_l, 2 * n_l), dtype=complex)
-    kp[:, :, np.ix_(valid, valid)[0], np.ix_(valid, valid)[1]] = k[:, :, slots[valid] + n_l - 1][
-        :, :, :, slots[valid] + n_l - 1
-    ]
+    k = _to_slots(_to_slots(k, n_l, 2, half=False), n_l, 3, half=True)
     return {
         "e_alpha": e_alpha,
         "e_gamma": e_gamma,
         "w_analysis": w,
-        "k_spectrum": _complex(kp).reshape(len(grid), -1),
+        "mp_sign": mp_sign,
+        "k_spectrum": _complex(k).reshape(len(grid), -1),
         "d_synthesis": _synthesis_matrix(b_out, n_l),
     }
 
 
+def _as_buffer(value: np.ndarray, dtype: torch.dtype, device: torch.device | None = None) -> torch.Tensor:
+    # numpy reshapes of transposes can be strided views; strided buffers make bmm copy every matrix.
+    return torch.as_tensor(np.ascontiguousarray(value), dtype=dtype, device=device).contiguous()
+
+
 def _so3_synthesis(z: torch.Tensor, d_syn: torch.Tensor, n_l: int, batch: int, nf: int) -> torch.Tensor:
-    """Real signal [B, F, 2L, 2L, 2L] from the packed spectrum z [l, m*B, n*F] (complex, m >= 0, n in slots)."""
+    """Real signal [B, F, 2L, 2L, 2L] from the packed spectrum z [l, m*B, n*F] (m in 2L slots, n = 0..L)."""
     b2 = d_syn.shape[1]
-    zc = z.reshape(n_l, n_l, batch, 2 * n_l, nf).permute(1, 3, 0, 2, 4).contiguous()  # [m, n, l, B, F]
+    zc = z.reshape(n_l, 2 * n_l, batch, n_l + 1, nf).permute(1, 3, 0, 2, 4).contiguous()  # [m, n, l, B, F]
     # Real batched matmul over (m, n) with (re, im) as columns: torch's complex bmm loops over the batch on CPU.
-    f = torch.bmm(d_syn, torch.view_as_real(zc).reshape(n_l * 2 * n_l, n_l, batch * nf * 2))  # [(m, n), beta, B*F*2]
-    f = torch.view_as_complex(f.reshape(n_l * 2 * n_l, b2, batch * nf, 2)).permute(2, 1, 0).contiguous()
-    f = f.reshape(batch, nf, b2, n_l, 2 * n_l)
-    return torch.fft.irfftn(f, s=(b2, b2), dim=(-1, -2), norm="forward")
+    f = torch.bmm(d_syn, torch.view_as_real(zc).reshape(-1, n_l, batch * nf * 2))  # [(m, n), beta, B*F*2]
+    f = torch.view_as_complex(f.reshape(-1, b2, batch * nf, 2)).permute(2, 1, 0).contiguous()
+    # The halved (gamma) axis is last and already has b + 1 entries: irfftn needs no padding or transposition.
+    f = f.reshape(batch, nf, b2, 2 * n_l, n_l + 1)
+    return torch.fft.irfftn(f, s=(b2, b2), dim=(-2, -1), norm="forward")
+
+
+def _complex_mm(x: torch.Tensor, y: torch.Tensor, outer: bool) -> torch.Tensor:
+    """Batched complex matmul [l, M, K] @ [l, K, N]; an outer product when K = 1 (complex bmm is slow on CPU)."""
+    if outer:
+        return x * y
+    return torch.bmm(x, y)
 
 
 def _add_bias(z: torch.Tensor, bias: torch.Tensor, batch: int, nf: int) -> torch.Tensor:
@@ -163,7 +174,7 @@ class _SphericalConvolution(nn.Module):
         self.bias = nn.Parameter(torch.zeros(1, nfeature_out, 1, 1, 1))
         self.scaling = scaling(len(grid))
         for name, value in self._constants().items():
-            self.register_buffer(name, torch.as_tensor(value, dtype=torch.get_default_dtype()), persistent=False)
+            self.register_buffer(name, _as_buffer(value, torch.get_default_dtype()), persistent=False)
 
     def _constants(self) -> Constants:
         raise NotImplementedError
@@ -174,7 +185,7 @@ class _SphericalConvolution(nn.Module):
         for name, value in self._constants().items():
             buf = getattr(self, name)
             if buf.dtype == torch.float64:
-                setattr(self, name, torch.as_tensor(value, dtype=torch.float64, device=buf.device))
+                setattr(self, name, _as_buffer(value, torch.float64, buf.device))
         return self
 
     def extra_repr(self) -> str:
@@ -217,11 +228,14 @@ class S2Convolution(_SphericalConvolution):
         fi, fo = self.nfeature_in, self.nfeature_out
         xf = torch.mm(x.reshape(nb * fi * b2, b2), self.e_alpha)  # [(B, I, beta), (m, re/im)]
         xf = torch.view_as_complex(xf.reshape(nb * fi, b2, n_l, 2)).permute(2, 1, 0).contiguous()  # [m, beta, B*I]
-        xh = torch.bmm(self.w_analysis, torch.view_as_real(xf).reshape(n_l, b2, nb * fi * 2))  # [m, l, B*I*2]
-        xh = torch.view_as_complex(xh.reshape(n_l, n_l, nb * fi, 2)).transpose(0, 1).reshape(n_l, n_l * nb, fi)
+        xh = torch.bmm(self.w_analysis, torch.view_as_real(xf).reshape(n_l, b2, nb * fi * 2))  # [m >= 0, l, B*I*2]
+        xh = torch.view_as_complex(xh.reshape(n_l, n_l, nb * fi, 2))
+        # m < 0 from the real input's symmetry x^l_{-m} = (-1)^m conj(x^l_m); slot L (Nyquist) stays zero.
+        neg = torch.conj(xh[1:].flip(0)) * self.m_sign.reshape(n_l - 1, 1, 1)
+        xh = torch.cat([xh, torch.zeros_like(xh[:1]), neg], 0).transpose(0, 1).reshape(n_l, 2 * n_l * nb, fi)
         ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
-        ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, 2 * n_l, 2)).permute(2, 0, 3, 1)
-        z = torch.bmm(xh, ys.reshape(n_l, fi, 2 * n_l * fo))  # [l, m*B, n*O]
+        ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, n_l + 1, 2)).permute(2, 0, 3, 1)
+        z = _complex_mm(xh, ys.reshape(n_l, fi, (n_l + 1) * fo), fi == 1)  # [l, m*B, n*O]
         z = _add_bias(z, self.bias, nb, fo)
         return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo)
 
@@ -263,11 +277,14 @@ class SO3Convolution(_SphericalConvolution):
         y = torch.mm(y.reshape(nb * fi * b2 * n_l, 2 * b2), self.e_gamma)  # [(B, I, beta, m), (p, re/im)]
         xf = torch.view_as_complex(y.reshape(nb * fi, b2, n_l * 2 * n_l, 2)).permute(2, 1, 0).contiguous()
         xh = torch.bmm(self.w_analysis, torch.view_as_real(xf).reshape(n_l * 2 * n_l, b2, nb * fi * 2))
-        xh = torch.view_as_complex(xh.reshape(n_l, 2 * n_l, n_l, nb, fi, 2)).permute(2, 0, 3, 1, 4)
-        xh = xh.reshape(n_l, n_l * nb, 2 * n_l * fi)  # [l, m*B, p*I]
+        xh = torch.view_as_complex(xh.reshape(n_l, 2 * n_l, n_l, nb, fi, 2))  # [m >= 0, p, l, B, I]
+        # m < 0 from the real input's symmetry x^l_{-m,p} = (-1)^(m+p) conj(x^l_{m,-p}); slot L stays zero.
+        neg = torch.conj(xh[1:].flip(0).flip(1).roll(1, 1)) * self.mp_sign.reshape(n_l - 1, 2 * n_l, 1, 1, 1)
+        xh = torch.cat([xh, torch.zeros_like(xh[:1]), neg], 0).permute(2, 0, 3, 1, 4)
+        xh = xh.reshape(n_l, 2 * n_l * nb, 2 * n_l * fi)  # [l, m*B, p*I]
         ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
-        ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, 2 * n_l, 2 * n_l, 2)).permute(2, 3, 0, 4, 1)
-        z = torch.bmm(xh, ys.reshape(n_l, 2 * n_l * fi, 2 * n_l * fo))  # [l, m*B, n*O]
+        ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, 2 * n_l, n_l + 1, 2)).permute(2, 3, 0, 4, 1)
+        z = _complex_mm(xh, ys.reshape(n_l, 2 * n_l * fi, (n_l + 1) * fo), False)  # [l, m*B, n*O]
         z = _add_bias(z, self.bias, nb, fo)
         return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo)
 
