@@ -22,20 +22,23 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import torch
 from torch import nn
 
-from spherevlad_ros.sphere import official_conv_blocks
+from spherevlad_ros.sphere import inference_blocks, official_conv_blocks
 
 BANDWIDTH = 32
+CPU_TIME = False
 
 
 def _time(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
-    """(median, min) wall time of fn in milliseconds after two warm-up calls."""
+    """(median, min) time of fn in milliseconds after two warm-up calls: wall time, or with --cpu-time the
+    CPU time of the calling thread (1 thread only; robust to other processes on a shared machine)."""
+    clock = time.thread_time if CPU_TIME else time.perf_counter
     fn()
     fn()
     samples = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        samples.append((time.perf_counter() - t0) * 1e3)
+        samples.append((clock() - t0) * 1e3)
     return statistics.median(samples), min(samples)
 
 
@@ -73,7 +76,7 @@ def _peak_memory(threads: int, batch: int, backward: bool) -> float:
     code = f"""
 import resource, sys, torch
 sys.path.insert(0, {str(Path(__file__).resolve().parent.parent)!r})
-from spherevlad_ros.sphere import official_conv_blocks
+from spherevlad_ros.sphere import inference_blocks, official_conv_blocks
 torch.set_num_threads({threads})
 enc = torch.nn.Sequential(*official_conv_blocks({BANDWIDTH}))
 enc.train({backward})
@@ -98,7 +101,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 22])
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
+    parser.add_argument("--cpu-time", action="store_true", help="time with the thread's CPU clock (1 thread only)")
+    parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
     args = parser.parse_args()
+    global CPU_TIME
+    CPU_TIME = args.cpu_time
+    if CPU_TIME and args.threads != [1]:
+        parser.error("--cpu-time measures one thread: use it with --threads 1")
     results: list[dict] = []
     for threads in args.threads:
         torch.set_num_threads(threads)
@@ -120,9 +129,14 @@ def main() -> None:
             whole.train()
             bwd = _time(_forward_backward(whole, xs[0]), repeats)
             rows.append(("encoder (4 blocks + BN + ReLU)", fwd, bwd))
-            mem_f = _peak_memory(threads, batch, backward=False)
-            mem_b = _peak_memory(threads, batch, backward=True)
-            print(f"\nthreads={threads} batch={batch}  (ms: median / min over {repeats} runs)")
+            fast = nn.Sequential(*inference_blocks(encoder.eval()))
+            rows.append(("encoder, inference_blocks (BN folded)", _time(_forward(fast, xs[0]), repeats), (0.0, 0.0)))
+            mem_f = mem_b = float("nan")
+            if not args.no_memory:
+                mem_f = _peak_memory(threads, batch, backward=False)
+                mem_b = _peak_memory(threads, batch, backward=True)
+            clock = "thread CPU time" if CPU_TIME else "wall time"
+            print(f"\nthreads={threads} batch={batch}  ({clock}, ms: median / min over {repeats} runs)")
             print(f"  {'layer':38s} {'forward':>17s} {'forward+backward':>19s}")
             for name, (fm, fmin), (bm, bmin) in rows:
                 print(f"  {name:38s} {fm:8.2f} / {fmin:6.2f} {bm:10.2f} / {bmin:6.2f}")

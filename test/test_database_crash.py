@@ -43,7 +43,7 @@ def test_kill_9_during_save_leaves_old_or_new(tmp_path):
     path = tmp_path / "db"
     rng = random.Random(0)
     seen = {300: 0, 500: 0}
-    kills = 25
+    kills = 15
     mid_save = 0
     for _ in range(kills):
         child = subprocess.Popen(

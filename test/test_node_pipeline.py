@@ -47,7 +47,7 @@ def test_simulated_drive_gives_loop_closures_and_survives_save_reset_load(tmp_pa
         stats = h.node.stats()
         assert stats["scans_processed"] == len(drive.frames) and stats["rejected"] == 0
         assert wait_until(lambda: len(loops) == stats["candidates_published"] > 0, 10.0), stats
-        assert len(cands) == len(constraints) == len(loops)
+        assert wait_until(lambda: len(cands) == len(constraints) == len(loops), 10.0)
         assert wait_until(lambda: len(odom) == len(drive.frames), 10.0)
 
         # Every closure: exactly [t_query, t_match], both header stamps, the same place, the query later.

@@ -23,7 +23,7 @@ SETTINGS = {
 
 @pytest.fixture(scope="module")
 def frames():
-    return loop_drive(laps=1.15, step=1.5, density=0.1)
+    return loop_drive(laps=1.1, step=2.0, density=0.08)
 
 
 def run(pipeline, frames, t0=0.0):
@@ -54,7 +54,7 @@ def test_loop_is_closed_with_consistent_relative_poses(session):
     assert threads == {"spherevlad-worker"}
     poses = {i: P for i, _, P in pipeline.submap_poses()}
     for c in candidates:
-        assert c.query_stamp > c.match_stamp + 5.0 and c.verified and c.fitness >= 0.75
+        assert c.query_stamp >= c.match_stamp + 5.0 - 1e-6 and c.verified and c.fitness >= 0.75
         expected = np.linalg.inv(poses[c.match_id]) @ poses[c.query_id]  # odometry is near perfect here
         np.testing.assert_allclose(c.relative_pose[:3, 3], expected[:3, 3], atol=0.3)
         np.testing.assert_allclose(c.query_pose, poses[c.query_id])

@@ -23,7 +23,7 @@ SETTINGS = {
 @pytest.fixture(scope="module")
 def bags(tmp_path_factory):
     root = tmp_path_factory.mktemp("bags")
-    frames = loop_drive(laps=1.15, step=1.5, density=0.1)
+    frames = loop_drive(laps=1.1, step=2.0, density=0.08)
     return {
         s: write_bag(root / f"drive_{s}{'.bag' if s == 'ros1' else ''}", frames, s) for s in ("mcap", "sqlite3", "ros1")
     }

@@ -1,9 +1,10 @@
-"""The shipped default models: they load on CPU, carry complete metadata, and beat an untrained network.
+"""The shipped default models: they load on CPU, carry complete metadata, and beat untrained networks.
 
-The held-out check simulates a small drive (a seed, preset and sensor never used in training), builds its
-submaps with the shared builder and queries each submap, turned by a random yaw and moved by up to 2 m
-(re-cropped from the drive's map), against the unturned database. Recall@1 of the shipped SphereVLAD++ must
-exceed an untrained SphereVLAD++ (same architecture, random weights) by at least MARGIN.
+The held-out check simulates a small drive with same- and reverse-direction revisits (seed 4242, never used
+in training), builds its submaps with the shared builder and scores Recall@1 of its natural revisits
+(`training.validate.revisit_recall`: each revisit submap retrieves among the submaps more than 50 m of travel
+before it; success within 5 m). Each shipped model must beat the mean Recall@1 of the same architecture with
+random weights (seeds 0, 1, 2) by at least MARGIN.
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ import torch
 from spherevlad_ros.model import build_model, default_model_path, load_model
 from spherevlad_ros.model.projection import ProjectionConfig, project_numpy
 
-MARGIN = 0.10
-"""Recall@1 points (as a fraction) the trained model must gain over the untrained one on the test drive."""
+MARGIN = 0.15
+"""Recall@1 (as a fraction) the trained model must gain over the mean of untrained networks on the test drive."""
+UNTRAINED_SEEDS = (0, 1, 2)
 
 REQUIRED_TRAINING_KEYS = ("command", "recipe", "data", "data_submaps", "record", "uses_kitti")
 
@@ -52,47 +54,32 @@ def test_shipped_model_loads_with_complete_metadata(name: str) -> None:
     assert d.shape == (512,) and math.isclose(float(np.linalg.norm(d)), 1.0, rel_tol=1e-4)
 
 
-def _held_out_queries() -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray], np.ndarray]:
-    """Database submaps and yaw / translation perturbed queries of a small held-out simulated drive."""
+@pytest.fixture(scope="module")
+def held_out_drive() -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:
+    """Panoramas, positions, headings and travelled distances of a held-out drive's submaps."""
     from spherevlad_ros.sim.simulation import simulate_drive
-    from spherevlad_ros.submaps import SubmapConfig, build_submaps, crop_radius, voxel_downsample
-    from spherevlad_ros.training.augment import transform_points
+    from spherevlad_ros.submaps import SubmapConfig, build_submaps
 
-    drive = simulate_drive("suburban", "vlp16", seed=4242, length=240.0, revisit="none", scan_spacing=2.0)
-    big = build_submaps(drive.frames, SubmapConfig(spacing=5.0, radius=53.0))
-    rng = np.random.default_rng(0)
-    db, queries, q_pos = [], [], []
-    for s in big:
-        db.append(voxel_downsample(crop_radius(s.points, 50.0), 0.4))
-        shift = rng.uniform(-2.0, 2.0, 2)
-        moved = transform_points(s.points, rng.uniform(0, 2 * np.pi), shift)
-        queries.append(voxel_downsample(crop_radius(moved, 50.0), 0.4))
-        q_pos.append(s.pose[:2, 3] + s.pose[:2, :2] @ shift)
-    db_pos = np.array([s.pose[:2, 3] for s in big])
-    return db, db_pos, queries, np.array(q_pos)
-
-
-def _recall_at_1(encode, db, db_pos, queries, q_pos, radius: float = 5.0) -> float:
-    d_db = encode(db)
-    d_q = encode(queries)
-    nearest = np.argmin(((d_q[:, None] - d_db[None]) ** 2).sum(-1), axis=1)
-    return float(np.mean(np.linalg.norm(db_pos[nearest] - q_pos, axis=1) <= radius))
+    drive = simulate_drive("urban", "vlp16", seed=4242, length=300.0, revisit="both", scan_spacing=2.0)
+    submaps = build_submaps(drive.frames, SubmapConfig())
+    pano = torch.from_numpy(np.stack([project_numpy(s.points, ProjectionConfig()) for s in submaps]))
+    pos = np.array([s.pose[:3, 3] for s in submaps])
+    return pano, pos, np.array([s.yaw for s in submaps]), np.array([s.distance for s in submaps])
 
 
 @pytest.mark.slow
-def test_shipped_spherevlad_pp_beats_an_untrained_network() -> None:
-    db, db_pos, queries, q_pos = _held_out_queries()
-    assert len(db) >= 30
-    trained = load_model(default_model_path("spherevlad++"), device="cpu")
-    r_trained = _recall_at_1(trained.encode_batch, db, db_pos, queries, q_pos)
-    torch.manual_seed(0)
-    net = build_model("spherevlad++").eval()
-    cfg = ProjectionConfig()
+@pytest.mark.parametrize("name", ["spherevlad++", "spherevlad"])
+def test_shipped_model_beats_untrained_networks(name: str, held_out_drive) -> None:
+    from spherevlad_ros.training.validate import revisit_recall
 
-    def untrained(clouds: list[np.ndarray]) -> np.ndarray:
+    pano, pos, yaw, dist = held_out_drive
+    loaded = load_model(default_model_path(name), device="cpu")
+    trained = revisit_recall(loaded.encode_panoramas(pano.unsqueeze(1)).numpy(), pos, yaw, dist)
+    assert trained["n_same"] + trained["n_reverse"] >= 20
+    untrained = []
+    for seed in UNTRAINED_SEEDS:
+        torch.manual_seed(seed)
+        net = build_model(name).eval()
         with torch.no_grad():
-            pano = torch.from_numpy(np.stack([project_numpy(c, cfg) for c in clouds])).unsqueeze(1)
-            return net(pano).numpy()
-
-    r_untrained = _recall_at_1(untrained, db, db_pos, queries, q_pos)
-    assert r_trained >= r_untrained + MARGIN, (r_trained, r_untrained)
+            untrained.append(revisit_recall(net(pano.unsqueeze(1)).numpy(), pos, yaw, dist)["all"])
+    assert trained["all"] >= float(np.mean(untrained)) + MARGIN, (trained, untrained)

@@ -26,11 +26,11 @@ def _track(drive, deskew: bool) -> np.ndarray:
 
 @pytest.mark.slow
 def test_kiss_icp_drift_under_two_percent():
-    drive = simulate_drive("urban", "hdl64", seed=5, length=30.0, revisit="none")
+    drive = simulate_drive("urban", "hdl64", seed=5, length=40.0, revisit="none")
     estimate = _track(drive, deskew=False)
     truth = np.linalg.inv(drive.poses[0]) @ drive.poses
     errors = np.linalg.norm(estimate[:, :3, 3] - truth[:, :3, 3], axis=1)
     travelled = drive.frames[-1].distance
-    assert travelled > 25.0
+    assert travelled > 35.0
     print(f"KISS-ICP max error {errors.max():.3f} m over {travelled:.1f} m")
     assert errors.max() < 0.02 * travelled

@@ -12,6 +12,9 @@ from scipy.spatial.transform import Rotation
 from spherevlad_ros.sphere import (
     S2Convolution,
     SO3Convolution,
+    fold_batch_norm,
+    inference_blocks,
+    official_conv_blocks,
     s2_fft,
     s2_near_identity_grid,
     so3_fft,
@@ -184,3 +187,34 @@ def test_bad_arguments_are_rejected() -> None:
         conv(torch.zeros(1, 1, 8, 8))
     with pytest.raises(ValueError, match="SO3Convolution expects"):
         SO3Convolution(1, 1, 4, 2, so3_near_identity_grid())(torch.zeros(1, 1, 8, 8, 6))
+
+
+def test_inference_blocks_fold_batch_norm_and_cache_spectra() -> None:
+    torch.manual_seed(0)
+    blocks = official_conv_blocks(8).double()
+    with torch.no_grad():
+        for m in blocks.modules():
+            if isinstance(m, torch.nn.BatchNorm3d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.3, 0.3)
+            elif isinstance(m, S2Convolution | SO3Convolution):
+                m.bias.uniform_(-0.5, 0.5)
+    blocks.eval()
+    fast = inference_blocks(blocks)
+    assert all(not any(isinstance(m, torch.nn.BatchNorm3d) for m in b) and b[0].frozen for b in fast)
+    x = torch.randn(2, 1, 16, 16, dtype=torch.float64)
+    with torch.no_grad():
+        ref, out = x, x
+        for b, f in zip(blocks, fast, strict=True):
+            ref, out = b(ref), f(out)
+    assert _rel(out, ref) < 1e-10
+    conv = fast[1][0]
+    assert list(conv.state_dict()) == ["kernel", "bias"]
+    conv.train()
+    assert not conv.frozen  # training never uses a stale spectrum
+    conv.eval().freeze().load_state_dict(blocks[1][0].state_dict())
+    assert not conv.frozen
+    with pytest.raises(ValueError, match="features"):
+        fold_batch_norm(blocks[0][0], torch.nn.BatchNorm3d(3))

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from spherevlad_ros.sphere import official_conv_blocks
+from spherevlad_ros.sphere import inference_blocks, official_conv_blocks
 
 
 def _encoder(bandwidth: int = 8) -> torch.nn.Sequential:
@@ -53,6 +53,9 @@ def test_script_and_trace_match_eager() -> None:
         ref = enc(x)
         assert torch.equal(torch.jit.script(enc)(x), ref)
         assert torch.equal(torch.jit.trace(enc, x)(x), ref)
+        # The inference form (BatchNorm folded, kernel spectra cached) scripts too.
+        fast = torch.jit.script(torch.nn.Sequential(*inference_blocks(enc)))
+        assert torch.allclose(fast(x), ref, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.filterwarnings("ignore:No complete tensor found:UserWarning")

@@ -24,6 +24,31 @@ def _float32_dirs(sensor: SensorModel) -> np.ndarray:
     return sensor.ray_table()[0].astype(np.float32)
 
 
+def _windows(
+    r: np.ndarray, mat: np.ndarray, face: np.ndarray, origins: np.ndarray, dirs: np.ndarray, normals, cos_inc
+) -> tuple[np.ndarray, np.ndarray]:
+    """Window recesses on facades, in a grid fixed to the world (floors 3.1 m, bays of 2.5-4 m per building).
+
+    Returns ranges with recessed hits pushed 0.25 m into the wall, and which hits are on glass.
+    """
+    on = np.flatnonzero((mat == Material.FACADE) & (np.abs(normals[:, 2]) < 0.3))
+    glass = np.zeros(r.shape, dtype=bool)
+    if on.size == 0:
+        return r, glass
+    p = origins[on] + dirs[on] * r[on, None]
+    n = normals[on]
+    u = p[:, 0] * -n[:, 1] + p[:, 1] * n[:, 0]
+    bay = 2.5 + (face[on] // 12 % 7) * 0.25  # one bay width per building box (12 faces each)
+    fu = np.mod(u / bay, 1.0)
+    fz = np.mod(p[:, 2] / 3.1, 1.0)
+    win = (fu > 0.2) & (fu < 0.8) & (fz > 0.3) & (fz < 0.85)
+    idx = on[win]
+    r = r.copy()
+    r[idx] += np.minimum(0.25 / np.maximum(cos_inc[idx], 0.25), 1.0)
+    glass[idx] = True
+    return r, glass
+
+
 @lru_cache(maxsize=16)
 def _ego(sensor: SensorModel) -> np.ndarray:
     return sensor.ego_mask(sensor.ray_table()[0])
@@ -108,6 +133,8 @@ def render_scan(
     # Detection: weak (dark, grazing, far) returns fall below the receiver threshold.
     r50 = model.detection_range * np.sqrt(refl / 0.1) * np.maximum(cos_inc, 0.02) ** 0.3
     p_detect = (1.0 - model.dropout) / (1.0 + (r / r50) ** 4)
+    r, glass = _windows(r, m, f, origins[sel], world_dirs[sel], caster.face_normals[f], cos_inc)
+    p_detect[glass] *= 0.3
     keep = gen.random(sel.size) < p_detect
     r = r + gen.normal(0.0, 1.0, sel.size) * (model.range_noise + _EXTRA_NOISE[m])
     keep &= (r >= model.min_range) & (r <= model.max_range)

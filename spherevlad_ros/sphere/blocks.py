@@ -6,7 +6,10 @@ so an official state_dict's `convK.*` entries load into `official_conv_blocks()[
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
+import torch
 from torch import nn
 
 from .convolution import S2Convolution, SO3Convolution
@@ -48,4 +51,45 @@ def official_conv_blocks(bandwidth: int = 32, batch_norm: bool = True) -> nn.Mod
     return nn.ModuleList(blocks)
 
 
-__all__ = ["official_block_specs", "official_conv_blocks"]
+def fold_batch_norm(conv: S2Convolution | SO3Convolution, bn: nn.BatchNorm3d) -> S2Convolution | SO3Convolution:
+    """A copy of conv with an eval-mode BatchNorm3d folded in: bn(conv(x)) == fold_batch_norm(conv, bn)(x).
+
+    Exact because the layers are linear in their kernel: BN's per-channel scale multiplies the kernel's output
+    channel and its shift joins the bias. Saves a full pass over the output at inference.
+    """
+    if not isinstance(bn, nn.BatchNorm3d) or bn.running_mean is None or bn.running_var is None:
+        raise ValueError("fold_batch_norm needs a BatchNorm3d with running statistics")
+    if bn.num_features != conv.nfeature_out:
+        raise ValueError(f"BatchNorm3d has {bn.num_features} features, the convolution {conv.nfeature_out}")
+    folded = copy.deepcopy(conv).unfreeze()
+    with torch.no_grad():
+        scale = torch.rsqrt(bn.running_var.to(conv.kernel.dtype) + bn.eps)
+        shift = -bn.running_mean.to(conv.kernel.dtype) * scale
+        if bn.affine:
+            scale, shift = scale * bn.weight, shift * bn.weight + bn.bias
+        folded.kernel.mul_(scale.reshape(1, -1, 1))
+        folded.bias.copy_(conv.bias * scale.reshape(1, -1, 1, 1, 1) + shift.reshape(1, -1, 1, 1, 1))
+    return folded
+
+
+def inference_blocks(blocks: nn.ModuleList) -> nn.ModuleList:
+    """Copies of (conv, [BatchNorm3d], activation...) blocks for inference: BN folded, kernel spectra cached.
+
+    Same outputs as `blocks` in eval mode; meant for export (TorchScript / torch.export) of a trained encoder.
+    Calling train() on the result re-enables the per-call kernel spectrum but the BN stays folded.
+    """
+    out = []
+    for block in blocks:
+        parts = list(block.children()) if isinstance(block, nn.Sequential) else [block]
+        if not parts or not isinstance(parts[0], S2Convolution | SO3Convolution):
+            raise ValueError("each block must start with an S2Convolution or SO3Convolution")
+        conv, rest = parts[0], parts[1:]
+        if rest and isinstance(rest[0], nn.BatchNorm3d):
+            conv, rest = fold_batch_norm(conv, rest[0]), rest[1:]
+        else:
+            conv = copy.deepcopy(conv)
+        out.append(nn.Sequential(conv.eval().freeze(), *[copy.deepcopy(m).eval() for m in rest]))
+    return nn.ModuleList(out)
+
+
+__all__ = ["fold_batch_norm", "inference_blocks", "official_block_specs", "official_conv_blocks"]

@@ -120,8 +120,9 @@ def _so3_synthesis(z: torch.Tensor, d_syn: torch.Tensor, n_l: int, batch: int, n
     zc = z.reshape(n_l, 2 * n_l, batch, n_l + 1, nf).permute(1, 3, 0, 2, 4).contiguous()  # [m, n, l, B, F]
     # Real batched matmul over (m, n) with (re, im) as columns: torch's complex bmm loops over the batch on CPU.
     f = torch.bmm(d_syn, torch.view_as_real(zc).reshape(-1, n_l, batch * nf * 2))  # [(m, n), beta, B*F*2]
-    f = torch.view_as_complex(f.reshape(-1, b2, batch * nf, 2)).permute(2, 1, 0).contiguous()
-    # The halved (gamma) axis is last and already has b + 1 entries: irfftn needs no padding or transposition.
+    # irfftn copies its input anyway (c2r overwrites it), so it gets the strided [B, F, beta, m, n] view directly and
+    # that copy does the transposition. The halved (gamma) axis is last with b + 1 entries: no padding needed.
+    f = torch.view_as_complex(f.reshape(-1, b2, batch * nf, 2)).permute(2, 1, 0)
     f = f.reshape(batch, nf, b2, 2 * n_l, n_l + 1)
     return torch.fft.irfftn(f, s=(b2, b2), dim=(-2, -1), norm="forward")
 
@@ -142,6 +143,10 @@ def _add_bias(z: torch.Tensor, bias: torch.Tensor, batch: int, nf: int) -> torch
     b = bias.reshape(1, nf)
     z[0, :batch, :nf] += torch.complex(b, torch.zeros_like(b)).to(z.dtype)
     return z
+
+
+def _unfreeze_after_load(module: nn.Module, _incompatible_keys: object) -> None:
+    module.unfreeze()  # a cached kernel spectrum would be stale after new weights
 
 
 class _SphericalConvolution(nn.Module):
@@ -175,9 +180,32 @@ class _SphericalConvolution(nn.Module):
         self.scaling = scaling(len(grid))
         for name, value in self._constants().items():
             self.register_buffer(name, _as_buffer(value, torch.get_default_dtype()), persistent=False)
+        self.frozen = False
+        self.register_buffer("frozen_spectrum", torch.zeros(0, 0, 0, 2), persistent=False)
+        self.register_load_state_dict_post_hook(_unfreeze_after_load)
 
     def _constants(self) -> Constants:
         raise NotImplementedError
+
+    def kernel_spectrum(self) -> torch.Tensor:
+        raise NotImplementedError
+
+    def freeze(self) -> _SphericalConvolution:
+        """Cache the kernel's spectrum for inference (saves a matmul per call at batch 1); undone by train()."""
+        with torch.no_grad():
+            self.frozen_spectrum = torch.view_as_real(self.kernel_spectrum().detach()).contiguous()
+        self.frozen = True
+        return self
+
+    def unfreeze(self) -> _SphericalConvolution:
+        self.frozen = False
+        self.frozen_spectrum = self.frozen_spectrum.new_zeros(0, 0, 0, 2)
+        return self
+
+    def train(self, mode: bool = True) -> _SphericalConvolution:
+        if mode:
+            self.unfreeze()
+        return super().train(mode)
 
     def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True) -> _SphericalConvolution:
         # Casting float32 buffers up to float64 would keep float32 accuracy: rebuild them from the constants.
@@ -186,6 +214,8 @@ class _SphericalConvolution(nn.Module):
             buf = getattr(self, name)
             if buf.dtype == torch.float64:
                 setattr(self, name, _as_buffer(value, torch.float64, buf.device))
+        if getattr(self, "frozen", False):
+            self.freeze()  # recompute from the converted kernel
         return self
 
     def extra_repr(self) -> str:
@@ -217,6 +247,13 @@ class S2Convolution(_SphericalConvolution):
     def _constants(self) -> Constants:
         return _s2_constants(self.b_in, self.b_out, self.grid, self.scaling)
 
+    def kernel_spectrum(self) -> torch.Tensor:
+        """conj of s2cnn's kernel spectrum (scaling included) as [l, I, n*O] complex, laid out for the product."""
+        fi, fo, n_l = self.nfeature_in, self.nfeature_out, self.b_out
+        ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
+        ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, n_l + 1, 2)).permute(2, 0, 3, 1)
+        return ys.reshape(n_l, fi, (n_l + 1) * fo)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b2 = 2 * self.b_in
         if not torch.jit.is_tracing() and (
@@ -233,9 +270,8 @@ class S2Convolution(_SphericalConvolution):
         # m < 0 from the real input's symmetry x^l_{-m} = (-1)^m conj(x^l_m); slot L (Nyquist) stays zero.
         neg = torch.conj(xh[1:].flip(0)) * self.m_sign.reshape(n_l - 1, 1, 1)
         xh = torch.cat([xh, torch.zeros_like(xh[:1]), neg], 0).transpose(0, 1).reshape(n_l, 2 * n_l * nb, fi)
-        ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
-        ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, n_l + 1, 2)).permute(2, 0, 3, 1)
-        z = _complex_mm(xh, ys.reshape(n_l, fi, (n_l + 1) * fo), fi == 1)  # [l, m*B, n*O]
+        ys = torch.view_as_complex(self.frozen_spectrum) if self.frozen else self.kernel_spectrum()
+        z = _complex_mm(xh, ys, fi == 1)  # [l, m*B, n*O]
         z = _add_bias(z, self.bias, nb, fo)
         return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo)
 
@@ -264,6 +300,13 @@ class SO3Convolution(_SphericalConvolution):
     def _constants(self) -> Constants:
         return _so3_constants(self.b_in, self.b_out, self.grid, self.scaling)
 
+    def kernel_spectrum(self) -> torch.Tensor:
+        """conj of s2cnn's kernel spectrum (scaling included) as [l, p*I, n*O] complex, laid out for the product."""
+        fi, fo, n_l = self.nfeature_in, self.nfeature_out, self.b_out
+        ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
+        ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, 2 * n_l, n_l + 1, 2)).permute(2, 3, 0, 4, 1)
+        return ys.reshape(n_l, 2 * n_l * fi, (n_l + 1) * fo)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b2 = 2 * self.b_in
         if not torch.jit.is_tracing() and (
@@ -282,9 +325,8 @@ class SO3Convolution(_SphericalConvolution):
         neg = torch.conj(xh[1:].flip(0).flip(1).roll(1, 1)) * self.mp_sign.reshape(n_l - 1, 2 * n_l, 1, 1, 1)
         xh = torch.cat([xh, torch.zeros_like(xh[:1]), neg], 0).permute(2, 0, 3, 1, 4)
         xh = xh.reshape(n_l, 2 * n_l * nb, 2 * n_l * fi)  # [l, m*B, p*I]
-        ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
-        ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, 2 * n_l, n_l + 1, 2)).permute(2, 3, 0, 4, 1)
-        z = _complex_mm(xh, ys.reshape(n_l, 2 * n_l * fi, (n_l + 1) * fo), False)  # [l, m*B, n*O]
+        ys = torch.view_as_complex(self.frozen_spectrum) if self.frozen else self.kernel_spectrum()
+        z = _complex_mm(xh, ys, False)  # [l, m*B, n*O]
         z = _add_bias(z, self.bias, nb, fo)
         return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo)
 

@@ -85,6 +85,20 @@ def train_model(
     dataset = TupleDataset(data.panoramas, miner, augmenter, data.point_getter(), seed=seed)
     trainer = Trainer(net, dataset, config)
     resumed = trainer.resume() if resume else False
+    schedule = sorted(recipe.get("augment_schedule", []), key=lambda e: e["step"])
+
+    def apply_schedule(step: int) -> None:
+        """Augmentation for the next step: the recipe's `augment`, updated by every schedule entry reached."""
+        settings = dict(recipe["augment"])
+        for entry in schedule:
+            if step >= entry["step"]:
+                settings.update({k: v for k, v in entry.items() if k != "step"})
+        new = AugmentConfig(**settings, projection=projection)
+        if new != augmenter.config:
+            log(f"{name}: step {step}: augmentation {settings}")
+            augmenter.config = new
+
+    apply_schedule(trainer.step)
     before = validation_recall(trainer.module, val) if not resumed else {}
     if before:
         log(f"{name}: untrained validation recall {before}")
@@ -92,6 +106,7 @@ def train_model(
     every = int(recipe.get("validation", {}).get("every", 0) or 0)
 
     def on_step(t: Trainer, loss: float) -> None:
+        apply_schedule(t.step)
         if t.rank == 0 and config.log_every and t.step % config.log_every == 0:
             recent = np.mean([h["loss"] for h in t.history[-config.log_every :]])
             log(f"{name}: step {t.step} epoch {t.epoch} loss {recent:.4f} ({t.train_seconds:.0f} s)")
