@@ -98,6 +98,21 @@ def realtime_replay(frames: list, config: PipelineConfig, rate: float = 1.0) -> 
     }
 
 
+def offline_replay(frames: list, config: PipelineConfig) -> dict:
+    """As fast as possible, nothing dropped: the cost of each stage without the real-time clock."""
+    config.worker.block_when_full = True
+    callback_ms = []
+    with PlaceRecognitionPipeline(config) as pipeline:
+        for frame in frames:
+            t = time.perf_counter()
+            pipeline.process_scan(Scan(frame.stamp, frame.points[:, :3], frame.times))
+            callback_ms.append((time.perf_counter() - t) * 1000.0)
+        pipeline.flush()
+        pipeline.wait_idle(None)
+        stats = pipeline.stats()
+    return {"callback_ms": np.array(callback_ms), "stats": stats}
+
+
 def search_bench(sizes: list[int], dim: int = 512, queries: int = 20) -> list[tuple[int, str, float, float]]:
     """(size, index, build s, median search ms) for each size and index kind."""
     rows = []
@@ -158,6 +173,15 @@ def main() -> int:
         frames = drive.frames
         pts = np.mean([len(f.points) for f in frames])
         print(f"simulated {len(frames)} {args.sensor} scans ({pts:.0f} points each) in {time.perf_counter() - t:.0f} s")
+        off = offline_replay(frames, PipelineConfig.from_dict({"descriptor.backend": args.backend}))
+        cb, st = off["callback_ms"], off["stats"]
+        print("offline (as fast as possible, blocking queue): per stage")
+        print(f"  callback (odometry + submaps) median {np.median(cb):.1f} ms, p99 {np.percentile(cb, 99):.1f} ms")
+        print(
+            f"  worker per submap (encode + search + verification): mean {st['worker_ms_mean']} ms, "
+            f"max {st['worker_ms_max']} ms; encode mean {st['encode_ms_mean']} ms; {st['submaps']} submaps, "
+            f"{st['candidates']} candidates"
+        )
         config = PipelineConfig.from_dict({"descriptor.backend": args.backend})
         res = realtime_replay(frames, config, args.rate)
         cb = np.array(res["callback_ms"])

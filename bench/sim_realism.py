@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -66,7 +67,7 @@ def sim_scans(preset: str, n: int, seed: int) -> list[np.ndarray]:
 
 
 def table(rows: dict[str, dict]) -> str:
-    labels = [f"{a:g}-{b:g} m" if np.isfinite(b) else f">{a:g} m" for a, b in zip(RANGE_BINS[:-1], RANGE_BINS[1:])]
+    labels = [f"{a:g}-{b:g} m" if np.isfinite(b) else f">{a:g} m" for a, b in itertools.pairwise(RANGE_BINS)]
     head = ["", "points/scan", "median range", *labels, "ground", "empty pano px", "mean intensity"]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, s in rows.items():
@@ -96,7 +97,7 @@ def pictures(examples: dict[str, np.ndarray], out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     n = len(examples)
     fig, axes = plt.subplots(1, n, figsize=(3.0 * n, 3.2))
-    for ax, (name, pts) in zip(axes, examples.items()):
+    for ax, (name, pts) in zip(axes, examples.items(), strict=True):
         img = panorama(pts)
         ax.imshow(np.where(img > 0, img, np.nan), cmap="viridis", vmin=0, vmax=50, interpolation="nearest")
         ax.set_title(name, fontsize=9)
@@ -108,7 +109,7 @@ def pictures(examples: dict[str, np.ndarray], out_dir: Path) -> None:
     _save_small(fig, out_dir / "sim_vs_kitti_panorama.png")
     plt.close(fig)
     fig, axes = plt.subplots(1, n, figsize=(3.0 * n, 3.2))
-    for ax, (name, pts) in zip(axes, examples.items()):
+    for ax, (name, pts) in zip(axes, examples.items(), strict=True):
         h, _, _ = np.histogram2d(pts[:, 0], pts[:, 1], bins=240, range=[[-40, 40], [-40, 40]])
         ax.imshow(np.log1p(h).T, origin="lower", extent=(-40, 40, -40, 40), cmap="gray_r", interpolation="nearest")
         ax.set_title(name, fontsize=9)

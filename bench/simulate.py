@@ -38,11 +38,15 @@ def main() -> None:
     full = simulate_drive(args.preset, args.sensor, seed=0, length=40.0, world=world, motion_distortion=True)
     t_full = time.perf_counter() - t
     print(f"machine: {os.cpu_count()} cpus, load average {os.getloadavg()[0]:.1f}")
-    print(f"world {args.preset} {args.size:.0f} m: {world.faces.shape[0]} triangles, generated in {t_gen:.2f} s, "
-          f"Embree scene built in {t_bvh:.2f} s")
-    print(f"{args.sensor}: {len(poses) / t_render:.1f} scans/s ({len(poses)} scans, "
-          f"{np.mean(n_points):.0f} points/scan, static sweeps; {c_render / len(poses) * 1e3:.0f} ms CPU per scan "
-          "over all threads)")
+    print(
+        f"world {args.preset} {args.size:.0f} m: {world.faces.shape[0]} triangles, generated in {t_gen:.2f} s, "
+        f"Embree scene built in {t_bvh:.2f} s"
+    )
+    print(
+        f"{args.sensor}: {len(poses) / t_render:.1f} scans/s ({len(poses)} scans, "
+        f"{np.mean(n_points):.0f} points/scan, static sweeps; {c_render / len(poses) * 1e3:.0f} ms CPU per scan "
+        "over all threads)"
+    )
     print(f"{args.sensor} with motion distortion, full simulate_drive: {len(full.frames) / t_full:.1f} scans/s")
 
 

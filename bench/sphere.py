@@ -72,27 +72,34 @@ def _forward_backward(module: nn.Module, x: torch.Tensor) -> Callable[[], object
 
 
 def _peak_memory(threads: int, batch: int, backward: bool) -> float:
-    """Peak RSS increase (MiB) of one whole-encoder pass, in a fresh process so earlier runs do not count."""
+    """Peak RSS increase (MiB) of one whole-encoder pass, in a fresh process, from Linux's resettable VmHWM."""
     code = f"""
-import resource, sys, torch
+import sys, torch
 sys.path.insert(0, {str(Path(__file__).resolve().parent.parent)!r})
-from spherevlad_ros.sphere import inference_blocks, official_conv_blocks
+from spherevlad_ros.sphere import official_conv_blocks
+def status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key):
+            return int(line.split()[1]) / 1024
 torch.set_num_threads({threads})
-enc = torch.nn.Sequential(*official_conv_blocks({BANDWIDTH}))
-enc.train({backward})
+enc = torch.nn.Sequential(*official_conv_blocks({BANDWIDTH})).train({backward})
 x = torch.randn({batch}, 1, {2 * BANDWIDTH}, {2 * BANDWIDTH})
 with torch.no_grad():
     torch.nn.Sequential(*official_conv_blocks(8)).eval()(torch.randn(1, 1, 16, 16))  # load kernels / libraries
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+open("/proc/self/clear_refs", "w").write("5")  # reset the high-water mark to the current RSS
+before = status("VmRSS")
 if {backward}:
     enc(x).sum().backward()
 else:
     with torch.no_grad():
         enc(x)
-print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024)
+print(status("VmHWM") - before)
 """
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return float(out.stdout.strip().splitlines()[-1])
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    try:
+        return float(out.stdout.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        return float("nan")  # not Linux, or /proc not writable
 
 
 def main() -> None:
@@ -109,6 +116,15 @@ def main() -> None:
     if CPU_TIME and args.threads != [1]:
         parser.error("--cpu-time measures one thread: use it with --threads 1")
     results: list[dict] = []
+    # Calibration, to compare figures across machines and loads: a 512^3 float32 GEMM and a 64 MiB copy.
+    torch.set_num_threads(1)
+    a, big = torch.randn(512, 512), torch.randn(16 * 2**20)
+    gemm = _time(lambda: a @ a, 10)[1]
+    copy = _time(lambda: big.clone(), 5)[1]
+    print(
+        f"calibration (1 thread, min): 512^3 sgemm {gemm:.2f} ms = {2 * 512**3 / gemm / 1e6:.0f} GFLOP/s, "
+        f"64 MiB copy {copy:.1f} ms = {2 * 64 / 1024 / copy * 1e3:.1f} GiB/s (read + write)"
+    )
     for threads in args.threads:
         torch.set_num_threads(threads)
         for batch in args.batches:

@@ -94,3 +94,26 @@ def test_cli_replay_errors_are_clear(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     assert cli_main(["replay", str(tmp_path), "--set", "bogus.key=1", "--no-progress"]) == 1
     assert "bogus.key" in capsys.readouterr().err
+
+
+def test_ground_truth_from_tum_and_kitti_files(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    from spherevlad_ros.pipeline.replay import GroundTruth
+
+    frames = loop_drive(laps=0.05, step=2.0, density=0.01)
+    stamps = np.array([f.stamp for f in frames])
+    poses = np.array([f.pose for f in frames])
+    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    tum = tmp_path / "gt.tum"
+    np.savetxt(tum, np.c_[stamps, poses[:, :3, 3], q], fmt="%.9f")
+    kitti = tmp_path / "gt.txt"
+    np.savetxt(kitti, poses[:, :3, :].reshape(-1, 12), fmt="%.9f")
+    mid = (stamps[:-1] + stamps[1:]) / 2
+    a = GroundTruth.from_spec(str(tum), tmp_path).at(mid)
+    np.testing.assert_allclose(a[:, :3, 3], (poses[:-1, :3, 3] + poses[1:, :3, 3]) / 2, atol=1e-6)
+    by_order = GroundTruth.from_spec(str(kitti), tmp_path)
+    by_order.scan_stamps = stamps
+    np.testing.assert_allclose(by_order.at(stamps), poses, atol=1e-6)
+    with pytest.raises(ValueError, match="neither"):
+        GroundTruth.from_spec(str(tmp_path / "missing.txt"), tmp_path)

@@ -87,7 +87,7 @@ def test_deterministic_frames():
     a = simulate_drive("campus", "vlp16", **kw)
     b = simulate_drive("campus", "vlp16", **kw)
     assert len(a.frames) == len(b.frames) > 10
-    for fa, fb in zip(a.frames, b.frames):
+    for fa, fb in zip(a.frames, b.frames, strict=True):
         assert fa.points.tobytes() == fb.points.tobytes()
         assert fa.times.tobytes() == fb.times.tobytes()
         assert fa.pose.tobytes() == fb.pose.tobytes() and fa.stamp == fb.stamp

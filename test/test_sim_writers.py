@@ -14,7 +14,6 @@ from spherevlad_ros.pointcloud import read_cloud
 from spherevlad_ros.scan_io import read_kitti_bin
 from spherevlad_ros.sim import simulate_drive, write_kitti, write_rosbag
 
-
 KW = {"seed": 4, "length": 15.0, "revisit": "none", "scan_spacing": 1.0, "world_size": 200.0}
 
 
@@ -37,7 +36,7 @@ def test_kitti_layout_reads_back(drive, kitti_dir):
         assert np.allclose(t, frame.times, atol=1e-7)
     ds = KittiDataset(kitti_dir.parent.parent, "00")
     assert len(ds) == len(drive.frames)
-    for f, frame in zip(ds, drive.frames):
+    for f, frame in zip(ds, drive.frames, strict=True):
         assert np.allclose(f.pose, frame.pose, atol=1e-6)
         assert np.array_equal(f.points, frame.points)
     meta = json.loads((kitti_dir / "sim.json").read_text())
@@ -91,8 +90,8 @@ def test_bag_refuses_to_overwrite(drive, tmp_path):
 def test_cli_simulate_writes_all_formats(tmp_path, capsys):
     out = tmp_path / "sim"
     rc = cli_main(
-        ["simulate", "--preset", "campus", "--sensor", "vlp16", "--length", "8", "--revisit", "none", "--world-size", "150",
-         "--format", "kitti,mcap,sqlite3", "--out", str(out), "--no-progress"]
+        ["simulate", "--preset", "campus", "--sensor", "vlp16", "--length", "8", "--revisit", "none",
+         "--world-size", "150", "--format", "kitti,mcap,sqlite3", "--out", str(out), "--no-progress"]
     )  # fmt: skip
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)

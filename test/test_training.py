@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -237,3 +238,31 @@ def test_checkpoint_resume_matches_an_uninterrupted_run(tmp_path, mining: str) -
     for k, v in straight.module.state_dict().items():
         assert torch.allclose(v.float(), resumed.module.state_dict()[k].float(), atol=1e-6), k
     assert (tmp_path / "b" / "last.pt").exists()
+
+
+# -- recipe and command line -------------------------------------------------------------------------------------
+def test_recipe_runs_without_kitti(tmp_path) -> None:
+    from spherevlad_ros.submaps import SubmapConfig
+    from spherevlad_ros.training.recipe import kitti_sources, load_recipe
+
+    recipe = load_recipe(Path(__file__).resolve().parent.parent / "config" / "default_model.yaml")
+    assert recipe["models"] == ["spherevlad++", "spherevlad"] and recipe["data"]["sim"]
+    spec = {**recipe["data"]["kitti"], "root": str(tmp_path / "absent")}
+    assert kitti_sources(spec, SubmapConfig()) == []
+
+
+def test_export_command_writes_a_loadable_model(tmp_path) -> None:
+    from spherevlad_ros.cli import main
+    from spherevlad_ros.model import build_model, load_model
+
+    torch.manual_seed(0)
+    net = build_model("spherevlad", bandwidth=8)
+    torch.save({"model": net.state_dict(), "step": 3, "config": {"lr": 1e-3}}, tmp_path / "last.pt")
+    out = tmp_path / "m.pt"
+    args = ["export", "--checkpoint", str(tmp_path / "last.pt"), "--model", "spherevlad", "--output", str(out)]
+    assert main([*args, "--bandwidth", "8"]) == 0
+    loaded = load_model(out, device="cpu")
+    assert loaded.metadata["training"]["steps"] == 3 and loaded.metadata["bandwidth"] == 8
+    pano = torch.zeros(2, 1, 16, 16)
+    with torch.no_grad():
+        assert torch.allclose(loaded.encode_panoramas(pano), net.eval()(pano), atol=1e-5)

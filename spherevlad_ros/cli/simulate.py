@@ -52,7 +52,10 @@ def run(args: argparse.Namespace) -> int:
     formats = [f.strip() for f in str(args.format).split(",") if f.strip()]
     bad = [f for f in formats if f not in FORMATS]
     if bad or not formats:
-        print(f"spherevlad simulate: --format must be a subset of {','.join(FORMATS)}, got {args.format!r}", file=sys.stderr)
+        print(
+            f"spherevlad simulate: --format must be a subset of {','.join(FORMATS)}, got {args.format!r}",
+            file=sys.stderr,
+        )
         return 2
     bags = [args.out / f"bag_{f}" for f in formats if f != "kitti"]
     taken = [b for b in bags if b.exists()]

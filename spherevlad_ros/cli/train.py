@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -41,6 +42,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     net, record = train_model(
         args.model, recipe, data, val, resume=not args.restart, log=_log, overrides=_overrides(args)
     )
+    if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 writes the model file
+        return 0
     output = Path(args.output or f"runs/{args.model}.pt")
     command = (
         "spherevlad train " + " ".join(sys.argv[2:])

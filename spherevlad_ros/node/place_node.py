@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 import threading
 import time
@@ -62,33 +63,40 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     from spherevlad_ros.errors import SphereVladError
 
-    rclpy.init(args=[sys.argv[0], *ros_args])
+    # Our own SIGINT/SIGTERM handling (KeyboardInterrupt out of spin_once) keeps the ROS context valid while the
+    # node closes, so the autosave and the last log lines still reach /rosout.
+    rclpy.init(args=[sys.argv[0], *ros_args], signal_handler_options=SignalHandlerOptions.NO)
+    previous_term = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     node = None
     code = 0
     try:
         node = PlaceNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.2)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (
-        SphereVladError,
-        ValueError,
-        OSError,
-        RuntimeError,
-    ) as exc:  # configuration / model file: a clear line, no traceback
+    except (SphereVladError, ValueError, OSError, RuntimeError) as exc:  # bad parameter or model file: one clear line
         print(f"[{NODE_NAME}] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
         code = 2
     finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not interrupt the autosave
         if node is not None:
             node.close()
             node.destroy_node()
         rclpy.try_shutdown()
+        signal.signal(signal.SIGTERM, previous_term)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     return code
+
+
+def _raise_keyboard_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 # The ROS part is imported lazily so `place_node --help` works without a ROS environment.

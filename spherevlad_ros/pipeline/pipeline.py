@@ -121,6 +121,7 @@ class PlaceRecognitionPipeline:
         self._generation = 0
         self._warnings: collections.Counter[str] = collections.Counter()
         self._encode_ms: list[float] = []
+        self._worker_ms: list[float] = []  # dequeue -> done per submap: the latency when nothing waits
         self._latency_ms: list[float] = []
         self.odometry = GuardedOdometry(self.config.odometry)
         self.builder = SubmapBuilder(self.config.submap)
@@ -142,6 +143,7 @@ class PlaceRecognitionPipeline:
         self._frames_dropped = 0
         self._submaps_dropped = 0
         self._encode_ms.clear()
+        self._worker_ms.clear()
         self._latency_ms.clear()
 
     def _empty_database(self) -> DescriptorDatabase:
@@ -242,8 +244,12 @@ class PlaceRecognitionPipeline:
                 job = self._queue.popleft()
                 self._busy = True
                 self._cv.notify_all()  # a producer may be waiting for room
+            started = time.perf_counter()
             try:
                 self._handle(job)
+                with self._lock:
+                    self._worker_ms.append((time.perf_counter() - started) * 1000.0)
+                    del self._worker_ms[:-1000]
             except Exception:
                 self.log.exception("submap %d failed in the worker", job.submap.id)
                 with self._lock:
@@ -384,6 +390,9 @@ class PlaceRecognitionPipeline:
                 "queue_depth": len(self._queue),
                 "encode_ms_last": round(encode[-1], 2) if encode else 0.0,
                 "encode_ms_mean": round(float(np.mean(encode)), 2) if encode else 0.0,
+                "worker_ms_last": round(self._worker_ms[-1], 2) if self._worker_ms else 0.0,
+                "worker_ms_mean": round(float(np.mean(self._worker_ms)), 2) if self._worker_ms else 0.0,
+                "worker_ms_max": round(float(np.max(self._worker_ms)), 2) if self._worker_ms else 0.0,
                 "candidate_latency_ms_mean": round(float(np.mean(self._latency_ms)), 2) if self._latency_ms else 0.0,
                 "database_size": len(self.db),
                 "candidates": len(self._candidates),

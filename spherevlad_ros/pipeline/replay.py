@@ -124,10 +124,13 @@ class GroundTruth:
         from spherevlad_ros.datasets import detect_pose_format, read_kitti_poses, read_tum_poses
 
         path = Path(spec)
-        if spec.startswith("/") and not path.is_file():
-            return cls(*read_odometry_topic(bag, spec))
         if not path.is_file():
-            raise DatasetError(f"ground truth {spec!r} is neither a pose file nor an odometry topic")
+            try:
+                return cls(*read_odometry_topic(bag, spec))
+            except DatasetError as exc:
+                raise DatasetError(
+                    f"ground truth {spec!r} is neither a pose file nor an odometry topic ({exc})"
+                ) from exc
         if detect_pose_format(path) == "kitti":
             return cls(None, read_kitti_poses(path), by_order=True)
         return cls(*read_tum_poses(path))

@@ -247,7 +247,7 @@ class Trajectory:
         # Dwell at stops: duplicate the knot, shifting everything after it.
         t_knots, s_knots = list(t), list(self.s)
         shift = np.zeros(len(t))
-        for idx, w in zip(stop_idx, dwell):
+        for idx, w in zip(stop_idx, dwell, strict=True):
             shift[idx:] += w
         t_knots = t + shift
         ins_t = t[stop_idx] + shift[stop_idx] - np.asarray(dwell)

@@ -76,9 +76,13 @@ def render_scan(
         raise ValueError(f"T_world_lidar must be a finite 4x4 matrix, got shape {T.shape}")
     dirs, _ring, times = model.ray_table()
     n_beams = model.beams
+    # Spinning sensors are not phase locked to the sweep boundary: each sweep fires at azimuths shifted by a
+    # random fraction of a column (without this, every scan samples the same sensor-frame grid).
+    phase = gen.uniform(0.0, 2.0 * np.pi / model.columns)
+    Rz = np.array([[np.cos(phase), -np.sin(phase), 0.0], [np.sin(phase), np.cos(phase), 0.0], [0.0, 0.0, 1.0]])
     if pose_at is None:
         origins = np.broadcast_to(T[:3, 3], dirs.shape)
-        R = T[:3, :3]
+        R = T[:3, :3] @ Rz
         # Explicit sums: a BLAS matmul of a tall (N,3) array is slow (thread start-up) on a busy machine.
         d32, R32 = _float32_dirs(model), R.astype(np.float32)
         world_dirs = d32[:, 0:1] * R32[:, 0] + d32[:, 1:2] * R32[:, 1] + d32[:, 2:3] * R32[:, 2]
@@ -86,7 +90,7 @@ def render_scan(
         col_times = times[::n_beams]
         poses = np.asarray(pose_at(col_times), dtype=np.float64)
         d = dirs.reshape(len(col_times), n_beams, 3)
-        world_dirs = np.einsum("cij,cbj->cbi", poses[:, :3, :3], d).reshape(-1, 3)
+        world_dirs = np.einsum("cij,cbj->cbi", poses[:, :3, :3] @ Rz, d).reshape(-1, 3)
         origins = np.repeat(poses[:, :3, 3], n_beams, axis=0)
     caster = world.raycaster
     dist, face = caster.cast(origins, world_dirs)
@@ -134,14 +138,17 @@ def render_scan(
     r50 = model.detection_range * np.sqrt(refl / 0.1) * np.maximum(cos_inc, 0.02) ** 0.3
     p_detect = (1.0 - model.dropout) / (1.0 + (r / r50) ** 4)
     r, glass = _windows(r, m, f, origins[sel], world_dirs[sel], caster.face_normals[f], cos_inc)
-    p_detect[glass] *= 0.3
+    p_detect[glass] *= 0.6
     keep = gen.random(sel.size) < p_detect
     r = r + gen.normal(0.0, 1.0, sel.size) * (model.range_noise + _EXTRA_NOISE[m])
     keep &= (r >= model.min_range) & (r <= model.max_range)
     sel, r, refl, cos_inc = sel[keep], r[keep], refl[keep], cos_inc[keep]
     intensity = refl * (0.75 + 0.25 * cos_inc) * np.exp(-r / 200.0) + gen.normal(0.0, 0.02, sel.size)
     points = np.empty((sel.size, 4), dtype=np.float32)
-    points[:, :3] = dirs[sel] * r[:, None]
+    d_sel = dirs[sel]
+    points[:, 0] = (Rz[0, 0] * d_sel[:, 0] + Rz[0, 1] * d_sel[:, 1]) * r
+    points[:, 1] = (Rz[1, 0] * d_sel[:, 0] + Rz[1, 1] * d_sel[:, 1]) * r
+    points[:, 2] = d_sel[:, 2] * r
     points[:, 3] = np.clip(intensity, 0.0, 1.0)
     if return_times:
         return points, times[sel].astype(np.float64)

@@ -64,7 +64,7 @@ class SimDrive:
         heading = np.array([np.arctan2(f.pose[1, 0], f.pose[0, 0]) for f in self.frames])
         out = []
         for j in range(len(self.frames)):
-            cand = np.flatnonzero((dist < dist[j] - min_separation))
+            cand = np.flatnonzero(dist < dist[j] - min_separation)
             if cand.size == 0:
                 continue
             d = np.linalg.norm(pos[cand] - pos[j], axis=1)
@@ -139,7 +139,7 @@ def simulate_drive(
         stamps, dist = stamps[kept], dist[kept]
     poses = traj.pose_at(stamps)
     frames = []
-    for k, (t, d, T) in enumerate(zip(stamps, dist, poses)):
+    for k, (t, d, T) in enumerate(zip(stamps, dist, poses, strict=True)):
         frame_rng = np.random.default_rng([int(seed), 1, k])
         pose_at = (lambda tt, t0=t: traj.pose_at(t0 + tt)) if motion_distortion else None
         if render:

@@ -411,7 +411,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
 
     # Road centre-line samples with their half widths, to keep everything off the streets.
     samples = np.concatenate(roads.polylines)
-    sample_hw = np.concatenate([np.full(len(pl), w / 2.0) for pl, w in zip(roads.polylines, roads.widths)])
+    sample_hw = np.concatenate([np.full(len(pl), w / 2.0) for pl, w in zip(roads.polylines, roads.widths, strict=True)])
     road_tree = cKDTree(samples)
 
     def road_clear(pts: np.ndarray, margin: float) -> bool:
@@ -615,7 +615,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                 if occ.free(c, dims[0], dims[1], yaw) and road_clear(c[None], 0.3):
                     occ.take(c, dims[0], dims[1], yaw)
                     clutter["b"].append([c[0], c[1], ground_z(c) - 0.1])
-                    clutter["s"].append(dims + [0.0, 0.0, 0.1])
+                    clutter["s"].append(dims + np.array([0.0, 0.0, 0.1]))
                     clutter["y"].append(yaw)
                     clutter["r"].append(rng.uniform(0.15, 0.7))
                 s_cl += rng.exponential(p.clutter_spacing) + 1.0
@@ -665,7 +665,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
     th_all = rng.uniform(1.5, 4.0, n_park)
     bush = rng.random(n_park) < 0.35
     sq = rng.uniform(0.7, 1.2, (n_park, 2))
-    for c, cr, th, is_bush, (s1, s2) in zip(cand, cr_all, th_all, bush, sq):
+    for c, cr, th, is_bush, (s1, s2) in zip(cand, cr_all, th_all, bush, sq, strict=True):
         foot = 2.0 * cr if is_bush else 1.2
         if not road_clear(c[None], 1.5 + cr * 0.5) or not occ.free(c, foot, foot, 0.0):
             continue

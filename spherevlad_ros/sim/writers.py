@@ -114,7 +114,7 @@ def write_rosbag(
         pc_type, od_type = "sensor_msgs/msg/PointCloud2", "nav_msgs/msg/Odometry"
         pc_conn = writer.add_connection(topic, pc_type, typestore=typestore)
         od_conn = writer.add_connection(odom_topic, od_type, typestore=typestore)
-        for frame, twist in zip(drive.frames, twists):
+        for frame, twist in zip(drive.frames, twists, strict=True):
             msg = make_cloud(
                 frame.points[:, :3],
                 intensity=frame.points[:, 3],

@@ -11,10 +11,14 @@ l = max(|m|, |n|) stays accurate (orthogonality to ~1e-13) well past l = 63.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 
 import numpy as np
-from scipy.special import gammaln
+
+
+def _log_factorial(k: np.ndarray) -> np.ndarray:
+    return np.array([math.lgamma(float(v) + 1.0) for v in np.ravel(k)]).reshape(np.shape(k))
 
 
 def _seed(j: int, m: np.ndarray, n: np.ndarray, beta: np.ndarray) -> np.ndarray:
@@ -35,7 +39,7 @@ def _seed(j: int, m: np.ndarray, n: np.ndarray, beta: np.ndarray) -> np.ndarray:
         if not sel.any():
             continue
         kk = k[sel]
-        log_binom = 0.5 * (gammaln(2 * j + 1) - gammaln(j + kk + 1) - gammaln(j - kk + 1))
+        log_binom = 0.5 * (math.lgamma(2 * j + 1) - _log_factorial(j + kk) - _log_factorial(j - kk))
         sign_sel = sign[sel] if np.ndim(sign) else sign
         out[:, sel] = sign_sel * np.exp(log_binom) * c ** pc[sel] * s ** ps[sel]
         done |= sel
