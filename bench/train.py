@@ -2,7 +2,8 @@
 
 Tuples are the paper's (1 anchor, 2 positives, 18 negatives, 1 other) on stand-in panoramas (the network's
 cost does not depend on the content), batches of 2 tuples, measured for the default "max" loss with the
-hard-subset backward and for the full backward ("mean" / plain "max").
+"cached" and "exact" hard-subset mining and for the full backward of "mean" (see TrainConfig.mining).
+The first step (cache fill, warm-up) is not timed.
 
     .venv/bin/python bench/train.py [--steps 6] [--threads 2] [--bandwidth 32]
 """
@@ -33,9 +34,9 @@ def dataset(bandwidth: int, n: int = 200) -> TupleDataset:
     return TupleDataset(pano, TupleMiner(pos), Augmenter(AugmentConfig(reproject_probability=0.0)))
 
 
-def measure(name: str, bandwidth: int, steps: int, reduction: str, hard: bool) -> float:
+def measure(name: str, bandwidth: int, steps: int, reduction: str, mining: str) -> float:
     torch.manual_seed(0)
-    cfg = TrainConfig(batch_tuples=2, max_steps=steps + 1, reduction=reduction, hard_subset=hard, checkpoint_every=0)
+    cfg = TrainConfig(batch_tuples=2, max_steps=steps + 1, reduction=reduction, mining=mining, checkpoint_every=0)
     trainer = Trainer(build_model(name, bandwidth), dataset(bandwidth), cfg)
     trainer.train()
     seconds = [h["seconds"] for h in trainer.history[1:]]  # the first step warms up caches
@@ -51,9 +52,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} threads, bandwidth {args.bandwidth}, batch 2 tuples x 22")
     for name in ("spherevlad++", "spherevlad"):
-        for reduction, hard in (("max", True), ("mean", False)):
-            tps = measure(name, args.bandwidth, args.steps, reduction, hard)
-            label = "max, hard-subset backward" if hard else f"{reduction}, full backward"
+        for reduction, mining in (("max", "cached"), ("max", "exact"), ("mean", "none")):
+            tps = measure(name, args.bandwidth, args.steps, reduction, mining)
+            label = f"{reduction}, mining {mining}"
             print(f"{name:13s} {label:27s} {tps:6.2f} tuples/s  ({22 * tps:6.1f} panoramas/s)")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak resident memory: {peak:.0f} MiB")

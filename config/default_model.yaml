@@ -62,6 +62,7 @@ output: {dir: spherevlad_ros/models, checkpoint_dir: runs/default_model, cache_d
 # Held-out evaluation (seeds never used above), the toolkit's protocol, all descriptors side by side.
 evaluation:
   cache_dir: cache/eval
+  threads: 2
   sim:   # one drive per sensor
     - {preset: urban, sensor: vlp16, seed: 101, length: 400, revisit: both, scan_spacing: 2.0}
     - {preset: suburban, sensor: hdl64, seed: 102, length: 400, revisit: both, scan_spacing: 2.0}

@@ -71,6 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # node closes, so the autosave and the last log lines still reach /rosout.
     rclpy.init(args=[sys.argv[0], *ros_args], signal_handler_options=SignalHandlerOptions.NO)
     previous_term = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    previous_int = signal.signal(signal.SIGINT, _raise_keyboard_interrupt)  # also when started with SIGINT ignored
     node = None
     code = 0
     try:
@@ -91,7 +92,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
         signal.signal(signal.SIGTERM, previous_term)
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, previous_int)
     return code
 
 

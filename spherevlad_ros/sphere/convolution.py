@@ -110,8 +110,9 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
 
 
 def _as_buffer(value: np.ndarray, dtype: torch.dtype, device: torch.device | None = None) -> torch.Tensor:
-    # numpy reshapes of transposes can be strided views; strided buffers make bmm copy every matrix.
-    return torch.as_tensor(np.ascontiguousarray(value), dtype=dtype, device=device).contiguous()
+    # A copy (never aliasing the cached constants), contiguous: numpy reshapes of transposes can be strided views,
+    # and strided buffers make bmm copy every matrix.
+    return torch.tensor(np.ascontiguousarray(value), dtype=dtype, device=device).contiguous()
 
 
 def _so3_synthesis(z: torch.Tensor, d_syn: torch.Tensor, n_l: int, batch: int, nf: int) -> torch.Tensor:

@@ -55,6 +55,10 @@ def evaluate_models(
 
     ev = recipe["evaluation"]
     cache = ev.get("cache_dir", "cache/eval")
+    if ev.get("threads"):
+        import torch
+
+        torch.set_num_threads(int(ev["threads"]))
     descriptors = _descriptors(paths)
     if with_untrained:
         from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
