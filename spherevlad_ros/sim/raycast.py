@@ -28,7 +28,7 @@ class Raycaster:
         tri = vertices[faces]
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         norm = np.linalg.norm(normals, axis=1, keepdims=True)
-        self.face_normals = normals / np.maximum(norm, 1e-12)
+        self.face_normals = (normals / np.maximum(norm, 1e-12)).astype(np.float32)
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance to the first hit (N,) float64 (inf on a miss) and the face index hit (N,) int64 (-1 on a miss).

@@ -29,13 +29,14 @@ def _windows(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Window recesses on facades, in a grid fixed to the world (floors 3.1 m, bays of 2.5-4 m per building).
 
-    Returns ranges with recessed hits pushed 0.25 m into the wall, and which hits are on glass.
+    origins is (1, 3) for a sweep from one pose. Returns ranges with recessed hits pushed 0.25 m into the wall,
+    and which hits are on glass.
     """
     on = np.flatnonzero((mat == Material.FACADE) & (np.abs(normals[:, 2]) < 0.3))
     glass = np.zeros(r.shape, dtype=bool)
     if on.size == 0:
         return r, glass
-    p = origins[on] + dirs[on] * r[on, None]
+    p = (origins if len(origins) == 1 else origins[on]) + dirs[on] * r[on, None]
     n = normals[on]
     u = p[:, 0] * -n[:, 1] + p[:, 1] * n[:, 0]
     bay = 2.5 + (face[on] // 12 % 7) * 0.25  # one bay width per building box (12 faces each)
@@ -133,11 +134,14 @@ def render_scan(
     f = face[sel]
     m = mat[sel]
     refl = world.face_reflectivity[f].astype(np.float64)
-    cos_inc = np.abs((caster.face_normals[f] * world_dirs[sel]).sum(axis=1))
+    wd = world_dirs[sel]
+    nrm = caster.face_normals[f]
+    cos_inc = np.abs(nrm[:, 0] * wd[:, 0] + nrm[:, 1] * wd[:, 1] + nrm[:, 2] * wd[:, 2])
     # Detection: weak (dark, grazing, far) returns fall below the receiver threshold.
     r50 = model.detection_range * np.sqrt(refl / 0.1) * np.maximum(cos_inc, 0.02) ** 0.3
     p_detect = (1.0 - model.dropout) / (1.0 + (r / r50) ** 4)
-    r, glass = _windows(r, m, f, origins[sel], world_dirs[sel], caster.face_normals[f], cos_inc)
+    hit_origins = origins[:1] if pose_at is None else origins[sel]
+    r, glass = _windows(r, m, f, hit_origins, wd, nrm, cos_inc)
     p_detect[glass] *= 0.6
     keep = gen.random(sel.size) < p_detect
     r = r + gen.normal(0.0, 1.0, sel.size) * (model.range_noise + _EXTRA_NOISE[m])
