@@ -27,6 +27,7 @@ def write_json(path: Path, obj: dict) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     with os.fdopen(fd, "w") as f:
         json.dump(_json_safe(obj), f, indent=2, sort_keys=True)
+    os.chmod(tmp, 0o644)  # shipped with the package: readable by everyone, like the rest of it
     os.replace(tmp, path)
 
 
@@ -65,6 +66,7 @@ def train_default(
             net, record = train_model(name, recipe, data, val, resume=resume, log=log, overrides=overrides)
             training = training_metadata(recipe, data, record, command)
             export_model(net, summary[name]["path"], name=name, projection=projection_of(recipe), training=training)
+            os.chmod(summary[name]["path"], 0o644)
             log(f"{name}: wrote {summary[name]['path']}")
     if evaluate and recipe.get("evaluation"):
         from spherevlad_ros.training.report import evaluate_models
@@ -95,3 +97,4 @@ def _reexport(loaded, path: Path, name: str, recipe: dict, training: dict) -> No
     scripted = loaded.module.state_dict()
     net.load_state_dict({k: scripted[f"net.{k}"] for k in net.state_dict()})
     export_model(net.eval(), path, name=name, projection=projection_of(recipe), training=training)
+    os.chmod(path, 0o644)

@@ -24,6 +24,20 @@ from spherevlad_ros.training.recipe import merge
 LOG = logging.getLogger(__name__)
 
 
+def eval_fingerprint(spec: dict) -> str:
+    """Submap-cache key of a held-out simulated drive: its arguments and the package version.
+
+    Like the training data's key (`recipe.sim_source`) and unlike the toolkit's default (a hash of the
+    simulator's code), so the held-out drives of a run stay cached while the simulator's code is edited; bump
+    the package version, or clear `cache/`, when the simulator changes what it renders.
+    """
+    import json
+
+    from spherevlad_ros import __version__
+
+    return "sim-eval:" + json.dumps({**spec, "version": __version__}, sort_keys=True)
+
+
 def _descriptors(paths: dict[str, Path]) -> dict[str, Any]:
     from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
     from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
@@ -72,7 +86,7 @@ def evaluate_models(
     for spec in ev.get("sim", []):
         t0 = time.time()
         src = sim_source(**spec)
-        report = run_protocol(descriptors, src.frames, sim_cfg, cache_dir=cache, fingerprint=src.fingerprint,
+        report = run_protocol(descriptors, src.frames, sim_cfg, cache_dir=cache, fingerprint=eval_fingerprint(spec),
                               renderer_factory=src.renderer_factory, progress=False)  # fmt: skip
         key = f"{spec.get('preset')}/{spec.get('sensor')}/seed{spec.get('seed')}"
         result["sim"][key] = _summary(report)
