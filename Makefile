@@ -31,7 +31,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 
 test: lint
-	$(PY) -m pytest -q test
+	$(PY) -m pytest -q --durations=15 test
 
 model: $(STAMP)
 	$(VENV)/bin/spherevlad train-default --config config/default_model.yaml

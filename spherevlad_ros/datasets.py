@@ -114,6 +114,14 @@ def poses_from_tq(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
     return poses
 
 
+def trajectory_from_tq(stamps: Any, t: Any, q_xyzw: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps, (N, 4, 4) poses) sorted by stamp, repeated stamps dropped (the first kept), from t and q lists."""
+    order = np.argsort(stamps, kind="stable")
+    st = np.asarray(stamps)[order]
+    keep = np.r_[True, np.diff(st) > 0]
+    return st[keep], poses_from_tq(np.asarray(t)[order], np.asarray(q_xyzw)[order])[keep]
+
+
 def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, query: np.ndarray, tolerance: float = 0.05) -> np.ndarray:
     """Poses at `query` stamps: linear translation, slerp rotation; NaN poses where outside the coverage.
 
@@ -421,11 +429,8 @@ class BagDataset:
             LOG.warning("pose topic %s: %d messages with non-finite or zero-quaternion poses ignored", topic, bad)
         if not stamps:
             raise DatasetError(f"pose topic {topic} holds no usable pose")
-        order = np.argsort(stamps, kind="stable")
-        st = np.asarray(stamps)[order]
-        keep = np.r_[True, np.diff(st) > 0]
-        poses = poses_from_tq(np.asarray(t)[order], np.asarray(q)[order]) @ self.extrinsic
-        return st[keep], poses[keep]
+        st, poses = trajectory_from_tq(stamps, t, q)
+        return st, poses @ self.extrinsic
 
     def __len__(self) -> int:
         """Cloud messages on the topic (frames without a pose are skipped when iterating)."""

@@ -250,8 +250,10 @@ def _normalise_times(t: np.ndarray, kind: str, stamp: float, warnings: list[str]
     return t
 
 
-def _find(names: tuple[str, ...], candidates: tuple[str, ...]) -> str | None:
-    return next((c for c in candidates if c in names), None)
+def _scalar_field(dtype: np.dtype, candidates: tuple[str, ...]) -> str | None:
+    """The first of `candidates` the cloud has, when it is a scalar (count 1) field."""
+    name = next((c for c in candidates if c in dtype.names), None)
+    return name if name is not None and dtype[name].shape == () else None
 
 
 def _finite_rows(xyz: np.ndarray) -> np.ndarray:
@@ -278,13 +280,8 @@ def read_cloud(msg: Any, *, remove_nonfinite: bool = True) -> CloudArrays:
     points, buf = _structured_view(msg)
     stamp = stamp_to_sec(msg.header.stamp)
     xyz = _xyz(points, buf)
-    names = points.dtype.names
-    intensity_name = _find(names, INTENSITY_FIELDS)
-    if intensity_name is not None and points.dtype[intensity_name].shape != ():
-        intensity_name = None
-    time_field = _find(names, TIME_FIELDS)
-    if time_field is not None and points.dtype[time_field].shape != ():
-        time_field = None
+    intensity_name = _scalar_field(points.dtype, INTENSITY_FIELDS)
+    time_field = _scalar_field(points.dtype, TIME_FIELDS)
     keep: np.ndarray | None = None
     kept = points.size
     if remove_nonfinite and not np.isfinite(xyz).all():
@@ -292,17 +289,21 @@ def read_cloud(msg: Any, *, remove_nonfinite: bool = True) -> CloudArrays:
         kept = int(np.count_nonzero(keep))
         if kept == 0:
             raise PointCloudError(f"cloud has no finite point (all {xyz.shape[0]} have NaN/Inf in x, y or z)")
-    if keep is None:
-        intensity = None if intensity_name is None else points[intensity_name].astype(np.float32).reshape(-1)
-        times = None if time_field is None else points[time_field].astype(np.float64).reshape(-1)
-    else:
+    if keep is not None:
         # Boolean indexing of 12-byte void rows is several times faster than np.compress or float indexing.
         xyz = xyz.view("V12").reshape(-1)[keep].view(np.float32).reshape(kept, 3)
-        intensity = times = None  # per-field reshape: a view unless an organized cloud has row padding
-        if intensity_name is not None:
-            intensity = points[intensity_name].reshape(-1)[keep].astype(np.float32, copy=False)
-        if time_field is not None:
-            times = points[time_field].reshape(-1)[keep].astype(np.float64, copy=False)
+
+    def column(name: str | None, dtype: type) -> np.ndarray | None:
+        """The kept values of a field, as a new array of our own."""
+        if name is None:
+            return None
+        if keep is None:
+            return points[name].astype(dtype).reshape(-1)
+        # reshape: a view unless an organized cloud has row padding
+        return points[name].reshape(-1)[keep].astype(dtype, copy=False)
+
+    intensity = column(intensity_name, np.float32)
+    times = column(time_field, np.float64)
     fields = CloudFields(points, keep)
     warnings: list[str] = []
     if times is not None:
@@ -378,21 +379,18 @@ def build_message(
     is_dense: bool,
 ) -> Any:
     """A PointCloud2 message of the given flavour from its raw parts (no checks: tests use it for bad input)."""
-    sec, nanosec = _split_stamp(stamp)
-    if _check_flavour(flavour) == "rclpy":
-        from builtin_interfaces.msg import Time
+    stamp_msg = sec_to_stamp(stamp, flavour)
+    if flavour == "rclpy":
         from sensor_msgs.msg import PointCloud2, PointField
         from std_msgs.msg import Header
 
-        header = Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
+        header = Header(stamp=stamp_msg, frame_id=frame_id)
         pfs = [PointField(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields]
         raw = array.array("B")  # the type rclpy stores uint8[] in; one copy of the bytes
         raw.frombytes(data if isinstance(data, bytes) else memoryview(np.ascontiguousarray(data)).cast("B"))
     else:
         types = _rosbags_types()
-        header = types["std_msgs/msg/Header"](
-            stamp=types["builtin_interfaces/msg/Time"](sec, nanosec), frame_id=frame_id
-        )
+        header = types["std_msgs/msg/Header"](stamp=stamp_msg, frame_id=frame_id)
         pf = types["sensor_msgs/msg/PointField"]
         pfs = [pf(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields]
         # A copy, so that the message never aliases the caller's array.

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import os
 import tempfile
 from collections import deque
@@ -38,12 +39,17 @@ def gravity_aligned(T: np.ndarray) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"pose must be a finite 4x4 matrix, got shape {T.shape}")
-    yaw = np.arctan2(T[1, 0], T[0, 0])
-    c, s = np.cos(yaw), np.sin(yaw)
-    out = np.eye(4)
-    out[:2, :2] = [[c, -s], [s, c]]
+    out = yaw_matrix(yaw_of(T))
     out[:3, 3] = T[:3, 3]
     return out
+
+
+def yaw_matrix(yaw: float) -> np.ndarray:
+    """4x4 rotation about z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
 
 
 def yaw_of(T: np.ndarray) -> float:

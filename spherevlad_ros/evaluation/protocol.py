@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from spherevlad_ros.descriptors.base import Descriptor
-from spherevlad_ros.evaluation.metrics import MAX_N, horizontal_distances, recall_from_distances
+from spherevlad_ros.evaluation.metrics import MAX_N, horizontal_distances, positives_within, recall_from_distances
 from spherevlad_ros.submaps import (
     Submap,
     SubmapCache,
@@ -44,6 +44,7 @@ from spherevlad_ros.submaps import (
     crop_radius,
     transform_points,
     voxel_downsample,
+    yaw_matrix,
 )
 
 LOG = logging.getLogger(__name__)
@@ -134,9 +135,7 @@ class QuerySet:
 
 def perturbation(dx: float, dy: float, yaw: float) -> np.ndarray:
     """T_submap_query of a query displaced by (dx, dy) m and rotated by yaw (rad) in the submap frame."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    T = np.eye(4)
-    T[:2, :2] = [[c, -s], [s, c]]
+    T = yaw_matrix(yaw)
     T[:2, 3] = [dx, dy]
     return T
 
@@ -324,7 +323,7 @@ def score(
     d = np.array(distances, dtype=np.float64)
     if queries.allowed is not None:
         d[~queries.allowed] = np.inf
-    positives = horizontal_distances(queries.poses[:, :3, 3], db_pos) <= config.success_radius
+    positives = positives_within(queries.poses[:, :3, 3], db_pos, config.success_radius)
     return recall_from_distances(d, positives, config.max_n).to_dict()
 
 

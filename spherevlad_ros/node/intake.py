@@ -17,7 +17,7 @@ import numpy as np
 
 from spherevlad_ros.errors import PointCloudError
 from spherevlad_ros.pipeline.pipeline import Scan
-from spherevlad_ros.pointcloud import read_cloud, stamp_to_sec
+from spherevlad_ros.pointcloud import read_cloud
 
 
 class Rejected(Exception):
@@ -109,7 +109,6 @@ def message_to_scan(msg: Any, max_points: int) -> tuple[Scan, list[IntakeNote]]:
     """
     notes: list[IntakeNote] = []
     try:
-        stamp = stamp_to_sec(msg.header.stamp)
         cloud = read_cloud(msg, remove_nonfinite=True)
     except PointCloudError as exc:
         kind = "empty_cloud" if "zero points" in str(exc) or "no finite point" in str(exc) else "bad_cloud"
@@ -121,16 +120,14 @@ def message_to_scan(msg: Any, max_points: int) -> tuple[Scan, list[IntakeNote]]:
         notes.append(IntakeNote("nonfinite_points", f"{cloud.num_removed} points with NaN/Inf coordinates removed"))
     for text in cloud.warnings:
         notes.append(IntakeNote("point_times", text))
-    n = xyz.shape[0]
-    if n == 0:
-        raise Rejected("empty_cloud", "cloud has no points")
+    n = xyz.shape[0]  # read_cloud raised if no finite point is left
     if n > max_points:
         step = math.ceil(n / max_points)
         xyz = xyz[::step]
         times = None if times is None else times[::step]
         notes.append(IntakeNote("cloud_decimated", f"cloud of {n} points decimated by {step} to {xyz.shape[0]}"))
     xyz = np.ascontiguousarray(xyz, dtype=np.float32)
-    return Scan(stamp=stamp, points=xyz, times=times, frame_id=cloud.frame_id), notes
+    return Scan(stamp=cloud.stamp, points=xyz, times=times, frame_id=cloud.frame_id), notes
 
 
 class IntakeQueue:

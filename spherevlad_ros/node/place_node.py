@@ -440,23 +440,32 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
 
     # ----------------------------------------------------------------------------------------------- services
 
+    def _answer(self, response: Any, action: str, work: Callable[[], str]) -> Any:
+        """Fill a Trigger response from `work()` (its success message) or the exception it raised, and log it."""
+        try:
+            response.success, response.message = True, work()
+            self.get_logger().info(response.message)
+        except Exception as exc:
+            response.success, response.message = False, f"{action} failed: {type(exc).__name__}: {exc}"
+            self.get_logger().error(response.message)
+        return response
+
     def _srv_save(self, request: Any, response: Any) -> Any:
         path = self.database_path()
-        try:
+
+        def work() -> str:
             with self._lock:
                 self.pipeline.wait_idle(30.0)
                 self.pipeline.save_database(str(path))
                 size = self.pipeline.stats().get("database_size", "?")
-            response.success, response.message = True, f"saved {size} submaps to {path}"
-            self.get_logger().info(response.message)
-        except Exception as exc:
-            response.success, response.message = False, f"save to {path} failed: {type(exc).__name__}: {exc}"
-            self.get_logger().error(response.message)
-        return response
+            return f"saved {size} submaps to {path}"
+
+        return self._answer(response, f"save to {path}", work)
 
     def _srv_load(self, request: Any, response: Any) -> Any:
         path = self.database_path()
-        try:
+
+        def work() -> str:
             with self._lock:
                 self.pipeline.wait_idle(30.0)
                 self.pipeline.load_database(
@@ -465,15 +474,12 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
                 size = self.pipeline.stats().get("database_size", "?")
             self._loops.clear()
             self._publish_submap_poses()
-            response.success, response.message = True, f"loaded {size} submaps from {path}"
-            self.get_logger().info(response.message)
-        except Exception as exc:
-            response.success, response.message = False, f"load from {path} failed: {type(exc).__name__}: {exc}"
-            self.get_logger().error(response.message)
-        return response
+            return f"loaded {size} submaps from {path}"
+
+        return self._answer(response, f"load from {path}", work)
 
     def _srv_reset(self, request: Any, response: Any) -> Any:
-        try:
+        def work() -> str:
             with self._lock:
                 waiting = self._intake.clear()
                 self.pipeline.reset()
@@ -482,12 +488,9 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             self._loops.clear()
             self._poses_cache = []
             self._publish_submap_poses()
-            response.success, response.message = True, f"reset: database, odometry and {waiting} waiting clouds cleared"
-            self.get_logger().info(response.message)
-        except Exception as exc:
-            response.success, response.message = False, f"reset failed: {type(exc).__name__}: {exc}"
-            self.get_logger().error(response.message)
-        return response
+            return f"reset: database, odometry and {waiting} waiting clouds cleared"
+
+        return self._answer(response, "reset", work)
 
     # ----------------------------------------------------------------------------------------------- shutdown
 

@@ -424,30 +424,26 @@ class PlaceRecognitionPipeline:
             expected_dim=self.descriptor.dim,
             index=self.config.matching.index,
         )
-        with self._scan_lock:
-            with self._cv:
-                self._queue.clear()
-            self.wait_idle()
-            with self._lock:
-                self._generation += 1
-                self.config.matching.localisation_only = bool(localisation_only)
-                self.odometry.reset()
-                self.builder.reset()
-                self._new_session(db)
-                self._warnings.clear()
+        self._restart(db, localisation_only)
         return len(db)
 
     def reset(self) -> None:
         """Forget odometry, submaps, the database and the candidates: a fresh session."""
+        self._restart()
+
+    def _restart(self, database: DescriptorDatabase | None = None, localisation_only: bool | None = None) -> None:
+        """Drop the queued scans, let running work finish, then start a new session (on `database` if given)."""
         with self._scan_lock:
             with self._cv:
                 self._queue.clear()
             self.wait_idle()
             with self._lock:
                 self._generation += 1
+                if localisation_only is not None:
+                    self.config.matching.localisation_only = bool(localisation_only)
                 self.odometry.reset()
                 self.builder.reset()
-                self._new_session()
+                self._new_session(database)
                 self._warnings.clear()
 
     def close(self, timeout: float = 5.0) -> None:

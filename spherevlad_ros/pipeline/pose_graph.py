@@ -96,6 +96,12 @@ def align_rigid(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     return T
 
 
+def align_points(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """`source` (n, 3) moved by the rigid transform `align_rigid` finds onto `target` (n, 3)."""
+    T = align_rigid(source, target)
+    return source @ T[:3, :3].T + T[:3, 3]
+
+
 def absolute_trajectory_error(estimate: np.ndarray, truth: np.ndarray) -> float:
     """RMSE (metres) of positions after the best rigid alignment of `estimate` onto `truth` (both (n,4,4) or (n,3))."""
     est = np.asarray(estimate, np.float64)
@@ -106,6 +112,5 @@ def absolute_trajectory_error(estimate: np.ndarray, truth: np.ndarray) -> float:
     est, gt = est[ok], gt[ok]
     if len(est) < 3:
         return float("nan")
-    T = align_rigid(est, gt)
-    moved = est @ T[:3, :3].T + T[:3, 3]
+    moved = align_points(est, gt)
     return float(np.sqrt(np.mean(np.sum((moved - gt) ** 2, axis=1))))

@@ -87,7 +87,7 @@ def iter_scans(info: BagScans) -> Iterator[Scan]:
 
 def read_odometry_topic(bag: Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
     """(stamps, T_world_child poses) of a nav_msgs/Odometry topic, sorted, repeated stamps dropped."""
-    from spherevlad_ros.datasets import poses_from_tq
+    from spherevlad_ros.datasets import trajectory_from_tq
     from spherevlad_ros.pointcloud import stamp_to_sec
 
     reader = _open_reader(bag)
@@ -106,10 +106,7 @@ def read_odometry_topic(bag: Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
         reader.close()
     if not stamps:
         raise DatasetError(f"odometry topic {topic} of {bag} is empty")
-    order = np.argsort(stamps, kind="stable")
-    st = np.asarray(stamps)[order]
-    keep = np.r_[True, np.diff(st) > 0]
-    return st[keep], poses_from_tq(np.asarray(t)[order], np.asarray(q)[order])[keep]
+    return trajectory_from_tq(stamps, t, q)
 
 
 class GroundTruth:
@@ -246,20 +243,17 @@ def plot_replay(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from spherevlad_ros.pipeline.pose_graph import align_rigid
+    from spherevlad_ros.pipeline.pose_graph import align_points
 
     odo = np.array([s[2][:3, 3] for s in submaps]).reshape(-1, 3)
     fig, ax = plt.subplots(figsize=(8, 8))
     if evaluation is not None and len(odo) >= 3 and np.isfinite(evaluation["gt_positions"]).all():
         gt = np.c_[evaluation["gt_positions"], np.zeros(len(odo))]
         ax.plot(gt[:, 0], gt[:, 1], "k-", lw=1.0, label="ground truth")
-        T = align_rigid(odo, gt)
-        xy = (odo @ T[:3, :3].T + T[:3, 3])[:, :2]
+        xy = align_points(odo, gt)[:, :2]
         ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:blue", lw=0.8, alpha=0.8, label="KISS-ICP odometry")
         if optimised is not None and len(optimised) == len(odo):
-            opt = optimised[:, :3, 3]
-            T2 = align_rigid(opt, gt)
-            o = opt @ T2[:3, :3].T + T2[:3, 3]
+            o = align_points(optimised[:, :3, 3], gt)
             ax.plot(o[:, 0], o[:, 1], "-", color="tab:orange", lw=0.8, label="pose graph")
         base = gt[:, :2]
     else:

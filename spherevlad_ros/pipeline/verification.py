@@ -14,7 +14,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from spherevlad_ros.pipeline.config import VerificationConfig
-from spherevlad_ros.submaps import voxel_downsample
+from spherevlad_ros.pipeline.pose_graph import align_rigid
+from spherevlad_ros.submaps import voxel_downsample, yaw_matrix
 
 
 @dataclass
@@ -32,14 +33,6 @@ class VerificationResult:
     yaw: float = 0.0
     """The initial yaw hypothesis (radians) ICP converged from."""
     reason: str = ""
-
-
-def yaw_matrix(yaw: float) -> np.ndarray:
-    """4x4 rotation about z."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    T = np.eye(4)
-    T[:2, :2] = [[c, -s], [s, c]]
-    return T
 
 
 def panorama_yaws(
@@ -76,20 +69,6 @@ def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Rigid transform minimising sum |R src + t - dst|^2."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    H = (src - cs).T @ (dst - cd)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
-    R = Vt.T @ D @ U.T
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = cd - R @ cs
-    return T
-
-
 def icp(
     source: np.ndarray,
     target_tree: cKDTree,
@@ -98,19 +77,21 @@ def icp(
     max_iter: int,
     max_correspondence: float,
 ) -> tuple[np.ndarray, float, float, np.ndarray]:
-    """Point-to-point ICP with a shrinking correspondence radius; returns (T, fitness, rmse, inlier mask)."""
+    """Point-to-point ICP with a shrinking correspondence radius; returns (T, fitness, rmse, inlier mask).
+
+    Fitness, rmse and the inliers are those of the final T at `max_correspondence`.
+    """
     T = initial.copy()
     n = len(source)
     radii = np.geomspace(max_correspondence * 4.0, max_correspondence, num=max(2, max_iter // 3))
-    inliers = np.zeros(n, bool)
     for it in range(max_iter):
         radius = float(radii[min(it, len(radii) - 1)])
         moved = source @ T[:3, :3].T + T[:3, 3]
         dist, idx = target_tree.query(moved, distance_upper_bound=radius, workers=1)
         inliers = np.isfinite(dist)
         if inliers.sum() < 10:
-            return T, 0.0, math.inf, inliers
-        step = _kabsch(moved[inliers], target[idx[inliers]])
+            break
+        step = align_rigid(moved[inliers], target[idx[inliers]])
         T = step @ T
         if it >= len(radii) and np.linalg.norm(step[:3, 3]) < 1e-4 and abs(step[0, 1]) < 1e-5:
             break
@@ -182,14 +163,10 @@ def verify(
     best: VerificationResult | None = None
     best_inliers = np.zeros(len(src), bool)
     for yaw in list(yaws)[: max(1, cfg.yaw_candidates)] or [0.0]:
-        T, _, _, _ = icp(src, tree, dst, yaw_matrix(float(yaw)), cfg.icp_max_iter, cfg.max_correspondence)
+        T, _, rmse, inliers = icp(src, tree, dst, yaw_matrix(float(yaw)), cfg.icp_max_iter, cfg.max_correspondence)
         if not np.all(np.isfinite(T)):
             continue
-        moved = src @ T[:3, :3].T + T[:3, 3]
-        dist, _ = tree.query(moved, distance_upper_bound=cfg.max_correspondence, workers=1)
-        inliers = np.isfinite(dist)
         fitness = float(inliers[structure].mean())
-        rmse = float(np.sqrt(np.mean(dist[inliers] ** 2))) if inliers.any() else math.inf
         if best is None or (fitness, -rmse) > (best.fitness, -best.rmse):
             best = VerificationResult(False, T, fitness, rmse, yaw=float(yaw))
             best_inliers = inliers

@@ -72,17 +72,18 @@ class MeshBuilder:
         y = s * local[..., 0] + c * local[..., 1]
         return np.stack([x, y, local[..., 2]], axis=-1) + base[:, None, :]
 
-    def add_boxes(self, base: np.ndarray, size: np.ndarray, yaw: np.ndarray, material: int, refl) -> None:
-        """Oriented boxes: base (n,3) is the centre of the bottom face, size (n,3) = length, width, height."""
+    def _add_oriented(self, v: np.ndarray, f: np.ndarray, base, size, yaw, material: int, refl) -> None:
         base, size = np.atleast_2d(base).astype(np.float64), np.atleast_2d(size).astype(np.float64)
         yaw = np.broadcast_to(np.asarray(yaw, np.float64), (base.shape[0],))
-        self._add(_BOX_V, _BOX_F, self._place(_BOX_V, base, size, yaw), material, refl)
+        self._add(v, f, self._place(v, base, size, yaw), material, refl)
+
+    def add_boxes(self, base: np.ndarray, size: np.ndarray, yaw: np.ndarray, material: int, refl) -> None:
+        """Oriented boxes: base (n,3) is the centre of the bottom face, size (n,3) = length, width, height."""
+        self._add_oriented(_BOX_V, _BOX_F, base, size, yaw, material, refl)
 
     def add_prisms(self, base: np.ndarray, size: np.ndarray, yaw: np.ndarray, material: int, refl) -> None:
         """Gable roofs: a rectangle (size x, y) at base with a ridge along local x at height size z."""
-        base, size = np.atleast_2d(base).astype(np.float64), np.atleast_2d(size).astype(np.float64)
-        yaw = np.broadcast_to(np.asarray(yaw, np.float64), (base.shape[0],))
-        self._add(_PRISM_V, _PRISM_F, self._place(_PRISM_V, base, size, yaw), material, refl)
+        self._add_oriented(_PRISM_V, _PRISM_F, base, size, yaw, material, refl)
 
     def add_blobs(self, centre: np.ndarray, radii: np.ndarray, rng: np.random.Generator, material: int, refl) -> None:
         """Irregular ellipsoids (tree crowns, bushes): an icosphere scaled by radii (n,3) with vertex jitter."""

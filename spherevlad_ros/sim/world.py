@@ -220,17 +220,17 @@ class Terrain:
     wavevectors: np.ndarray
     phases: np.ndarray
 
+    def _phase(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        return x[..., None] * self.wavevectors[:, 0] + y[..., None] * self.wavevectors[:, 1] + self.phases
+
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Ground height at (x, y), metres."""
-        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-        arg = x[..., None] * self.wavevectors[:, 0] + y[..., None] * self.wavevectors[:, 1] + self.phases
-        return (self.amplitudes * np.sin(arg)).sum(axis=-1)
+        return (self.amplitudes * np.sin(self._phase(x, y))).sum(axis=-1)
 
     def gradient(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """(..., 2) slope dh/dx, dh/dy."""
-        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-        arg = x[..., None] * self.wavevectors[:, 0] + y[..., None] * self.wavevectors[:, 1] + self.phases
-        c = self.amplitudes * np.cos(arg)
+        c = self.amplitudes * np.cos(self._phase(x, y))
         return np.stack([(c * self.wavevectors[:, 0]).sum(-1), (c * self.wavevectors[:, 1]).sum(-1)], axis=-1)
 
 
@@ -373,13 +373,13 @@ class _Occupancy:
         )
         return slice(i0, max(i1, i0)), slice(j0, max(j1, j0)), inside
 
-    def free(self, centre: np.ndarray, length: float, width: float, yaw: float) -> bool:
+    def claim(self, centre: np.ndarray, length: float, width: float, yaw: float) -> bool:
+        """Take the rectangle if it is free; True when it was."""
         si, sj, inside = self._window(centre, length, width, yaw)
-        return bool(inside.any()) and not self.grid[si, sj][inside].any()
-
-    def take(self, centre: np.ndarray, length: float, width: float, yaw: float) -> None:
-        si, sj, inside = self._window(centre, length, width, yaw)
+        if not inside.any() or self.grid[si, sj][inside].any():
+            return False
         self.grid[si, sj] |= inside
+        return True
 
 
 def _rect_corners(centre: np.ndarray, length: float, width: float, yaw: float) -> np.ndarray:
@@ -505,8 +505,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                 nrm = np.array([-tg[1], tg[0]]) * side
                 centre = pt + nrm * (hw + p.sidewalk + sb + d / 2)
                 ok = not in_open(centre) and road_clear(_rect_corners(centre, w, d, yaw), p.sidewalk + 0.5)
-                if ok and occ.free(centre, w + 1.0, d + 1.0, yaw):
-                    occ.take(centre, w + 1.0, d + 1.0, yaw)
+                if ok and occ.claim(centre, w + 1.0, d + 1.0, yaw):
                     z0 = min(ground_z(q) for q in _rect_corners(centre, w, d, yaw)) - 0.5
                     zt = max(ground_z(q) for q in _rect_corners(centre, w, d, yaw))
                     height = h + (zt - z0)
@@ -524,8 +523,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                         ww, wd = rng.uniform(0.3, 0.6) * w, rng.uniform(0.4, 0.9) * d
                         off = rng.uniform(-0.5, 0.5) * (w - ww)
                         wc = centre + nrm * (d / 2 + wd / 2 - 0.2) + off * tg
-                        if road_clear(_rect_corners(wc, ww, wd, yaw), 1.0) and occ.free(wc, ww, wd, yaw):
-                            occ.take(wc, ww, wd, yaw)
+                        if road_clear(_rect_corners(wc, ww, wd, yaw), 1.0) and occ.claim(wc, ww, wd, yaw):
                             bld["b"].append([wc[0], wc[1], z0])
                             bld["s"].append([ww, wd, height * rng.uniform(0.5, 1.0)])
                             bld["y"].append(yaw)
@@ -552,8 +550,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                     # Driveway car in front of houses.
                     if not p.curb_parking and rng.random() < p.parked_car_prob:
                         cc = pt + nrm * (hw + p.sidewalk + min(sb, 5.0) / 2 + 0.3) + tg * rng.uniform(-w / 3, w / 3)
-                        if occ.free(cc, 2.0, 4.6, yaw):
-                            occ.take(cc, 2.0, 4.6, yaw)
+                        if occ.claim(cc, 2.0, 4.6, yaw):
                             cars["b"].append([cc[0], cc[1], ground_z(cc)])
                             cars["s"].append([1.9, 4.5, 1.5])
                             cars["y"].append(yaw + np.pi / 2)
@@ -561,8 +558,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                     for _ in range(int(rng.poisson(p.garden_bushes)) if sb > 2.5 else 0):
                         br = rng.uniform(0.5, 1.4)
                         bc = pt + nrm * (hw + p.sidewalk + rng.uniform(1.0, sb - 0.5)) + tg * rng.uniform(-w / 2, w / 2)
-                        if occ.free(bc, 2 * br, 2 * br, 0.0):
-                            occ.take(bc, 2 * br, 2 * br, 0.0)
+                        if occ.claim(bc, 2 * br, 2 * br, 0.0):
                             crowns["c"].append([bc[0], bc[1], ground_z(bc) + 0.5 * br])
                             crowns["r"].append([br, br * rng.uniform(0.7, 1.3), br * rng.uniform(0.6, 1.0)])
                     # Hedge or fence along the front of the plot.
@@ -570,8 +566,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                     if sb > 2.0 and r_front < p.hedge_prob + p.fence_prob:
                         hc = pt + nrm * (hw + p.sidewalk + 0.6)
                         kind = hedges if r_front < p.hedge_prob else fences
-                        if occ.free(hc, w * 0.8, 0.8, yaw):
-                            occ.take(hc, w * 0.8, 0.8, yaw)
+                        if occ.claim(hc, w * 0.8, 0.8, yaw):
                             kind["b"].append([hc[0], hc[1], ground_z(hc) - 0.2])
                             if kind is hedges:
                                 kind["s"].append([w * 0.8, rng.uniform(0.6, 1.2), rng.uniform(0.9, 1.9)])
@@ -581,8 +576,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                             kind["y"].append(yaw)
                     elif rng.random() < p.wall_prob:
                         hc = pt + nrm * (hw + p.sidewalk + 0.4)
-                        if occ.free(hc, w, 0.4, yaw):
-                            occ.take(hc, w, 0.4, yaw)
+                        if occ.claim(hc, w, 0.4, yaw):
                             fences["b"].append([hc[0], hc[1], ground_z(hc) - 0.3])
                             fences["s"].append([w, 0.35, rng.uniform(1.0, 2.5)])
                             fences["y"].append(yaw)
@@ -595,8 +589,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                     pt, tg = at(s_tree)
                     nrm = np.array([-tg[1], tg[0]]) * side
                     c = pt + nrm * (hw + min(p.sidewalk * 0.6, 1.8) + 0.3)
-                    if occ.free(c, 1.0, 1.0, 0.0) and road_clear(c[None], 0.8):
-                        occ.take(c, 1.0, 1.0, 0.0)
+                    if road_clear(c[None], 0.8) and occ.claim(c, 1.0, 1.0, 0.0):
                         th = rng.uniform(2.0, 4.0)
                         cr = rng.uniform(1.5, 3.5)
                         trunks["b"].append([c[0], c[1], ground_z(c) - 0.2])
@@ -612,8 +605,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                 dims = rng.choice(np.array([[0.6, 0.6, 1.1], [0.25, 0.25, 0.9], [1.8, 0.6, 0.5], [1.2, 1.0, 1.4]]))
                 dims = dims * rng.uniform(0.8, 1.2, 3)
                 yaw = float(np.arctan2(tg[1], tg[0]))
-                if occ.free(c, dims[0], dims[1], yaw) and road_clear(c[None], 0.3):
-                    occ.take(c, dims[0], dims[1], yaw)
+                if road_clear(c[None], 0.3) and occ.claim(c, dims[0], dims[1], yaw):
                     clutter["b"].append([c[0], c[1], ground_z(c) - 0.1])
                     clutter["s"].append(dims + np.array([0.0, 0.0, 0.1]))
                     clutter["y"].append(yaw)
@@ -625,8 +617,7 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                 nrm = np.array([-tg[1], tg[0]]) * side
                 c = pt + nrm * (hw + 0.6)
                 yaw = float(np.arctan2(tg[1], tg[0]))
-                if occ.free(c, 0.6, 0.6, 0.0):
-                    occ.take(c, 0.6, 0.6, 0.0)
+                if occ.claim(c, 0.6, 0.6, 0.0):
                     z = ground_z(c) - 0.2
                     if rng.random() < 0.6:  # street light with an arm over the road
                         ph = rng.uniform(6.0, 9.0)
@@ -667,9 +658,8 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
     sq = rng.uniform(0.7, 1.2, (n_park, 2))
     for c, cr, th, is_bush, (s1, s2) in zip(cand, cr_all, th_all, bush, sq, strict=True):
         foot = 2.0 * cr if is_bush else 1.2
-        if not road_clear(c[None], 1.5 + cr * 0.5) or not occ.free(c, foot, foot, 0.0):
+        if not (road_clear(c[None], 1.5 + cr * 0.5) and occ.claim(c, foot, foot, 0.0)):
             continue
-        occ.take(c, foot, foot, 0.0)
         gz0 = ground_z(c)
         if is_bush:
             crowns["c"].append([c[0], c[1], gz0 + 0.3 * cr])

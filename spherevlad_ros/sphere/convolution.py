@@ -154,15 +154,11 @@ class _SphericalConvolution(nn.Module):
     """Shared parameters, argument checks and float64-exact constant buffers of the two layers."""
 
     _grid_arity = 0
+    _scaling_powers = (0.0, 0.0)
+    """(power of b_out, power of b_in) in s2cnn's scaling 1 / sqrt(len(grid) * nfeature_in * b_out^p / b_in^q)."""
 
     def __init__(
-        self,
-        nfeature_in: int,
-        nfeature_out: int,
-        b_in: int,
-        b_out: int,
-        grid: Sequence[Sequence[float]],
-        scaling: Callable[[int], float],
+        self, nfeature_in: int, nfeature_out: int, b_in: int, b_out: int, grid: Sequence[Sequence[float]]
     ) -> None:
         super().__init__()
         self.nfeature_in = check_bandwidth(nfeature_in, "nfeature_in")
@@ -178,7 +174,8 @@ class _SphericalConvolution(nn.Module):
         self.grid = grid
         self.kernel = nn.Parameter(torch.empty(nfeature_in, nfeature_out, len(grid)).uniform_(-1, 1))
         self.bias = nn.Parameter(torch.zeros(1, nfeature_out, 1, 1, 1))
-        self.scaling = scaling(len(grid))
+        p_out, p_in = self._scaling_powers
+        self.scaling = 1.0 / math.sqrt(len(grid) * nfeature_in * (b_out**p_out) / (b_in**p_in))
         for name, value in self._constants().items():
             self.register_buffer(name, _as_buffer(value, torch.get_default_dtype()), persistent=False)
         self.frozen = False
@@ -232,18 +229,7 @@ class S2Convolution(_SphericalConvolution):
     """
 
     _grid_arity = 2
-
-    def __init__(
-        self, nfeature_in: int, nfeature_out: int, b_in: int, b_out: int, grid: Sequence[Sequence[float]]
-    ) -> None:
-        super().__init__(
-            nfeature_in,
-            nfeature_out,
-            b_in,
-            b_out,
-            grid,
-            lambda n: 1.0 / math.sqrt(n * nfeature_in * (b_out**4.0) / (b_in**2.0)),
-        )
+    _scaling_powers = (4.0, 2.0)
 
     def _constants(self) -> Constants:
         return _s2_constants(self.b_in, self.b_out, self.grid, self.scaling)
@@ -285,18 +271,7 @@ class SO3Convolution(_SphericalConvolution):
     """
 
     _grid_arity = 3
-
-    def __init__(
-        self, nfeature_in: int, nfeature_out: int, b_in: int, b_out: int, grid: Sequence[Sequence[float]]
-    ) -> None:
-        super().__init__(
-            nfeature_in,
-            nfeature_out,
-            b_in,
-            b_out,
-            grid,
-            lambda n: 1.0 / math.sqrt(n * nfeature_in * (b_out**3.0) / (b_in**3.0)),
-        )
+    _scaling_powers = (3.0, 3.0)
 
     def _constants(self) -> Constants:
         return _so3_constants(self.b_in, self.b_out, self.grid, self.scaling)
