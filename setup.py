@@ -25,6 +25,8 @@ setup(
         "scipy",
         "tqdm",
         "matplotlib",
+        "pyyaml",
+        "psutil",
     ],
     extras_require={
         "sim": ["trimesh", "embreex"],

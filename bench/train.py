@@ -55,7 +55,7 @@ def main() -> None:
         for reduction, mining in (("max", "cached"), ("max", "exact"), ("mean", "none")):
             tps = measure(name, args.bandwidth, args.steps, reduction, mining)
             label = f"{reduction}, mining {mining}"
-            print(f"{name:13s} {label:27s} {tps:6.2f} tuples/s  ({22 * tps:6.1f} panoramas/s)")
+            print(f"{name:13s} {label:22s} {tps:6.2f} tuples/s")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak resident memory: {peak:.0f} MiB")
 

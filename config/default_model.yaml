@@ -28,15 +28,15 @@ data:
 tuples: {positive_radius: 8.0, negative_radius: 16.0, num_positives: 2, num_negatives: 18}
 augment: {roll: true, reproject_probability: 0.15, max_translation: 1.0}
 # From step 700 on: re-project half of the tuple members, from origins moved by up to +-3 m. Added during the
-# first run, once its held-out checks showed translation (not yaw) as the weakness: queries turned by any yaw
-# kept Recall@1 at 100% while +-2 m shifts cost 30 points. Step-based, so a fresh run reproduces it.
+# first run, once its held-out checks showed translation as a weakness: queries turned by 90 or 180 deg kept
+# Recall@1 at 100% while +-2 m shifts cost 30 points. Step-based, so a fresh run reproduces it.
 augment_schedule:
   - {step: 700, reproject_probability: 0.5, max_translation: 3.0}
 
 # Adam at 1e-3 (the paper: 1e-4, for days on a GPU): chosen for this CPU budget (about an hour per model);
-# a 5-minute trial at 1e-3 lifted held-out revisit Recall@1 from 0.79 to 0.97 within 250 tuples.
+# a 5-minute trial at 1e-3 lifted the monitor drive's revisit Recall@1 from 0.79 to 0.97 within 250 tuples.
 # StepLR halves it every 300 steps. "max" (paper) loss with cached hard mining: 5 of 22 panoramas per
-# tuple are forwarded (see spherevlad_ros/training/trainer.py), 3-4x the tuples per second of "mean".
+# tuple are forwarded (spherevlad_ros/training/trainer.py), 5x the tuples/s of "mean" (bench/train.py).
 train:
   lr: 1.0e-3
   lr_step: 300

@@ -159,6 +159,7 @@ def export_model(
     try:
         with _quiet_jit():
             torch.jit.save(scripted, tmp, _extra_files={METADATA_FILE: payload})
+        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; a model file is meant to be read by others
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -8,7 +8,7 @@ official code's loss does. The batch dimension is always averaged.
 
 The default is "max": it is the formula of the paper, and it only sends gradient through the hardest positive
 and negatives, which lets the trainer back-propagate through 5 of the 22 panoramas of a tuple (see
-`hardest_indices`), a 3-4x saving on CPU.
+`hardest_indices`): 1.5x (exact) to 5x (cached mining) the tuples per second on CPU, see bench/train.py.
 """
 
 from __future__ import annotations

@@ -60,9 +60,9 @@ class TrainConfig:
     reduction: str = "max"
     mining: str = "exact"
     """How the "max" loss finds the hardest members: "exact" forwards all 22 without gradient, then the 5 that set
-    the loss with gradient (the same loss and gradient as "none", 1.6x cheaper); "cached" picks them from a
+    the loss with gradient (the same loss and gradient as "none", about 1.5x cheaper); "cached" picks them from a
     descriptor cache of every submap (refreshed every `cache_refresh` steps, updated by each step's fresh
-    descriptors) and forwards only those 5 (3-4x cheaper than "none", stale by up to `cache_refresh` steps,
+    descriptors) and forwards only those 5 (about 5x cheaper than "none", stale by up to `cache_refresh` steps,
     like PointNetVLAD's cached hard-negative mining); "none" forwards and back-propagates all 22 (required by
     "mean")."""
     cache_refresh: int = 200
