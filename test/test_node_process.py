@@ -16,7 +16,7 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from test_node_support import Recorder, wait_until  # noqa: E402
+from test_node_support import Recorder, process_tester, wait_until  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -118,15 +118,8 @@ def test_node_process_takes_params_files_receives_large_clouds_and_stops_cleanly
     ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_env())
     out = _Output(proc)
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    tester = rclpy.create_node("process_tester", context=context)
-    diags = Recorder(tester, DiagnosticArray, "/diagnostics")
-    executor = rclpy.executors.SingleThreadedExecutor(context=context)
-    executor.add_node(tester)
-    spin = threading.Thread(target=executor.spin, daemon=True)
-    spin.start()
-    try:
+    with process_tester("process_tester", proc) as tester:
+        diags = Recorder(tester, DiagnosticArray, "/diagnostics")
         assert wait_until(lambda: "ready: listening on /points" in out.text or proc.poll() is not None, 90.0)
         assert proc.poll() is None, out.text
         assert "odometry.min_range = 2.5" in out.text  # the sensor profile overrode the default (logged)
@@ -153,10 +146,3 @@ def test_node_process_takes_params_files_receives_large_clouds_and_stops_cleanly
         assert "autosaved the database" in out.text
         assert (db / "meta.json").exists()
         assert "Traceback" not in out.text
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        executor.shutdown()
-        tester.destroy_node()
-        rclpy.try_shutdown(context=context)

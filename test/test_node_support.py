@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -20,7 +21,7 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
@@ -153,6 +154,26 @@ def ros_harness(
         for n in (node, tester):
             if n is not None:
                 n.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+@contextlib.contextmanager
+def process_tester(name: str, proc: subprocess.Popen) -> Iterator[Any]:
+    """A tester node spinning in its own context beside a node process; the process is killed if still running."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    tester = rclpy.create_node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(tester)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    try:
+        yield tester
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        executor.shutdown()
+        tester.destroy_node()
         rclpy.try_shutdown(context=context)
 
 

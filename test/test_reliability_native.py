@@ -19,7 +19,7 @@ rclpy = pytest.importorskip("rclpy")
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
-from test_node_support import FAST_PIPELINE, Recorder, frame_cloud, sim_drive, wait_until  # noqa: E402
+from test_node_support import FAST_PIPELINE, Recorder, frame_cloud, process_tester, sim_drive, wait_until  # noqa: E402
 
 from spherevlad_ros.pointcloud import make_cloud  # noqa: E402
 
@@ -55,14 +55,7 @@ def test_inputs_that_abort_kiss_icp_do_not_kill_the_node_process(tmp_path):
     output: list[str] = []
     reader = threading.Thread(target=lambda: output.extend(proc.stdout), daemon=True)
     reader.start()
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    tester = rclpy.create_node("abort_tester", context=context)
-    executor = rclpy.executors.SingleThreadedExecutor(context=context)
-    executor.add_node(tester)
-    spin = threading.Thread(target=executor.spin, daemon=True)
-    spin.start()
-    try:
+    with process_tester("abort_tester", proc) as tester:
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import PointCloud2
 
@@ -99,10 +92,3 @@ def test_inputs_that_abort_kiss_icp_do_not_kill_the_node_process(tmp_path):
         assert warned, values()  # each pattern was noticed (deskew off for that frame) and counted
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=60) == 0, "".join(output)[-3000:]
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        executor.shutdown()
-        tester.destroy_node()
-        rclpy.try_shutdown(context=context)
