@@ -42,6 +42,12 @@ def test_overload_is_counted_bounded_and_recovered_from():
         def publish(frame):
             h.publish(frame_cloud(frame), reliable=False)
 
+        def settled() -> bool:
+            """Nothing arrived for a second and nothing waits: clouds can sit in the middleware's queue a while."""
+            before = node.stats()["messages_in"]
+            time.sleep(1.0)
+            return node.stats()["messages_in"] == before and len(node._intake) == 0
+
         # 5x real time: the sweeps' own spacing in time, divided by five.
         t0 = time.monotonic()
         for frame in frames[:30]:
@@ -54,7 +60,7 @@ def test_overload_is_counted_bounded_and_recovered_from():
         for burst in (frames[30:45], frames[45:60]):
             for frame in burst:
                 publish(frame)
-            wait_until(lambda: len(node._intake) == 0 and node.pipeline.stats()["queue_depth"] == 0, 120.0)
+            assert wait_until(settled, 120.0)
             node.pipeline.wait_idle(60.0)
             rss.append(_rss_mb())
         stats = node.stats()
@@ -78,13 +84,21 @@ def test_overload_is_counted_bounded_and_recovered_from():
         )
 
         # Recovery: at a pace the node can follow, every cloud is processed again, none dropped.
+        assert wait_until(settled, 60.0)
+        node.pipeline.wait_idle(60.0)
         dropped = node._intake.dropped
+
+        # Odometry of the bursts may still be on its way, so each cloud's own odometry is found by its stamp.
+        def odometry_of(stamp: float) -> bool:
+            with odom._lock:
+                stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in odom.messages]
+            return any(abs(s - stamp) < 1e-6 for s in stamps)
+
         for frame in frames[60:]:
-            n = len(odom)
             processed = node.scans_processed
             publish(frame)
             assert wait_until(lambda p=processed: node.scans_processed == p + 1, 60.0), node.stats()
-            assert wait_until(lambda n=n: len(odom) == n + 1, 10.0)
+            assert wait_until(lambda s=frame.stamp: odometry_of(s), 10.0), frame.stamp
         assert node._intake.dropped == dropped
         assert len(node._intake) == 0 and node._thread.is_alive()
         level = diags.last().status[0].level
