@@ -6,6 +6,9 @@ latency, encode time, database search time at 10k and 1M entries (exact numpy, f
 resident memory.
 
     .venv/bin/python bench/pipeline.py [--seconds 30] [--sensor hdl64] [--db-sizes 10000,1000000] [--backend ...]
+
+The pipeline runs with the sensor's profile, config/<sensor>.yaml (as a robot with that sensor would), unless
+--params names another file (or "none" for the built-in defaults).
 """
 
 from __future__ import annotations
@@ -158,6 +161,7 @@ def main() -> int:
     parser.add_argument("--backend", default="spherevlad++")
     parser.add_argument("--rate", type=float, default=1.0, help="real-time factor (default 1)")
     parser.add_argument("--db-sizes", default="10000,1000000")
+    parser.add_argument("--params", default=None, help="pipeline params file (default config/<sensor>.yaml)")
     parser.add_argument("--skip-replay", action="store_true")
     args = parser.parse_args()
 
@@ -173,7 +177,18 @@ def main() -> int:
         frames = drive.frames
         pts = np.mean([len(f.points) for f in frames])
         print(f"simulated {len(frames)} {args.sensor} scans ({pts:.0f} points each) in {time.perf_counter() - t:.0f} s")
-        off = offline_replay(frames, PipelineConfig.from_dict({"descriptor.backend": args.backend}))
+        params = args.params or str(Path(__file__).resolve().parent.parent / "config" / f"{args.sensor}.yaml")
+
+        def make_config() -> PipelineConfig:
+            overrides = {"descriptor.backend": args.backend}
+            if params == "none" or not Path(params).exists():
+                return PipelineConfig.from_dict(overrides)
+            return PipelineConfig.from_file(params, overrides)
+
+        config = make_config()
+        source = params if Path(params).exists() else "built-in defaults"
+        print(f"pipeline parameters: {source}; odometry {config.odometry}")
+        off = offline_replay(frames, make_config())
         cb, st = off["callback_ms"], off["stats"]
         print("offline (as fast as possible, blocking queue): per stage")
         print(f"  callback (odometry + submaps) median {np.median(cb):.1f} ms, p99 {np.percentile(cb, 99):.1f} ms")
@@ -182,8 +197,7 @@ def main() -> int:
             f"max {st['worker_ms_max']} ms; encode mean {st['encode_ms_mean']} ms; {st['submaps']} submaps, "
             f"{st['candidates']} candidates"
         )
-        config = PipelineConfig.from_dict({"descriptor.backend": args.backend})
-        res = realtime_replay(frames, config, args.rate)
+        res = realtime_replay(frames, make_config(), args.rate)
         cb = np.array(res["callback_ms"])
         lat = np.array(res["latency_ms"])
         st = res["stats"]

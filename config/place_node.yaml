@@ -22,6 +22,9 @@
       max_time_span: 1.0
       # KISS-ICP registration threads; 0 = automatic. [range 0 .. 256]
       max_threads: 0
+      # Clouds with more points are thinned by a uniform stride before odometry and submaps; 0 = never (halves the
+      # cost of a 120k-point sweep, same drift). [range 0 .. 100000000]
+      max_points: 60000
     submap:
       # A new submap every this many metres of travelled distance. [range 0.1 .. 1000]
       spacing: 3.0

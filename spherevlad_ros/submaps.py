@@ -188,6 +188,27 @@ class Submap:
 
 
 @dataclass
+class PendingSubmap:
+    """A completed submap whose scans are not merged yet (`SubmapBuilder(deferred=True)`).
+
+    Merging 40 scans costs tens of milliseconds; deferring it lets a live pipeline do it on its worker thread
+    instead of the scan callback. `build()` gives exactly the submap the builder would have returned.
+    """
+
+    id: int
+    stamp: float
+    pose: np.ndarray
+    scan_stamps: np.ndarray
+    distance: float
+    scans: list[tuple[np.ndarray, np.ndarray]]
+    config: SubmapConfig
+
+    def build(self) -> Submap:
+        points = accumulate(self.scans, self.pose, self.config)
+        return Submap(self.id, self.stamp, self.pose, points, self.scan_stamps, self.distance)
+
+
+@dataclass
 class _Scan:
     stamp: float
     distance: float
@@ -211,8 +232,10 @@ class SubmapBuilder:
     beyond it (or at `flush`), and holds the kept scans within +-window/2 of travelled distance.
     """
 
-    def __init__(self, config: SubmapConfig | None = None) -> None:
+    def __init__(self, config: SubmapConfig | None = None, deferred: bool = False) -> None:
         self.config = config or SubmapConfig()
+        self.deferred = bool(deferred)
+        """Return `PendingSubmap`s (merged later by their `build()`) instead of `Submap`s."""
         self.reset()
 
     def reset(self) -> None:
@@ -236,8 +259,9 @@ class SubmapBuilder:
         """Scans held in memory now (bounded; see the module docstring)."""
         return len(self._scans)
 
-    def add(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, stamp: float) -> list[Submap]:
-        """Add one scan (sensor-frame points, its pose, its stamp); returns the submaps it completes.
+    def add(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, stamp: float) -> list[Any]:
+        """Add one scan (sensor-frame points, its pose, its stamp); returns the submaps it completes
+        (`PendingSubmap`s when the builder is deferred).
 
         Non-finite points are dropped. Raises PointCloudError on a malformed array and ValueError on a
         non-finite pose or stamp.
@@ -275,7 +299,7 @@ class SubmapBuilder:
         self._prune()
         return done
 
-    def flush(self) -> list[Submap]:
+    def flush(self) -> list[Any]:
         """Complete every pending key pose with the scans available (end of a drive or a bag)."""
         done = [self._build(key) for key in self._pending]
         self._pending.clear()
@@ -297,7 +321,7 @@ class SubmapBuilder:
         while len(self._scans) > 1 and self._scans[0].distance < lower:
             self._scans.popleft()
 
-    def _build(self, key: _Key) -> Submap:
+    def _build(self, key: _Key) -> Submap | PendingSubmap:
         half = self.config.window / 2.0
         scans = [s for s in self._scans if abs(s.distance - key.distance) <= half + 1e-9]
         if len(scans) > self.config.max_scans:
@@ -306,15 +330,16 @@ class SubmapBuilder:
             key_index = min(range(len(scans)), key=lambda i: abs(scans[i].distance - key.distance))
             keep.add(key_index)
             scans = [scans[i] for i in sorted(keep)]
-        points = accumulate([(s.points, s.pose) for s in scans], key.pose, self.config)
-        return Submap(
+        pending = PendingSubmap(
             id=key.id,
             stamp=key.stamp,
             pose=key.pose,
-            points=np.ascontiguousarray(points, dtype=np.float32),
             scan_stamps=np.array([s.stamp for s in scans], dtype=np.float64),
             distance=key.distance,
+            scans=[(s.points, s.pose) for s in scans],
+            config=self.config,
         )
+        return pending if self.deferred else pending.build()
 
 
 def _frame_tuple(frame: Any) -> tuple[float, np.ndarray, np.ndarray]:

@@ -205,3 +205,20 @@ def test_guard_uses_good_times_for_deskew():
         pose, warning = odo.register(pts, np.linspace(0.0, 0.1, len(pts)))
         assert warning is None and pose is not None
     assert odo.frames == 4 and not odo.warnings
+
+
+def test_dense_clouds_are_thinned_before_registration_with_their_times():
+    world = synthetic_world(2)
+    thin = GuardedOdometry(OdometryConfig(max_range=60.0, voxel_size=0.5, max_points=1000))
+    full = GuardedOdometry(OdometryConfig(max_range=60.0, voxel_size=0.5, max_points=0))
+    for i in range(6):
+        pts = scan_at(world, 0.6 * i)
+        assert len(pts) > 2500
+        times = np.linspace(0.0, 0.1, len(pts))
+        a, b = thin.register_full(pts, times), full.register_full(pts, times)
+        assert a.warning is None and b.warning is None
+        assert len(a.points) <= 1000 < len(b.points)
+    np.testing.assert_allclose(thin.pose[:3, 3], full.pose[:3, 3], atol=0.2)
+    # A times array of the wrong length is still reported as such, not hidden by the thinning.
+    pts = scan_at(world, 4.0)
+    assert thin.register_full(pts, np.zeros(len(pts) - 1)).warning == "times_length_mismatch"

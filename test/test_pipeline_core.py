@@ -12,7 +12,7 @@ from test_pipeline_support import loop_drive
 from spherevlad_ros.pipeline.config import PipelineConfig, VerificationConfig
 from spherevlad_ros.pipeline.pipeline import PlaceRecognitionPipeline, Scan
 from spherevlad_ros.pipeline.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
-from spherevlad_ros.pipeline.verification import panorama_yaws, prepare_cloud, verify, yaw_matrix
+from spherevlad_ros.pipeline.verification import bev_translation, panorama_yaws, prepare_cloud, verify, yaw_matrix
 
 
 class TinyDescriptor:
@@ -45,6 +45,19 @@ class TinyDescriptor:
 @pytest.fixture(scope="module")
 def frames():
     return loop_drive(laps=0.35, step=1.5, density=0.08)
+
+
+def test_config_from_a_node_params_file_keeps_the_pipeline_sections(tmp_path):
+    from pathlib import Path
+
+    hdl64 = PipelineConfig.from_file(Path(__file__).parent.parent / "config" / "hdl64.yaml")
+    assert (hdl64.odometry.max_range, hdl64.odometry.voxel_size, hdl64.submap.max_scans) == (80.0, 1.5, 40)
+    params = tmp_path / "p.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    input: {queue_size: 3}\n    matching: {top_k: 7}\n")
+    assert PipelineConfig.from_file(params, {"matching.max_distance": "0.5"}).matching.top_k == 7
+    (tmp_path / "bad.yaml").write_text("matching: {top_kk: 1}\n")
+    with pytest.raises(ValueError, match="top_kk"):
+        PipelineConfig.from_file(tmp_path / "bad.yaml")
 
 
 def test_config_from_nested_and_flat_dicts():
@@ -153,6 +166,21 @@ def test_verification_recovers_a_known_transform_and_rejects_another_place(frame
     other = loop_drive(laps=0.05, step=1.5, density=0.08, seed=7)[0].points
     rejected = verify(prepare_cloud(other), a, [0.0, np.pi / 2, np.pi], VerificationConfig(yaw_candidates=3))
     assert not rejected.accepted and rejected.reason
+
+
+def test_verification_finds_a_loop_offset_metres_along_the_street(frames):
+    """ICP alone slides along a street; the bird's-eye correlation starts it within a cell of the answer."""
+    a = prepare_cloud(frames[0].points)
+    T = yaw_matrix(-0.3)
+    T[:3, 3] = [6.5, -3.0, 0.1]
+    Ti = np.linalg.inv(T)
+    q = (a @ Ti[:3, :3].T + Ti[:3, 3]).astype(np.float32)
+    shift, score = bev_translation(q, a, -0.3)
+    np.testing.assert_allclose(shift, T[:2, 3], atol=0.75)
+    assert score > 0.5
+    result = verify(q, a, [-0.3], VerificationConfig())
+    assert result.accepted, result.reason
+    np.testing.assert_allclose(result.relative_pose, T, atol=0.1)
 
 
 def test_verification_degenerate_inputs():

@@ -117,6 +117,26 @@ def test_incremental_equals_offline_and_flush_completes_pending():
     assert builder.flush() == []
 
 
+def test_deferred_builder_gives_the_same_submaps_when_built():
+    """The pipeline defers merging to its worker thread; what it builds there is what the builder would return."""
+    _, frames = straight_drive(n=30, step=0.7)
+    config = SubmapConfig(spacing=3.0, window=8.0, radius=20.0, voxel_size=0.5)
+    eager, deferred = SubmapBuilder(config), SubmapBuilder(config, deferred=True)
+    a: list[Submap] = []
+    b: list = []
+    for stamp, points, T in frames:
+        a.extend(eager.add(points, T, stamp))
+        b.extend(deferred.add(points, T, stamp))
+    a.extend(eager.flush())
+    b.extend(deferred.flush())
+    assert len(a) == len(b) > 3
+    for x, pending in zip(a, b, strict=True):
+        y = pending.build()
+        assert (x.id, x.stamp, x.distance) == (y.id, y.stamp, y.distance)
+        np.testing.assert_array_equal(x.points, y.points)
+        np.testing.assert_array_equal(x.scan_stamps, y.scan_stamps)
+
+
 def test_submap_completes_half_window_after_key():
     _, frames = straight_drive(n=30, step=1.0)
     builder = SubmapBuilder(SubmapConfig(spacing=5.0, window=10.0, radius=20.0))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
@@ -23,7 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--localisation", action="store_true", help="match against --database without adding to it")
     p.add_argument("--out", type=Path, default=Path("replay_out"), help="output directory (default replay_out)")
     p.add_argument("--rate", type=float, default=None, help="real-time factor (default: as fast as possible)")
-    p.add_argument("--config", type=Path, default=None, help="pipeline parameters, YAML or JSON (nested or dotted)")
+    p.add_argument("--config", type=Path, default=None, help="pipeline parameters (YAML/JSON, or a node params file)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one parameter")
     p.add_argument("--gt-radius", type=float, default=8.0, help="metres within which a closure counts as correct")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -31,24 +30,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def load_config(path: Path | None, overrides: list[str]):
-    """PipelineConfig from an optional YAML/JSON file plus KEY=VALUE overrides."""
+    """PipelineConfig from an optional YAML/JSON file (or a node params file) plus KEY=VALUE overrides."""
     from spherevlad_ros.pipeline.config import PipelineConfig
 
     data: dict = {}
-    if path is not None:
-        text = path.read_text()
-        if path.suffix in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text) or {}
-        else:
-            data = json.loads(text)
     for item in overrides:
         key, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
         data[key.strip()] = value.strip()
-    return PipelineConfig.from_dict(data)
+    return PipelineConfig.from_file(path, data) if path is not None else PipelineConfig.from_dict(data)
 
 
 def run(args: argparse.Namespace) -> int:

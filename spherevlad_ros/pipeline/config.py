@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from spherevlad_ros.submaps import SubmapConfig
@@ -27,6 +29,12 @@ class OdometryConfig:
     """Per-point times spreading over more seconds than this are implausible: deskew off for that frame."""
     max_threads: int = 0
     """KISS-ICP registration threads, 0 = automatic."""
+    max_points: int = 60000
+    """Clouds with more points are thinned by a uniform stride before registration; 0 = never.
+
+    Deskewing and voxelising cost grows with the raw point count while KISS-ICP registers ~1-2k voxel points
+    either way: a 120k-point HDL-64 sweep thinned to 60k costs half as much with the same drift (bench/pipeline.py).
+    """
 
     @property
     def voxel_size_or_auto(self) -> float:
@@ -122,12 +130,37 @@ class PipelineConfig:
         config.validate()
         return config
 
+    @classmethod
+    def from_file(cls, path: str | Path, overrides: dict[str, Any] | None = None) -> PipelineConfig:
+        """Read YAML or JSON (nested or dotted keys), also a ROS 2 params file of the node.
+
+        A params file (`<node>: ros__parameters: ...`, e.g. config/hdl64.yaml) is unwrapped and its node-only
+        sections (input, frames, database, ...) are ignored, so the offline tools run with a sensor profile.
+        """
+        path = Path(path)
+        text = path.read_text()
+        if path.suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text) or {}
+        else:
+            data = json.loads(text)
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a mapping of parameters, got {type(data).__name__}")
+        params = [v["ros__parameters"] for v in data.values() if isinstance(v, dict) and "ros__parameters" in v]
+        if params:
+            data = {}
+            for block in params:
+                data.update({k: v for k, v in _flatten(block).items() if k.partition(".")[0] in _SECTIONS})
+        return cls.from_dict({**_flatten(data), **(overrides or {})})
+
     def validate(self) -> None:
         """Raise ValueError naming the first parameter that is out of range."""
         checks = [
             (self.odometry.max_range > self.odometry.min_range >= 0, "odometry.max_range must exceed min_range >= 0"),
             (self.odometry.voxel_size is None or self.odometry.voxel_size > 0, "odometry.voxel_size must be > 0"),
             (self.odometry.min_points >= 1, "odometry.min_points must be >= 1"),
+            (self.odometry.max_points >= 0, "odometry.max_points must be >= 0 (0 = no thinning)"),
             (self.submap.spacing > 0, "submap.spacing must be > 0"),
             (self.matching.top_k >= 1, "matching.top_k must be >= 1"),
             (self.matching.max_distance > 0, "matching.max_distance must be > 0"),

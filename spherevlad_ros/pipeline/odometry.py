@@ -98,7 +98,9 @@ class GuardedOdometry:
             return self._skip("points_invalid", empty)
         if pts.ndim != 2 or pts.shape[1] < 3 or not np.issubdtype(pts.dtype, np.number):
             return self._skip("points_invalid", empty)
-        pts = pts[:, :3].astype(np.float64, copy=False)
+        n = len(pts)
+        stride = -(-n // self.config.max_points) if self.config.max_points and n > self.config.max_points else 1
+        pts = np.ascontiguousarray(pts[::stride, :3], dtype=np.float64)
         t = None
         if times is not None:
             try:
@@ -106,17 +108,21 @@ class GuardedOdometry:
             except (TypeError, ValueError):
                 t = None
                 warning = "times_invalid"
-        keep = np.all(np.isfinite(pts), axis=1) & np.all(np.abs(pts) < _MAX_ABS_COORD, axis=1)
+            if t is not None and stride > 1 and t.shape == (n,):
+                t = t[::stride]  # a mismatched length is left for _times_problem to report
+        # One pass per column instead of (N, 3) reductions: NaN fails the comparison, so this also drops NaN/Inf.
+        a = np.abs(pts)
+        keep = np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2]) < _MAX_ABS_COORD
         if not keep.all():
             warning = warning or "points_nonfinite"
             if t is not None and t.shape == (len(pts),):
                 t = t[keep]
-            pts = pts[keep]
-        rng = np.linalg.norm(pts, axis=1)
-        in_range = (rng <= self.config.max_range) & (rng >= self.config.min_range)
-        if int(in_range.sum()) < self.config.min_points:
+            pts = np.ascontiguousarray(pts[keep])
+        r2 = np.einsum("ij,ij->i", pts, pts)
+        in_range = (r2 <= self.config.max_range**2) & (r2 >= self.config.min_range**2)
+        if int(np.count_nonzero(in_range)) < self.config.min_points:
             return self._skip("too_few_points", pts.astype(np.float32))
-        if np.ptp(pts[in_range], axis=0).max() < self.config.voxel_size_or_auto:
+        if not self._spans(pts[in_range], self.config.voxel_size_or_auto):
             return self._skip("degenerate_points", pts.astype(np.float32))
 
         deskew = self.config.deskew and t is not None
@@ -125,7 +131,13 @@ class GuardedOdometry:
             if problem is not None:
                 warning = warning or problem
                 deskew = False
-        return self._register_checked(np.ascontiguousarray(pts), t if deskew else None, warning)
+        return self._register_checked(pts, t if deskew else None, warning)
+
+    @staticmethod
+    def _spans(points: np.ndarray, extent: float) -> bool:
+        """Whether the points spread over at least `extent` along x, y or z (a sample decides when it does)."""
+        sample = points[:: max(1, len(points) // 2048)]
+        return bool(np.ptp(sample, axis=0).max() >= extent or np.ptp(points, axis=0).max() >= extent)
 
     def _skip(self, kind: str, points: np.ndarray) -> OdometryResult:
         self.warnings[kind] += 1

@@ -28,7 +28,7 @@ from spherevlad_ros.pipeline.database import DatabaseEntry, DescriptorDatabase
 from spherevlad_ros.pipeline.matching import find_matches
 from spherevlad_ros.pipeline.odometry import GuardedOdometry
 from spherevlad_ros.pipeline.verification import VerificationResult, panorama_yaws, prepare_cloud, verify, yaw_matrix
-from spherevlad_ros.submaps import Submap, SubmapBuilder
+from spherevlad_ros.submaps import PendingSubmap, Submap, SubmapBuilder
 
 
 @dataclass
@@ -87,7 +87,7 @@ class ScanResult:
 
 @dataclass
 class _Job:
-    submap: Submap
+    submap: PendingSubmap
     generation: int
     enqueued: float
 
@@ -124,7 +124,7 @@ class PlaceRecognitionPipeline:
         self._worker_ms: list[float] = []  # dequeue -> done per submap: the latency when nothing waits
         self._latency_ms: list[float] = []
         self.odometry = GuardedOdometry(self.config.odometry)
-        self.builder = SubmapBuilder(self.config.submap)
+        self.builder = SubmapBuilder(self.config.submap, deferred=True)  # merged on the worker thread
         self._new_session()
         self._worker = threading.Thread(target=self._run, name="spherevlad-worker", daemon=True)
         self._worker.start()
@@ -210,7 +210,7 @@ class PlaceRecognitionPipeline:
         with self._scan_lock:
             return [self._enqueue(s) for s in self.builder.flush()]
 
-    def _enqueue(self, submap: Submap) -> int:
+    def _enqueue(self, submap: PendingSubmap) -> int:
         submap = dataclasses.replace(submap, id=self._id_offset + submap.id)
         with self._lock:
             self._submaps.append((submap.id, submap.stamp, submap.pose.copy()))
@@ -260,7 +260,7 @@ class PlaceRecognitionPipeline:
                     self._cv.notify_all()
 
     def _handle(self, job: _Job) -> None:
-        submap = job.submap
+        submap = job.submap.build()
         t0 = time.perf_counter()
         desc = np.asarray(self.descriptor.compute(submap.points), dtype=np.float32).reshape(-1)
         encode_ms = (time.perf_counter() - t0) * 1000.0

@@ -93,7 +93,7 @@ def icp(
             break
         step = align_rigid(moved[inliers], target[idx[inliers]])
         T = step @ T
-        if it >= len(radii) and np.linalg.norm(step[:3, 3]) < 1e-4 and abs(step[0, 1]) < 1e-5:
+        if it >= len(radii) and np.linalg.norm(step[:3, 3]) < 1e-3 and abs(step[0, 1]) < 1e-4:
             break
     moved = source @ T[:3, :3].T + T[:3, 3]
     dist, _ = target_tree.query(moved, distance_upper_bound=max_correspondence, workers=1)
@@ -119,6 +119,34 @@ def icp_covariance(source: np.ndarray, T: np.ndarray, inliers: np.ndarray, rmse:
     sigma2 = max(rmse, 0.02) ** 2
     cov = sigma2 * np.linalg.pinv(H)
     return 0.5 * (cov + cov.T)
+
+
+def bev_translation(
+    query: np.ndarray, match: np.ndarray, yaw: float, cell: float = 0.5, extent: float = 40.0
+) -> tuple[np.ndarray, float]:
+    """Translation (x, y) that best overlays the query's bird's-eye occupancy, turned by `yaw`, on the match's.
+
+    ICP from a zero translation slides along a street rather than across a few metres of it; the FFT
+    cross-correlation of two occupancy images scores every shift at once (about 2 ms), so ICP starts near
+    the answer (1 m cells: ICP's first radius is 4 m). Returns the shift and its score (overlapping cells / the
+    smaller image's cells).
+    """
+    n = round(2.0 * extent / cell)
+    R = yaw_matrix(yaw)[:2, :2]
+
+    def image(points: np.ndarray) -> np.ndarray:
+        ij = np.floor((points[:, :2] + extent) / cell).astype(np.int64)
+        ij = ij[np.all((ij >= 0) & (ij < n), axis=1)]
+        img = np.zeros((2 * n, 2 * n))  # zero-padded: the correlation does not wrap around
+        img[ij[:, 0], ij[:, 1]] = 1.0
+        return img
+
+    q = image(query[:, :2] @ R.T)
+    m = image(match)
+    corr = np.fft.irfft2(np.conj(np.fft.rfft2(q)) * np.fft.rfft2(m), s=q.shape)
+    i, j = np.unravel_index(int(np.argmax(corr)), corr.shape)
+    shift = np.array([i if i < n else i - 2 * n, j if j < n else j - 2 * n], dtype=np.float64) * cell
+    return shift, float(corr[i, j] / max(1.0, min(q.sum(), m.sum())))
 
 
 def structure_mask(points: np.ndarray, clearance: float) -> np.ndarray:
@@ -162,8 +190,17 @@ def verify(
     tree = cKDTree(dst)
     best: VerificationResult | None = None
     best_inliers = np.zeros(len(src), bool)
+    dst_structure = dst[structure_mask(dst, cfg.ground_clearance)]
+    hypotheses = []
     for yaw in list(yaws)[: max(1, cfg.yaw_candidates)] or [0.0]:
-        T, _, rmse, inliers = icp(src, tree, dst, yaw_matrix(float(yaw)), cfg.icp_max_iter, cfg.max_correspondence)
+        initial = yaw_matrix(float(yaw))
+        initial[:2, 3], score = bev_translation(src[structure], dst_structure, float(yaw))
+        hypotheses.append((score, float(yaw), initial))
+    # Best overlay first; the first hypothesis that passes the gate ends the search (one ICP for most loops).
+    for _, yaw, initial in sorted(hypotheses, key=lambda h: -h[0]):
+        if best is not None and best.fitness >= cfg.min_fitness and best.rmse <= cfg.max_icp_rmse:
+            break
+        T, _, rmse, inliers = icp(src, tree, dst, initial, cfg.icp_max_iter, cfg.max_correspondence)
         if not np.all(np.isfinite(T)):
             continue
         fitness = float(inliers[structure].mean())
