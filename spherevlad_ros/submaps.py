@@ -177,6 +177,8 @@ class Submap:
     points: np.ndarray
     scan_stamps: np.ndarray
     distance: float
+    pose_stamp: float | None = None
+    """When `pose` holds, if not the stamp (a deskewed sweep's pose is that of its last point)."""
 
     @property
     def position(self) -> np.ndarray:
@@ -202,10 +204,11 @@ class PendingSubmap:
     distance: float
     scans: list[tuple[np.ndarray, np.ndarray]]
     config: SubmapConfig
+    pose_stamp: float | None = None
 
     def build(self) -> Submap:
         points = accumulate(self.scans, self.pose, self.config)
-        return Submap(self.id, self.stamp, self.pose, points, self.scan_stamps, self.distance)
+        return Submap(self.id, self.stamp, self.pose, points, self.scan_stamps, self.distance, self.pose_stamp)
 
 
 @dataclass
@@ -222,6 +225,7 @@ class _Key:
     stamp: float
     distance: float
     pose: np.ndarray  # gravity aligned T_world_submap
+    pose_stamp: float | None = None
 
 
 class SubmapBuilder:
@@ -259,7 +263,9 @@ class SubmapBuilder:
         """Scans held in memory now (bounded; see the module docstring)."""
         return len(self._scans)
 
-    def add(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, stamp: float) -> list[Any]:
+    def add(
+        self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, stamp: float, pose_stamp: float | None = None
+    ) -> list[Any]:
         """Add one scan (sensor-frame points, its pose, its stamp); returns the submaps it completes
         (`PendingSubmap`s when the builder is deferred).
 
@@ -285,7 +291,7 @@ class SubmapBuilder:
 
         is_key = d >= self._next_key_distance
         if is_key:
-            self._pending.append(_Key(self._next_id, stamp, d, gravity_aligned(T)))
+            self._pending.append(_Key(self._next_id, stamp, d, gravity_aligned(T), pose_stamp))
             self._next_id += 1
             self._next_key_distance = d + self.config.spacing
         if is_key or d - self._last_kept_distance >= self.config.min_step:
@@ -338,6 +344,7 @@ class SubmapBuilder:
             distance=key.distance,
             scans=[(s.points, s.pose) for s in scans],
             config=self.config,
+            pose_stamp=key.pose_stamp,
         )
         return pending if self.deferred else pending.build()
 

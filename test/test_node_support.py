@@ -209,6 +209,7 @@ class FakeResult:
     accepted: bool
     warning: str | None
     new_submap_ids: list[int]
+    pose_stamp: float | None = None
 
 
 class FakePipeline:

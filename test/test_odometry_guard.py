@@ -202,9 +202,11 @@ def test_guard_uses_good_times_for_deskew():
     odo = GuardedOdometry(OdometryConfig(max_range=60.0, voxel_size=0.5))
     for i in range(4):
         pts = scan_at(world, 0.5 * i)
-        pose, warning = odo.register(pts, np.linspace(0.0, 0.1, len(pts)))
-        assert warning is None and pose is not None
-    assert odo.frames == 4 and not odo.warnings
+        result = odo.register_full(pts, np.linspace(0.0, 0.1, len(pts)))
+        assert result.warning is None and result.pose is not None
+        assert result.time_offset == pytest.approx(0.1)  # KISS-ICP deskews to the last point's time
+    assert odo.register_full(scan_at(world, 2.5), None).time_offset == 0.0
+    assert odo.frames == 5 and not odo.warnings
 
 
 def test_dense_clouds_are_thinned_before_registration_with_their_times():

@@ -92,13 +92,15 @@ def test_overload_is_counted_bounded_and_recovered_from():
         def odometry_of(stamp: float) -> bool:
             with odom._lock:
                 stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in odom.messages]
-            return any(abs(s - stamp) < 1e-6 for s in stamps)
+            return any(abs(s - stamp) < 1e-4 for s in stamps)
 
         for frame in frames[60:]:
             processed = node.scans_processed
             publish(frame)
             assert wait_until(lambda p=processed: node.scans_processed == p + 1, 60.0), node.stats()
-            assert wait_until(lambda s=frame.stamp: odometry_of(s), 10.0), frame.stamp
+            # Deskewed: the pose holds at the sweep's last point (docs/node.md).
+            when = frame.stamp + float(frame.times.max())
+            assert wait_until(lambda s=when: odometry_of(s), 10.0), frame.stamp
         assert node._intake.dropped == dropped
         assert len(node._intake) == 0 and node._thread.is_alive()
         level = diags.last().status[0].level

@@ -65,6 +65,10 @@ def test_replay_reports_precision_recall_and_writes_files(results):
     assert len(rows) == len(res.candidates) + 1 and rows[0].startswith("query_id,match_id,query_stamp")
     records = json.loads((out / "closures.json").read_text())
     assert all(r["correct"] for r in records)
+    # Every closure also carries a right relative pose (checked against the ground truth's submap frames).
+    assert ev["constraints_ok"] == len(res.candidates), [
+        (r["translation_error_m"], r["yaw_error_deg"]) for r in records
+    ]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["evaluation"]["precision"] == 1.0
     assert (out / "trajectory.png").read_bytes()[:4] == b"\x89PNG"

@@ -91,6 +91,12 @@ def print_summary(result) -> None:
             f"precision {ev['precision']:.3f} ({ev['true_positives']}/{ev['true_positives'] + ev['false_positives']}), "
             f"recall {ev['recall']:.3f} of {ev['positives']} revisited submaps (within {ev['radius_m']:g} m)"
         )
+        tol = ev["constraint_tolerance"]
+        judged = ev["true_positives"] + ev["false_positives"]
+        print(
+            f"relative poses right (within {tol['translation_m']:g} m and {tol['yaw_deg']:g} deg of the ground truth): "
+            f"{ev['constraints_ok']}/{judged}"
+        )
     if result.ate:
         print(f"ATE odometry {result.ate['ate_before_m']:.3f} m -> pose graph {result.ate['ate_after_m']:.3f} m")
     warnings = {k: v for k, v in st.items() if k.startswith("warnings.")}

@@ -332,8 +332,9 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
                     )
                 if result.pose is not None:
                     child = self._cfg["frames.base"] or scan.frame_id or "base_link"
+                    stamp = scan.stamp if result.pose_stamp is None else result.pose_stamp  # when the pose holds
                     self.pub_odometry.publish(
-                        self._messages.odometry_msg(scan.stamp, result.pose, self._cfg["frames.odom"], child)
+                        self._messages.odometry_msg(stamp, result.pose, self._cfg["frames.odom"], child)
                     )
             except Exception as exc:
                 self.warnings.warn(

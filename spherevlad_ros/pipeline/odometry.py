@@ -33,6 +33,8 @@ class OdometryResult:
     warning: str | None
     points: np.ndarray
     """The filtered (and deskewed when possible) points of the frame, sensor frame, float32 (N, 3)."""
+    time_offset: float = 0.0
+    """Seconds after the cloud's stamp that the pose refers to: KISS-ICP deskews to the sweep's last point."""
 
 
 class GuardedOdometry:
@@ -178,4 +180,5 @@ class GuardedOdometry:
         self.frames += 1
         if warning:
             self.warnings[warning] += 1
-        return OdometryResult(new_pose.copy(), warning, np.asarray(frame, dtype=np.float32))
+        offset = float(times.max()) if times is not None and len(times) else 0.0
+        return OdometryResult(new_pose.copy(), warning, np.asarray(frame, dtype=np.float32), offset)

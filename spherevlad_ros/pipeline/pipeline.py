@@ -83,6 +83,8 @@ class ScanResult:
     accepted: bool
     warning: str | None
     new_submap_ids: list[int] = field(default_factory=list)
+    pose_stamp: float | None = None
+    """When the pose holds: the stamp plus the sweep time of the last point when deskewed (else the stamp)."""
 
 
 @dataclass
@@ -201,9 +203,10 @@ class PlaceRecognitionPipeline:
         if warning:
             with self._lock:
                 self._warnings[warning] += 1
-        completed = self.builder.add(result.points, result.pose, stamp)
+        pose_stamp = stamp + result.time_offset
+        completed = self.builder.add(result.points, result.pose, stamp, pose_stamp=pose_stamp)
         ids = [self._enqueue(s) for s in completed]
-        return ScanResult(result.pose, True, warning, ids)
+        return ScanResult(result.pose, True, warning, ids, pose_stamp)
 
     def flush(self) -> list[int]:
         """Complete the pending submaps (end of a bag); returns their ids."""

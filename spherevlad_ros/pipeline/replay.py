@@ -22,6 +22,7 @@ from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.errors import DatasetError, PointCloudError
 from spherevlad_ros.pipeline.config import PipelineConfig
 from spherevlad_ros.pipeline.pipeline import LoopCandidate, PlaceRecognitionPipeline, Scan
+from spherevlad_ros.submaps import gravity_aligned
 
 LOG = logging.getLogger("spherevlad_ros.replay")
 
@@ -147,6 +148,24 @@ class GroundTruth:
         return interpolate_poses(self.stamps, self.poses, stamps)
 
 
+CONSTRAINT_TOLERANCE = (1.0, 5.0)
+"""A loop constraint is right when its relative pose is within 1 m and 5 deg of the ground truth's."""
+
+
+def constraint_error(T_match_query: np.ndarray, gt_match: np.ndarray, gt_query: np.ndarray) -> tuple[float, float]:
+    """Translation (m) and yaw (deg) error of a closure's relative pose against the ground-truth submap frames.
+
+    A closure between places further apart than the evaluation radius can still be a right constraint (the
+    submaps overlap over 50 m); this says whether the pose graph gets a true edge.
+    """
+    if not (np.all(np.isfinite(gt_match)) and np.all(np.isfinite(gt_query))):
+        return float("nan"), float("nan")
+    truth = np.linalg.inv(gravity_aligned(gt_match)) @ gravity_aligned(gt_query)
+    error = np.linalg.inv(truth) @ np.asarray(T_match_query, dtype=np.float64)
+    yaw = abs(np.degrees(np.arctan2(error[1, 0], error[0, 0])))
+    return float(np.linalg.norm(error[:3, 3])), float(yaw)
+
+
 def evaluate_closures(
     candidates: list[LoopCandidate],
     submaps: list[tuple[int, float, np.ndarray, float]],
@@ -184,12 +203,26 @@ def evaluate_closures(
         qi, mi = row[c.query_id], row[c.match_id]
         d = float(np.linalg.norm(pos[qi] - pos[mi]))
         ok = bool(np.isfinite(d) and d <= radius)
-        per_candidate.append({"query_id": c.query_id, "match_id": c.match_id, "gt_distance": d, "correct": ok})
+        t_err, yaw_err = constraint_error(c.relative_pose, gt[mi], gt[qi])
+        per_candidate.append(
+            {
+                "query_id": c.query_id,
+                "match_id": c.match_id,
+                "gt_distance": d,
+                "correct": ok,
+                "translation_error_m": t_err,
+                "yaw_error_deg": yaw_err,
+                "constraint_ok": bool(t_err <= CONSTRAINT_TOLERANCE[0] and yaw_err <= CONSTRAINT_TOLERANCE[1]),
+            }
+        )
         tp += ok
         fp += not ok
         found[qi] |= ok
     n_pos = int(positives.sum())
+    judged = [p for p in per_candidate if p is not None]
     return {
+        "constraints_ok": sum(p["constraint_ok"] for p in judged),
+        "constraint_tolerance": {"translation_m": CONSTRAINT_TOLERANCE[0], "yaw_deg": CONSTRAINT_TOLERANCE[1]},
         "radius_m": radius,
         "closures": len(candidates),
         "true_positives": tp,
@@ -266,12 +299,21 @@ def plot_replay(
         if c.query_id not in row or c.match_id not in row:
             continue
         a, b = base[row[c.query_id]], base[row[c.match_id]]
-        kind = "closure" if mark is None else ("correct closure" if mark["correct"] else "wrong closure")
-        color = {"closure": "tab:green", "correct closure": "tab:green", "wrong closure": "tab:red"}[kind]
+        if mark is None:
+            kind = "closure"
+        elif mark["correct"]:
+            kind = "correct closure"
+        elif mark.get("constraint_ok"):
+            kind = "places further apart, right relative pose"
+        else:
+            kind = "wrong closure"
+        color = {"wrong closure": "tab:red", "places further apart, right relative pose": "tab:olive"}.get(
+            kind, "tab:green"
+        )
         ax.plot([a[0], b[0]], [a[1], b[1]], "-", color=color, lw=2.0, label=None if kind in labelled else kind)
         ax.plot(a[0], a[1], "o", color=color, ms=3)
         labelled.add(kind)
-    ax.set_aspect("equal")
+    ax.set_aspect("equal", adjustable="datalim")  # a square plot even for a long, straight drive
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title or "loop closures")
@@ -295,7 +337,7 @@ def write_closures(out: Path, candidates: list[LoopCandidate], evaluation: dict[
     out.mkdir(parents=True, exist_ok=True)
     marks = (evaluation or {}).get("per_candidate") or [None] * len(candidates)
     header = ["query_id", "match_id", "query_stamp", "match_stamp", "descriptor_distance", "fitness", "rmse"]
-    header += ["x", "y", "z", "roll", "pitch", "yaw", "gt_distance", "correct"]
+    header += ["x", "y", "z", "roll", "pitch", "yaw", "gt_distance", "correct", "translation_error_m", "yaw_error_deg"]
     with open(out / "closures.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(header)
@@ -305,13 +347,23 @@ def write_closures(out: Path, candidates: list[LoopCandidate], evaluation: dict[
                 [c.query_id, c.match_id, f"{c.query_stamp:.9f}", f"{c.match_stamp:.9f}"]
                 + [f"{c.descriptor_distance:.6f}", f"{c.fitness:.4f}", f"{c.rmse:.4f}"]
                 + [f"{v:.4f}" for v in (*T[:3, 3], *_rpy(T))]
-                + (["", ""] if mark is None else [f"{mark['gt_distance']:.3f}", int(mark["correct"])])
+                + (
+                    ["", "", "", ""]
+                    if mark is None
+                    else [
+                        f"{mark['gt_distance']:.3f}",
+                        int(mark["correct"]),
+                        f"{mark['translation_error_m']:.3f}",
+                        f"{mark['yaw_error_deg']:.2f}",
+                    ]
+                )
             )
     records = []
     for c, mark in zip(candidates, marks, strict=False):
         rec = c.to_dict()
         if mark is not None:
-            rec.update(gt_distance=mark["gt_distance"], correct=mark["correct"])
+            rec.update({k: mark[k] for k in ("gt_distance", "correct", "translation_error_m", "yaw_error_deg")})
+            rec["constraint_ok"] = mark["constraint_ok"]
         records.append(rec)
     (out / "closures.json").write_text(json.dumps(_finite(records), indent=1))
     return [out / "closures.csv", out / "closures.json"]
@@ -371,9 +423,12 @@ def replay(
     info = bag_info(bag, topic)
     truth = GroundTruth.from_spec(poses, info.bag) if poses else None
     distances: dict[int, float] = {}
+    pose_stamps: dict[int, float] = {}
 
     def remember(submap: Any) -> None:
         distances[int(submap.id)] = float(submap.distance)
+        if getattr(submap, "pose_stamp", None) is not None:
+            pose_stamps[int(submap.id)] = float(submap.pose_stamp)
 
     pipeline = PlaceRecognitionPipeline(config, descriptor=descriptor, on_submap=remember, logger=log)
     if not pipeline.trained:
@@ -406,8 +461,11 @@ def replay(
         result.unreadable = info.unreadable
         if truth is not None:
             truth.scan_stamps = np.asarray(stamps)
-            result.evaluation = evaluate_closures(candidates, submaps, truth, config, gt_radius)
-            gt = truth.at(np.array([s[1] for s in submaps]))
+            # Ground truth where the odometry's poses hold (a deskewed sweep's last point), unless it is
+            # matched to the scans by order (KITTI pose files).
+            timed = submaps if truth.by_order else [(i, pose_stamps.get(i, s), P, d) for i, s, P, d in submaps]
+            result.evaluation = evaluate_closures(candidates, timed, truth, config, gt_radius)
+            gt = truth.at(np.array([s[1] for s in timed]))
             result.ate = pose_graph_ate(candidates, submaps, gt)
         if out is not None:
             out = Path(out)
