@@ -13,4 +13,6 @@
       voxel_size: 1.5
     submap:
       window: 20.0
-      max_scans: 40
+      # A dense sensor fills the 64 x 64 panorama with few sweeps: 12 per 20 m (the training submaps hold
+      # about 10) keep merging a submap to a fraction of what 40 cost, off the scan thread.
+      max_scans: 12

@@ -12,9 +12,10 @@
       # machine, with the same drift on the KITTI scans in ../shared (bench/pipeline.py, docs/node.md).
       voxel_size: 1.5
     submap:
-      # Dense scans: fewer scans per submap keep memory and encoding time in check.
       window: 20.0
-      max_scans: 30
+      # A dense sensor fills the 64 x 64 panorama with few sweeps: 12 per 20 m (the training submaps hold
+      # about 10) keep merging a submap to a fraction of what 40 cost, off the scan thread.
+      max_scans: 12
     input:
       # 2048-column mode produces 262144 points per cloud.
       max_points: 300000

@@ -51,7 +51,7 @@ def test_config_from_a_node_params_file_keeps_the_pipeline_sections(tmp_path):
     from pathlib import Path
 
     hdl64 = PipelineConfig.from_file(Path(__file__).parent.parent / "config" / "hdl64.yaml")
-    assert (hdl64.odometry.max_range, hdl64.odometry.voxel_size, hdl64.submap.max_scans) == (80.0, 1.5, 40)
+    assert (hdl64.odometry.max_range, hdl64.odometry.voxel_size, hdl64.submap.max_scans) == (80.0, 1.5, 12)
     params = tmp_path / "p.yaml"
     params.write_text("/**:\n  ros__parameters:\n    input: {queue_size: 3}\n    matching: {top_k: 7}\n")
     assert PipelineConfig.from_file(params, {"matching.max_distance": "0.5"}).matching.top_k == 7
