@@ -72,12 +72,18 @@
       max_points: 2500
       # Fitness counts only query points this far (m) above the estimated ground. [range 0 .. 100]
       ground_clearance: 0.5
+      # Reject a candidate before ICP when its best bird's-eye overlay covers less than this fraction of occupied 0.5
+      # m cells (0 = always run ICP). [range 0 .. 1]
+      min_overlap: 0.3
     worker:
       # Submaps waiting for encoding; when full the oldest is dropped (counted in /diagnostics). [range 1 .. 1000]
       queue_size: 4
       # When the encoding queue is full, make odometry wait for room instead of dropping the oldest submap (offline
       # replay; in the node the intake queue then drops clouds instead).
       block_when_full: false
+      # Python thread switch interval (s) set for the process, so the worker thread cannot hold up odometry for long
+      # (Python's default is 0.005); 0 = leave it. [range 0 .. 0.1]
+      switch_interval: 0.0005
     descriptor:
       # Descriptor back end. [one of: 'spherevlad++', 'spherevlad', 'scancontext']
       backend: "spherevlad++"

@@ -143,6 +143,13 @@ _PIPELINE_DOCS: dict[str, tuple[str, float | None, float | None, tuple[str, ...]
         None,
     ),
     "odometry.max_threads": ("KISS-ICP registration threads; 0 = automatic.", 0.0, 256.0, None),
+    "verification.min_overlap": (
+        "Reject a candidate before ICP when its best bird's-eye overlay covers less than this fraction of "
+        "occupied 0.5 m cells (0 = always run ICP).",
+        0.0,
+        1.0,
+        None,
+    ),
     "odometry.max_points": (
         "Clouds with more points are thinned by a uniform stride before odometry and submaps; 0 = never "
         "(halves the cost of a 120k-point sweep, same drift).",
@@ -215,6 +222,13 @@ _PIPELINE_DOCS: dict[str, tuple[str, float | None, float | None, tuple[str, ...]
         "Submaps waiting for encoding; when full the oldest is dropped (counted in /diagnostics).",
         1.0,
         1000.0,
+        None,
+    ),
+    "worker.switch_interval": (
+        "Python thread switch interval (s) set for the process, so the worker thread cannot hold up odometry "
+        "for long (Python's default is 0.005); 0 = leave it.",
+        0.0,
+        0.1,
         None,
     ),
     "worker.block_when_full": (

@@ -80,6 +80,9 @@ class VerificationConfig:
     """The query submap is randomly subsampled to at most this many points for ICP (bounds the latency)."""
     ground_clearance: float = 0.5
     """Fitness counts only query points this far (metres) above the estimated ground."""
+    min_overlap: float = 0.3
+    """Candidates whose best bird's-eye overlay covers less than this fraction of occupied cells are rejected
+    before ICP (a cheap test: accepted loops overlap 0.47-0.70, rejected ones 0.08-0.20 in bench/pipeline.py)."""
 
 
 @dataclass
@@ -88,6 +91,12 @@ class WorkerConfig:
     """Submaps waiting for encoding; when full the oldest waiting one is dropped (counted)..."""
     block_when_full: bool = False
     """...unless this is set (offline replay): then `process_scan` waits for room instead of dropping."""
+    switch_interval: float = 0.0005
+    """Python thread switch interval (s) the pipeline sets for the process; 0 leaves it alone.
+
+    The scan thread and the worker share one interpreter. KISS-ICP's Python steps wait for the GIL, and at
+    Python's default 5 ms a busy worker added tens of milliseconds to every scan (bench/pipeline.py).
+    """
 
 
 @dataclass
@@ -166,6 +175,7 @@ class PipelineConfig:
             (self.matching.max_distance > 0, "matching.max_distance must be > 0"),
             (self.matching.index in ("exact", "faiss"), "matching.index must be 'exact' or 'faiss'"),
             (self.worker.queue_size >= 1, "worker.queue_size must be >= 1"),
+            (0.0 <= self.worker.switch_interval <= 0.1, "worker.switch_interval must be in [0, 0.1] s"),
             (self.verification.icp_max_iter >= 1, "verification.icp_max_iter must be >= 1"),
             (self.verification.max_candidates >= 1, "verification.max_candidates must be >= 1"),
             (0.0 <= self.verification.min_fitness <= 1.0, "verification.min_fitness must be in [0, 1]"),

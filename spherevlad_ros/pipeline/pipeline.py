@@ -11,6 +11,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+import sys
 import threading
 import time
 import uuid
@@ -125,6 +126,8 @@ class PlaceRecognitionPipeline:
         self._encode_ms: list[float] = []
         self._worker_ms: list[float] = []  # dequeue -> done per submap: the latency when nothing waits
         self._latency_ms: list[float] = []
+        if self.config.worker.switch_interval > 0:
+            sys.setswitchinterval(self.config.worker.switch_interval)
         self.odometry = GuardedOdometry(self.config.odometry)
         self.builder = SubmapBuilder(self.config.submap, deferred=True)  # merged on the worker thread
         self._new_session()

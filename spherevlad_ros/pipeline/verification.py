@@ -196,6 +196,9 @@ def verify(
         initial = yaw_matrix(float(yaw))
         initial[:2, 3], score = bev_translation(src[structure], dst_structure, float(yaw))
         hypotheses.append((score, float(yaw), initial))
+    overlap = max(h[0] for h in hypotheses)
+    if overlap < cfg.min_overlap:
+        return VerificationResult(False, reason=f"bird's-eye overlap {overlap:.2f} below {cfg.min_overlap:g}")
     # Best overlay first; the first hypothesis that passes the gate ends the search (one ICP for most loops).
     for _, yaw, initial in sorted(hypotheses, key=lambda h: -h[0]):
         if best is not None and best.fitness >= cfg.min_fitness and best.rmse <= cfg.max_icp_rmse:
