@@ -23,7 +23,9 @@ data:
   # stay held out for the evaluation. Each sequence gives its accumulated submaps plus every single scan;
   # a place seen once gets its positives from yaw / translation augmentation of itself.
   kitti: {root: ../shared/data/kitti_mini/sequences, sequences: ["00", "01", "02"], scans: true}
-  reproject_max_points: 20000
+  # Points kept per submap for re-projection. 40000 (all of them here: 10-25k per submap) since the SphereVLAD++
+  # fine-tuning; the main stages of the shipped models ran with 20000, which subsampled a few of the largest.
+  reproject_max_points: 40000
 
 tuples: {positive_radius: 8.0, negative_radius: 16.0, num_positives: 2, num_negatives: 18}
 augment: {roll: true, reproject_probability: 0.15, max_translation: 1.0}
@@ -56,6 +58,20 @@ validation:
   every: 150
   sim:
     - {preset: urban, sensor: vlp16, seed: 201, length: 400, revisit: both, scan_spacing: 2.0}
+
+# Fine-tuning of SphereVLAD++ (spherevlad_ros/training/run.py, `finetune`): after the main stage above (which
+# resumes, so a finished one takes no step), a second run starts from its last checkpoint with a fresh Adam and
+# learning rate, in runs/default_model/spherevlad++-finetune. Why: the network is exactly yaw invariant only at
+# multiples of 45 deg (its last SO(3) grids have 8 azimuth samples); an exact one-column roll (5.6 deg) of a
+# held-out panorama moved the main stage's descriptor by 0.28, half the distance to the nearest other place,
+# and held-out Recall@1 fell by ~20 points at 30/60/120/150 deg. So every tuple member is re-projected at a
+# continuous yaw and a translation of up to +-3 m, re-voxelised in its turned frame like the evaluation's
+# queries, and a consistency term pulls the anchor's descriptor towards that of a second such view of it.
+finetune:
+  spherevlad++:
+    checkpoint: spherevlad++-finetune
+    train: {lr: 5.0e-4, lr_step: 600, lr_gamma: 0.5, max_time_s: 4200, consistency_weight: 1.0}
+    augment: {roll: true, reproject_probability: 1.0, max_translation: 3.0, revoxel: 0.4}
 
 output: {dir: spherevlad_ros/models, checkpoint_dir: runs/default_model, cache_dir: cache/submaps}
 

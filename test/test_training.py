@@ -149,6 +149,28 @@ def test_augmenter_rolls_and_reprojects() -> None:
     assert not any(torch.equal(out, roll_panorama(pano, k)) for k in range(16))
     with pytest.raises(ValueError):
         AugmentConfig(reproject_probability=2.0)
+    with pytest.raises(ValueError):
+        AugmentConfig(revoxel=-1.0)
+
+
+def test_augmenter_revoxels_in_the_turned_frame() -> None:
+    from spherevlad_ros.submaps import voxel_downsample
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-30, 30, (5000, 3)).astype(np.float32)
+    pts[:, 2] *= 0.1
+    cfg = ProjectionConfig(bandwidth=8)
+    pano = torch.from_numpy(project_numpy(pts, cfg))
+    aug = Augmenter(AugmentConfig(reproject_probability=1.0, max_translation=2.0, revoxel=4.0, projection=cfg))
+    out = aug(pano, np.random.default_rng(3), lambda: pts)
+    # the same draws by hand: yaw, then the translation, then a 4 m voxel grid in the turned frame
+    draw = np.random.default_rng(3)
+    draw.random()
+    yaw = draw.uniform(0.0, 2.0 * math.pi)
+    shift = draw.uniform(-2.0, 2.0, size=2)
+    expected = project_numpy(voxel_downsample(transform_points(pts, yaw, shift), 4.0), cfg)
+    assert np.allclose(out.numpy(), expected)
+    assert not np.allclose(out.numpy(), project_numpy(transform_points(pts, yaw, shift), cfg))
 
 
 @pytest.fixture(autouse=True)
@@ -210,11 +232,60 @@ def test_trainer_lowers_the_loss(reduction: str, mining: str) -> None:
     assert _fixed_tuple_loss(net, ds) < 0.7 * before
 
 
+def test_consistency_term_uses_a_second_view_of_the_anchor() -> None:
+    torch.manual_seed(0)
+    ds = _toy_dataset()
+    plain = ds[0]
+    ds.views = True
+    item = ds[0]
+    assert torch.equal(item["panoramas"], plain["panoramas"])  # the view is drawn after the tuple
+    assert item["view"].shape == plain["panoramas"].shape[1:]
+    net = TinyNet()
+    cfg = TrainConfig(lr=1e-2, batch_tuples=4, epochs=2, mining="cached", consistency_weight=1.0, checkpoint_every=0)
+    batch = torch.stack([ds[i]["panoramas"] for i in range(4)])
+    indices = torch.stack([ds[i]["indices"] for i in range(4)])
+    views = torch.stack([ds[i]["view"] for i in range(4)])
+
+    def loss(view: torch.Tensor | None) -> float:
+        trainer = Trainer(net, ds, cfg)  # a fresh descriptor cache each time
+        net.eval()  # running batch-norm statistics: the extra view does not change the others' descriptors
+        with torch.no_grad():
+            return trainer.loss_of(batch, indices, view).item()
+
+    without = loss(None)
+    assert loss(views) > without  # the toy's second views differ by their noise
+    assert loss(batch[:, 0]) == pytest.approx(without, abs=1e-5)  # identical views add nothing
+    net.train()
+    assert len(Trainer(net, ds, cfg).train()) == 2 * math.ceil(len(ds) / 4)
+
+
+def test_init_from_starts_from_weights_with_a_fresh_optimiser(tmp_path) -> None:
+    torch.manual_seed(0)
+    first = Trainer(TinyNet(), _toy_dataset(), TrainConfig(lr=1e-2, batch_tuples=4, max_steps=5,
+                                                           checkpoint_dir=str(tmp_path / "a")))  # fmt: skip
+    first.train()
+    cfg = TrainConfig(lr=1e-3, batch_tuples=4, max_steps=3, checkpoint_dir=str(tmp_path / "b"),
+                      init_from=str(tmp_path / "a" / "last.pt"))  # fmt: skip
+    second = Trainer(TinyNet(), _toy_dataset(), cfg)
+    assert second.resume() is False  # nothing of its own to resume: weights only
+    for k, v in first.module.state_dict().items():
+        assert torch.equal(v, second.module.state_dict()[k]), k
+    assert second.step == 0 and second.scheduler.get_last_lr() == [1e-3]
+    second.train()
+    assert second.step == 3 and second.resume() is True  # its own checkpoint from now on
+    with pytest.raises(FileNotFoundError):
+        Trainer(TinyNet(), _toy_dataset(), TrainConfig(init_from=str(tmp_path / "absent.pt"))).resume()
+
+
 def test_train_config_rejects_bad_combinations() -> None:
     with pytest.raises(ValueError):
         TrainConfig(reduction="mean", mining="exact")
     with pytest.raises(ValueError):
         TrainConfig(mining="random")
+    with pytest.raises(ValueError):
+        TrainConfig(mining="exact", consistency_weight=1.0)
+    with pytest.raises(ValueError):
+        TrainConfig(mining="cached", consistency_weight=-1.0)
 
 
 @pytest.mark.parametrize("mining", ["exact", "cached"])
@@ -266,3 +337,37 @@ def test_export_command_writes_a_loadable_model(tmp_path) -> None:
     pano = torch.zeros(2, 1, 16, 16)
     with torch.no_grad():
         assert torch.allclose(loaded.encode_panoramas(pano), net.eval()(pano), atol=1e-5)
+
+
+def test_recipe_finetune_stage_starts_from_the_main_stage(tmp_path) -> None:
+    from spherevlad_ros.training.recipe import DEFAULT_RECIPE, TrainingData, merge
+    from spherevlad_ros.training.run import train_model
+
+    pos, groups = _two_loops(30)
+    rng = np.random.default_rng(0)
+    cfg = ProjectionConfig(bandwidth=8)
+    points = [rng.uniform(-20, 20, (500, 3)).astype(np.float32) for _ in pos]
+    pano = torch.from_numpy(np.stack([project_numpy(p, cfg) for p in points]))
+    data = TrainingData(pano, pos, np.zeros(len(pos)), groups, np.arange(len(pos)) * 3.0,
+                        [p.astype(np.float16) for p in points])  # fmt: skip
+    recipe = merge(DEFAULT_RECIPE, {
+        "projection": {"bandwidth": 8},
+        "train": {"lr": 1e-3, "batch_tuples": 2, "max_steps": 2, "mining": "cached", "checkpoint_every": 0},
+        "augment": {"reproject_probability": 0.0},
+        "finetune": {"spherevlad++": {"train": {"lr": 1e-4, "max_steps": 3, "consistency_weight": 1.0},
+                                      "augment": {"reproject_probability": 1.0, "revoxel": 1.0}}},
+        "output": {"checkpoint_dir": str(tmp_path)},
+    })  # fmt: skip
+    net, record = train_model("spherevlad++", recipe, data)
+    main_state = torch.load(tmp_path / "spherevlad++" / "last.pt", weights_only=True)
+    ft_state = torch.load(tmp_path / "spherevlad++-finetune" / "last.pt", weights_only=True)
+    assert main_state["step"] == 2 and ft_state["step"] == 3
+    assert record["steps"] == 3 and record["stages"][0]["steps"] == 2
+    assert record["config"]["init_from"] == str(tmp_path / "spherevlad++" / "last.pt")
+    assert record["config"]["consistency_weight"] == 1.0 and record["config"]["lr"] == 1e-4
+    assert any(not torch.equal(v, ft_state["model"][k]) for k, v in main_state["model"].items())
+    # a rerun resumes both stages: no further step, the same weights
+    net2, record2 = train_model("spherevlad++", recipe, data)
+    assert record2["steps"] == 3
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, net2.state_dict()[k]), k

@@ -6,7 +6,15 @@ Two ways to turn a submap:
   the points by yaw = 2 pi k / 2b about z moves every pixel by -k columns (the min-max normalisation is
   unchanged). Costs a memory copy, so every tuple element gets one.
 - re-projection of its points at a continuous yaw and a small (x, y) translation, which rolls cannot express
-  (sub-column yaw, parallax). Costs a projection (a few ms), so it is applied with a probability.
+  (sub-column yaw, parallax). Costs a projection (a few ms), so it is applied with a probability. With
+  `revoxel` the turned points are voxel-downsampled again in their new frame first, as the evaluation's
+  queries re-cropped from a map are: a voxel grid turned by a yaw other than a multiple of 90 deg keeps other
+  centroids (measured on held-out submaps: descriptor distance 0.14 at 45 deg from re-voxelisation alone).
+
+Why continuous yaw matters: the network is exactly invariant only to turns by multiples of 45 deg (its last
+SO(3) grids have 8 azimuth samples at bandwidth 4). An exact one-column roll (5.6 deg) of a held-out
+panorama moved the shipped 70-minute model's descriptor by 0.28 on average, half the distance to the nearest
+other place (docs/model_card.md), so invariance between the grid's symmetries has to be learnt.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ import numpy as np
 import torch
 
 from spherevlad_ros.model.projection import ProjectionConfig, project_points
+from spherevlad_ros.submaps import voxel_downsample
 
 
 def yaw_matrix(yaw: float) -> np.ndarray:
@@ -55,6 +64,8 @@ class AugmentConfig:
     reproject_probability: float = 0.2
     max_translation: float = 1.0
     """Half width (m) of the uniform (x, y) translation applied when re-projecting."""
+    revoxel: float = 0.0
+    """Voxel size (m) the re-projected points are downsampled to again in their turned frame (0: not)."""
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
 
     def __post_init__(self) -> None:
@@ -62,6 +73,8 @@ class AugmentConfig:
             raise ValueError("reproject_probability must be in [0, 1]")
         if self.max_translation < 0.0:
             raise ValueError("max_translation must be >= 0")
+        if self.revoxel < 0.0:
+            raise ValueError("revoxel must be >= 0")
 
 
 class Augmenter:
@@ -84,6 +97,8 @@ class Augmenter:
                 yaw = rng.uniform(0.0, 2.0 * math.pi) if cfg.roll else 0.0
                 shift = rng.uniform(-cfg.max_translation, cfg.max_translation, size=2)
                 moved = transform_points(pts, yaw, shift)
+                if cfg.revoxel > 0.0:
+                    moved = voxel_downsample(moved, cfg.revoxel)
                 return project_points(torch.from_numpy(moved), cfg.projection)
         if cfg.roll:
             return roll_panorama(panorama, int(rng.integers(0, panorama.shape[-1])))

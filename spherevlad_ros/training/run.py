@@ -68,28 +68,69 @@ def train_model(
     log: Callable[[str], None] = LOG.info,
     overrides: dict | None = None,
 ) -> tuple[torch.nn.Module, dict]:
-    """Train network `name` on `data`; returns the trained network (CPU, eval mode) and its training record."""
-    from spherevlad_ros.model import build_model
+    """Train network `name` on `data`; returns the trained network (CPU, eval mode) and its training record.
 
+    With a `finetune.<name>` section in the recipe, the network trained by the main stage (which resumes, so a
+    finished one takes no step) is then fine-tuned: fresh optimiser and learning-rate schedule, initialised from
+    the main stage's last checkpoint, with the section's `train` and `augment` settings over the recipe's, its
+    own `augment_schedule` (none by default) and its own checkpoint folder (`checkpoint`, default
+    `<name>-finetune`). The record is the fine-tuning stage's, with the main stage's under `stages`.
+    """
     seed = int(recipe["seed"])
     train_cfg = merge(recipe["train"], recipe.get("train_per_model", {}).get(name, {}))
-    train_cfg = merge(train_cfg, overrides or {})
     ckpt_root = recipe["output"].get("checkpoint_dir")
+    finetune = recipe.get("finetune", {}).get(name)
+    if not finetune:
+        train_cfg = merge(train_cfg, overrides or {})
     train_cfg.setdefault("checkpoint_dir", str(Path(ckpt_root) / name) if ckpt_root else None)
+    schedule = recipe.get("augment_schedule", [])
+    net, record = _train_stage(name, recipe, data, val, train_cfg, recipe["augment"], schedule, resume, log, seed)
+    if not finetune:
+        return net, record
+    if train_cfg["checkpoint_dir"] is None:
+        raise ValueError("a finetune stage needs output.checkpoint_dir (it starts from the main stage's checkpoint)")
+    ft_cfg = merge(train_cfg, finetune.get("train", {}))
+    ft_cfg = merge(ft_cfg, overrides or {})
+    ft_cfg["checkpoint_dir"] = str(Path(ckpt_root) / finetune.get("checkpoint", f"{name}-finetune"))
+    ft_cfg["init_from"] = str(Path(train_cfg["checkpoint_dir"]) / "last.pt")
+    augment = merge(recipe["augment"], finetune.get("augment", {}))
+    schedule = finetune.get("augment_schedule", [])
+    log(f"{name}: fine-tuning from {ft_cfg['init_from']} ({finetune})")
+    net, ft_record = _train_stage(name, recipe, data, val, ft_cfg, augment, schedule, resume, log, seed)
+    ft_record["stages"] = [{"stage": "main", **{k: v for k, v in record.items() if k != "validation_curve"}}]
+    return net, ft_record
+
+
+def _train_stage(
+    name: str,
+    recipe: dict,
+    data: TrainingData,
+    val: TrainingData | None,
+    train_cfg: dict,
+    augment: dict,
+    schedule: list,
+    resume: bool,
+    log: Callable[[str], None],
+    seed: int,
+) -> tuple[torch.nn.Module, dict]:
+    """One training run (resuming from its checkpoint folder); the network (CPU, eval mode) and its record."""
+    from spherevlad_ros.model import build_model
+
     config = TrainConfig(**{**train_cfg, "seed": seed})
     projection = projection_of(recipe)
     torch.manual_seed(seed)
     net = build_model(name, projection.bandwidth)
     miner = TupleMiner(data.positions, data.groups, TupleConfig(**recipe["tuples"]))
-    augmenter = Augmenter(AugmentConfig(**recipe["augment"], projection=projection))
-    dataset = TupleDataset(data.panoramas, miner, augmenter, data.point_getter(), seed=seed)
+    augmenter = Augmenter(AugmentConfig(**augment, projection=projection))
+    views = config.consistency_weight > 0.0
+    dataset = TupleDataset(data.panoramas, miner, augmenter, data.point_getter(), seed=seed, views=views)
     trainer = Trainer(net, dataset, config)
-    resumed = trainer.resume() if resume else False
-    schedule = sorted(recipe.get("augment_schedule", []), key=lambda e: e["step"])
+    resumed = trainer.resume() if resume else trainer._init_weights()
+    schedule = sorted(schedule, key=lambda e: e["step"])
 
     def apply_schedule(step: int) -> None:
-        """Augmentation for the next step: the recipe's `augment`, updated by every schedule entry reached."""
-        settings = dict(recipe["augment"])
+        """Augmentation for the next step: the stage's `augment`, updated by every schedule entry reached."""
+        settings = dict(augment)
         for entry in schedule:
             if step >= entry["step"]:
                 settings.update({k: v for k, v in entry.items() if k != "step"})
@@ -101,7 +142,7 @@ def train_model(
     apply_schedule(trainer.step)
     before = validation_recall(trainer.module, val) if not resumed else {}
     if before:
-        log(f"{name}: untrained validation recall {before}")
+        log(f"{name}: validation recall before training {before}")
     curve: list[dict] = []
     every = int(recipe.get("validation", {}).get("every", 0) or 0)
 

@@ -66,6 +66,13 @@ class TrainConfig:
     like PointNetVLAD's cached hard-negative mining); "none" forwards and back-propagates all 22 (required by
     "mean")."""
     cache_refresh: int = 200
+    consistency_weight: float = 0.0
+    """Weight of the yaw-consistency term: the squared distance between the anchor's descriptor and that of a
+    second, independently augmented view of the anchor (the dataset's "view", see `TupleDataset(views=True)`),
+    added to the quadruplet loss. 0 (default): the paper's loss alone."""
+    init_from: str | None = None
+    """Checkpoint (a `last.pt`) whose model weights start a run that has no checkpoint of its own to resume;
+    optimiser, scheduler and step count start fresh (fine-tuning)."""
     seed: int = 0
     device: str = "auto"
     threads: int | None = None
@@ -88,11 +95,16 @@ class TrainConfig:
             raise ValueError(f"mining {self.mining!r} needs reduction 'max' (the 'mean' loss has gradient everywhere)")
         if self.cache_refresh < 1:
             raise ValueError("cache_refresh must be >= 1")
+        if self.consistency_weight < 0.0:
+            raise ValueError("consistency_weight must be >= 0")
+        if self.consistency_weight > 0.0 and self.mining != "cached":
+            raise ValueError("consistency_weight needs mining 'cached'")
 
 
 class TupleDataset(Dataset):
     """Item i = {"panoramas": augmented (1 + P + N + 1, 1, 2b, 2b), "indices": their submaps (1 + P + N + 1,)}
-    of the tuple anchored at anchors[i]."""
+    of the tuple anchored at anchors[i]; with `views`, also "view": a second augmentation of the anchor
+    (1, 2b, 2b), drawn after the members so the tuple itself stays the same."""
 
     def __init__(
         self,
@@ -102,6 +114,7 @@ class TupleDataset(Dataset):
         points: Callable[[int], np.ndarray | None] | None = None,
         seed: int = 0,
         anchors: np.ndarray | None = None,
+        views: bool = False,
     ):
         if panoramas.dim() != 3 or panoramas.shape[0] != len(miner):
             raise ValueError(f"panoramas must be (M, 2b, 2b) with M = {len(miner)} submaps")
@@ -114,6 +127,7 @@ class TupleDataset(Dataset):
         if len(self.anchors) == 0:
             raise ValueError("no submap has enough positives and negatives to anchor a tuple")
         self.epoch = 0
+        self.views = bool(views)
 
     def __len__(self) -> int:
         return len(self.anchors)
@@ -129,7 +143,14 @@ class TupleDataset(Dataset):
                 getter = (lambda m=m: self.points(int(m))) if self.points is not None else None
                 pano = self.augmenter(pano, rng, getter)
             out.append(pano)
-        return {"panoramas": torch.stack(out).unsqueeze(1), "indices": torch.from_numpy(members)}
+        item = {"panoramas": torch.stack(out).unsqueeze(1), "indices": torch.from_numpy(members)}
+        if self.views:
+            pano = self.panoramas[anchor]
+            if self.augmenter is not None:
+                getter = (lambda: self.points(anchor)) if self.points is not None else None
+                pano = self.augmenter(pano, rng, getter)
+            item["view"] = pano.unsqueeze(0)
+        return item
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -235,7 +256,7 @@ class Trainer:
         """Load a checkpoint (default: checkpoint_dir/last.pt); False when there is none."""
         path = Path(path) if path is not None else self.checkpoint_path()
         if path is None or not path.exists():
-            return False
+            return self._init_weights()
         state = torch.load(path, map_location=self.device, weights_only=True)
         self.module.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
@@ -253,6 +274,18 @@ class Trainer:
         LOG.info("resumed from %s at step %d (epoch %d, batch %d)", path, self.step, self.epoch, self.epoch_batches)
         return True
 
+    def _init_weights(self) -> bool:
+        """Start from `init_from`'s model weights (fresh optimiser and schedule); False: nothing resumed."""
+        if not self.config.init_from:
+            return False
+        path = Path(self.config.init_from)
+        if not path.exists():
+            raise FileNotFoundError(f"init_from checkpoint {path} does not exist")
+        state = torch.load(path, map_location=self.device, weights_only=True)
+        self.module.load_state_dict(state["model"])
+        LOG.info("initialised from the weights of %s (step %s of that run)", path, state.get("step"))
+        return False
+
     # -- optimisation --------------------------------------------------------------------------------------------
     @torch.no_grad()
     def refresh_cache(self, batch: int = 32) -> None:
@@ -265,8 +298,11 @@ class Trainer:
         self.cache = torch.cat(parts)
         self.cache_step = self.step
 
-    def loss_of(self, batch: torch.Tensor, indices: torch.Tensor | None = None) -> torch.Tensor:
-        """Loss of a batch of tuples (B, T, 1, 2b, 2b) (indices (B, T): their submaps), with its graph."""
+    def loss_of(
+        self, batch: torch.Tensor, indices: torch.Tensor | None = None, view: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Loss of a batch of tuples (B, T, 1, 2b, 2b) (indices (B, T): their submaps), with its graph; `view`
+        (B, 1, 2b, 2b): second views of the anchors for the consistency term (consistency_weight > 0)."""
         cfg = self.config
         b, t = batch.shape[:2]
         rows = torch.arange(b, device=batch.device).unsqueeze(1)
@@ -276,9 +312,17 @@ class Trainer:
             if self.cache is None or self.step - self.cache_step >= cfg.cache_refresh:
                 self.refresh_cache()
             idx = hardest_indices(self.cache[indices.to(self.device)], self.num_pos, self.num_neg)
-            five = self.model(batch[rows, idx].flatten(0, 1)).view(b, 5, -1)
+            inputs = batch[rows, idx].flatten(0, 1)
+            consistency = cfg.consistency_weight > 0.0 and view is not None
+            if consistency:
+                inputs = torch.cat([inputs, view.to(self.device)])
+            out = self.model(inputs)
+            five = out[: b * 5].view(b, 5, -1)
             self.cache[indices.to(self.device)[rows, idx]] = five.detach().float()
-            return reduced_quadruplet_loss(five, cfg.margin1, cfg.margin2)
+            loss = reduced_quadruplet_loss(five, cfg.margin1, cfg.margin2)
+            if consistency:
+                loss = loss + cfg.consistency_weight * (five[:, 0] - out[b * 5 :]).pow(2).sum(-1).mean()
+            return loss
         if cfg.mining == "exact":
             with torch.no_grad():
                 emb = self.module(batch.flatten(0, 1)).view(b, t, -1)
@@ -318,7 +362,7 @@ class Trainer:
                 t0 = time.monotonic()
                 batch = item["panoramas"].to(self.device, non_blocking=True)
                 self.optimizer.zero_grad(set_to_none=True)
-                loss = self.loss_of(batch, item["indices"])
+                loss = self.loss_of(batch, item["indices"], item.get("view"))
                 if loss.requires_grad:
                     loss.backward()
                     self.optimizer.step()
