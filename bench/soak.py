@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import psutil
+import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(101, 200)))
@@ -40,6 +41,7 @@ def _parse() -> argparse.Namespace:
     p.add_argument("--sample", type=float, default=10.0, help="seconds between samples (default 10)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--csv", type=Path, default=None, help="also write the samples here")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a node parameter (repeatable)")
     return p.parse_args()
 
 
@@ -67,7 +69,11 @@ def main() -> int:
     )
 
     rclpy.init()
-    node = PlaceNode(parameter_overrides=[Parameter("descriptor.backend", value=args.backend)])
+    overrides = [Parameter("descriptor.backend", value=args.backend)]
+    for item in args.set:
+        key, _, value = item.partition("=")
+        overrides.append(Parameter(key.strip(), value=yaml.safe_load(value)))
+    node = PlaceNode(parameter_overrides=overrides)
     player = rclpy.create_node("soak_player")
     pub = player.create_publisher(PointCloud2, "points", qos_profile_sensor_data)
     executor = MultiThreadedExecutor(num_threads=2)
@@ -100,7 +106,8 @@ def main() -> int:
 
     proc = psutil.Process()
     rows: list[dict] = []
-    threading.Thread(target=play, daemon=True).start()
+    player_thread = threading.Thread(target=play, daemon=True)
+    player_thread.start()
     t0 = time.monotonic()
     end = t0 + args.minutes * 60.0
     header = (
@@ -133,8 +140,10 @@ def main() -> int:
         print("interrupted: summary of the samples so far", flush=True)
     finally:
         stop.set()
+        player_thread.join(timeout=10.0)  # no publish may be in flight when the player node goes
         node.close()
         executor.shutdown()
+        spin.join(timeout=10.0)
         node.destroy_node()
         player.destroy_node()
         rclpy.try_shutdown()
