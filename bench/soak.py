@@ -74,6 +74,7 @@ def main() -> int:
         key, _, value = item.partition("=")
         overrides.append(Parameter(key.strip(), value=yaml.safe_load(value)))
     node = PlaceNode(parameter_overrides=overrides)
+    print(f"thread switch interval {sys.getswitchinterval() * 1e3:g} ms", flush=True)
     player = rclpy.create_node("soak_player")
     pub = player.create_publisher(PointCloud2, "points", qos_profile_sensor_data)
     executor = MultiThreadedExecutor(num_threads=2)

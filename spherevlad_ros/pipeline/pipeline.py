@@ -95,6 +95,15 @@ class _Job:
     enqueued: float
 
 
+def _warm_up(descriptor: Any) -> None:
+    """Encode a small synthetic cloud twice: TorchScript optimises on its first calls (about a second each), which
+    would otherwise stall the first live submaps, back up the scans and start a run with dropped clouds."""
+    rng = np.random.default_rng(0)
+    cloud = (rng.standard_normal((2000, 3)) * [15.0, 15.0, 2.0]).astype(np.float32)
+    for _ in range(2):
+        descriptor.compute(cloud)
+
+
 class PlaceRecognitionPipeline:
     """See the module docstring. Thread-safe: scans from one thread, services (save/load/reset) from any."""
 
@@ -112,6 +121,7 @@ class PlaceRecognitionPipeline:
         self.trained = True
         if descriptor is None:
             descriptor, self.trained = make_descriptor(self.config.descriptor, self.log)
+            _warm_up(descriptor)
         self.descriptor = descriptor
         self.on_candidate = on_candidate
         self.on_submap = on_submap
