@@ -22,7 +22,7 @@ from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.errors import DatasetError, PointCloudError
 from spherevlad_ros.pipeline.config import PipelineConfig
 from spherevlad_ros.pipeline.pipeline import LoopCandidate, PlaceRecognitionPipeline, Scan
-from spherevlad_ros.submaps import gravity_aligned
+from spherevlad_ros.submaps import gravity_aligned, yaw_of
 
 LOG = logging.getLogger("spherevlad_ros.replay")
 
@@ -162,8 +162,7 @@ def constraint_error(T_match_query: np.ndarray, gt_match: np.ndarray, gt_query: 
         return float("nan"), float("nan")
     truth = np.linalg.inv(gravity_aligned(gt_match)) @ gravity_aligned(gt_query)
     error = np.linalg.inv(truth) @ np.asarray(T_match_query, dtype=np.float64)
-    yaw = abs(np.degrees(np.arctan2(error[1, 0], error[0, 0])))
-    return float(np.linalg.norm(error[:3, 3])), float(yaw)
+    return float(np.linalg.norm(error[:3, 3])), abs(math.degrees(yaw_of(error)))
 
 
 def evaluate_closures(

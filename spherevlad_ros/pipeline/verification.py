@@ -127,9 +127,9 @@ def bev_translation(
     """Translation (x, y) that best overlays the query's bird's-eye occupancy, turned by `yaw`, on the match's.
 
     ICP from a zero translation slides along a street rather than across a few metres of it; the FFT
-    cross-correlation of two occupancy images scores every shift at once (about 2 ms), so ICP starts near
-    the answer (1 m cells: ICP's first radius is 4 m). Returns the shift and its score (overlapping cells / the
-    smaller image's cells).
+    cross-correlation of two occupancy images scores every shift at once (about 7 ms at 0.5 m cells), so ICP
+    starts within a cell of the answer. Returns the shift and its score (overlapping cells / the smaller
+    image's cells).
     """
     n = round(2.0 * extent / cell)
     R = yaw_matrix(yaw)[:2, :2]
@@ -147,6 +147,11 @@ def bev_translation(
     i, j = np.unravel_index(int(np.argmax(corr)), corr.shape)
     shift = np.array([i if i < n else i - 2 * n, j if j < n else j - 2 * n], dtype=np.float64) * cell
     return shift, float(corr[i, j] / max(1.0, min(q.sum(), m.sum())))
+
+
+def _passes(result: VerificationResult, cfg: VerificationConfig) -> bool:
+    """The acceptance gate: enough of the query's structure matched, closely enough."""
+    return result.fitness >= cfg.min_fitness and result.rmse <= cfg.max_icp_rmse
 
 
 def structure_mask(points: np.ndarray, clearance: float) -> np.ndarray:
@@ -201,7 +206,7 @@ def verify(
         return VerificationResult(False, reason=f"bird's-eye overlap {overlap:.2f} below {cfg.min_overlap:g}")
     # Best overlay first; the first hypothesis that passes the gate ends the search (one ICP for most loops).
     for _, yaw, initial in sorted(hypotheses, key=lambda h: -h[0]):
-        if best is not None and best.fitness >= cfg.min_fitness and best.rmse <= cfg.max_icp_rmse:
+        if best is not None and _passes(best, cfg):
             break
         T, _, rmse, inliers = icp(src, tree, dst, initial, cfg.icp_max_iter, cfg.max_correspondence)
         if not np.all(np.isfinite(T)):
@@ -213,7 +218,7 @@ def verify(
     if best is None:
         return VerificationResult(False, reason="ICP diverged")
     best.covariance = icp_covariance(src, best.relative_pose, best_inliers, best.rmse)
-    best.accepted = best.fitness >= cfg.min_fitness and best.rmse <= cfg.max_icp_rmse
+    best.accepted = _passes(best, cfg)
     if not best.accepted:
         best.reason = f"fitness {best.fitness:.2f} / rmse {best.rmse:.2f} m outside the gate"
     return best
