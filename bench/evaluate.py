@@ -48,8 +48,8 @@ def descriptors(names: list[str], tmp: Path) -> dict:
 def frames_for(args: argparse.Namespace):
     if args.kitti is None:
         return synthetic_drive(step=1.5)
-    from spherevlad_ros.datasets import KittiDataset
     from spherevlad_ros.evaluation.sources import _separated
+    from spherevlad_ros.io.datasets import KittiDataset
 
     return list(_separated([KittiDataset(args.kitti, s) for s in ("00", "01", "02", "03", "04", "05")]))
 

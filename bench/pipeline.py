@@ -25,9 +25,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from spherevlad_ros.pipeline.config import PipelineConfig
-from spherevlad_ros.pipeline.database import DatabaseEntry, DescriptorDatabase
-from spherevlad_ros.pipeline.pipeline import PlaceRecognitionPipeline, Scan
+from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.core.database import DatabaseEntry, DescriptorDatabase
+from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline, Scan
 
 
 def rss_mb() -> float:

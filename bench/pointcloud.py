@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np
 
-from spherevlad_ros.pointcloud import make_cloud_structured, read_cloud
+from spherevlad_ros.io.pointcloud import make_cloud_structured, read_cloud
 
 N = 120_000
 VELODYNE = np.dtype(

@@ -53,8 +53,8 @@ def main() -> int:
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import PointCloud2
 
+    from spherevlad_ros.io.pointcloud import make_cloud
     from spherevlad_ros.node.place_node import PlaceNode
-    from spherevlad_ros.pointcloud import make_cloud
     from spherevlad_ros.sim.simulation import simulate_drive
 
     t = time.perf_counter()

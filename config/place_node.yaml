@@ -5,6 +5,28 @@
 # namespace. Ranges are enforced by ROS when the node starts; a value outside them stops it with an error.
 /**:
   ros__parameters:
+    input:
+      # Subscribe to `points` with reliable QoS (bag playback, `ros2 bag play`); false = sensor-data QoS (best
+      # effort), what LiDAR drivers publish. Node only.
+      reliable: false
+      # History depth of the `points` subscription: DDS keeps the newest N clouds while the node is busy (KISS-ICP
+      # holds Python's GIL during a registration); older ones are lost and counted as stamp gaps. Node only. [range 1
+      # .. 1000]
+      qos_depth: 10
+      # Clouds converted and waiting for odometry; when full the oldest waiting cloud is dropped and counted
+      # (`intake_dropped` in /diagnostics), unless the replay runs as fast as possible (then it waits). Bounds memory
+      # under overload. [range 1 .. 1000]
+      queue_size: 4
+      # Clouds with more points are decimated (every k-th point) to at most this many, with a counted warning. [range
+      # 1000 .. 100000000]
+      max_points: 1000000
+      # What to do when a cloud's frame_id differs from the first one seen: 'drop' the cloud (counted warning) or
+      # 'accept' it (counted warning). ~/reset forgets the frame. [one of: 'drop', 'accept']
+      frame_id_change: "drop"
+      # An interval between consecutive cloud stamps longer than this many median intervals counts as a stamp gap
+      # (messages lost before the node); gaps and the estimated number of missing clouds go to /diagnostics. [range
+      # 1.1 .. 100]
+      gap_factor: 1.8
     odometry:
       # Points farther than this (m) from the sensor are ignored by KISS-ICP. [range 1 .. 1000]
       max_range: 100.0
@@ -22,15 +44,17 @@
       max_time_span: 1.0
       # KISS-ICP registration threads; 0 = automatic. [range 0 .. 256]
       max_threads: 0
-      # Clouds with more points are thinned by a uniform stride before odometry and submaps; 0 = never (halves the
-      # cost of a 120k-point sweep, same drift). [range 0 .. 100000000]
+      # Clouds with more points are thinned by a uniform stride before odometry and submaps; 0 = never. Deskewing and
+      # voxelising cost grows with the raw point count while KISS-ICP registers ~1-2k voxel points either way: a
+      # 120k-point sweep thinned to 60k costs half as much with the same drift (bench/pipeline.py). [range 0 ..
+      # 100000000]
       max_points: 60000
     submap:
       # A new submap every this many metres of travelled distance. [range 0.1 .. 1000]
       spacing: 3.0
       # Metres of trajectory around the key pose whose scans are accumulated (+- window/2). [range 0 .. 1000]
       window: 20.0
-      # Submap points farther than this (m) from the key pose are dropped. [range 1 .. 1000]
+      # Submap points farther than this (m, 3-D) from the key pose are dropped. [range 1 .. 1000]
       radius: 50.0
       # Voxel edge (m) of the submap's final downsampling; 0 disables it. [range 0 .. 10]
       voxel_size: 0.4
@@ -39,28 +63,30 @@
     matching:
       # Database neighbours considered per query submap. [range 1 .. 1000]
       top_k: 5
-      # Accept a match only when its descriptor distance is at most this. [range 0 .. 1000000]
+      # Accept a match only when its descriptor distance is at most this (L2 for SphereVLAD, cosine for Scan Context).
+      # [range 0 .. 1000000]
       max_distance: 0.9
       # Submaps younger than this (s) before the query are not searched. [range 0 .. 10000000]
       exclude_recent_s: 10.0
       # Submaps less than this many metres of travel before the query are not searched. [range 0 .. 10000000]
       exclude_recent_m: 40.0
-      # Match against the loaded database without adding to it (localisation mode).
+      # Match against the loaded database without adding new submaps to it (localisation mode).
       localisation_only: false
-      # Database search: 'exact' (numpy) or 'faiss' (flat index). [one of: 'exact', 'faiss']
+      # Database search: 'exact' (numpy) or 'faiss' (flat L2 index, same results, faster for large maps). [one of:
+      # 'exact', 'faiss']
       index: "exact"
     verification:
       # Verify candidates geometrically (descriptor yaw, then ICP).
       enabled: true
       # Accept when the ICP inlier RMSE (m) is at most this... [range 0 .. 100]
       max_icp_rmse: 0.7
-      # ...and this fraction of query points have a correspondence. [range 0 .. 1]
+      # ...and at least this fraction of the query submap's points have a correspondence. [range 0 .. 1]
       min_fitness: 0.75
       # ICP iterations. [range 1 .. 10000]
       icp_max_iter: 20
       # Largest point distance (m) counted as a correspondence at the final ICP iteration. [range 0.01 .. 100]
       max_correspondence: 1.0
-      # Submaps are downsampled to this voxel size (m) before ICP. [range 0.01 .. 10]
+      # Submaps are downsampled to this voxel size (m) before ICP and when stored for verification. [range 0.01 .. 10]
       voxel_size: 0.8
       # How many best yaw hypotheses from the descriptor are tried. [range 1 .. 360]
       yaw_candidates: 2
@@ -73,16 +99,18 @@
       # Fitness counts only query points this far (m) above the estimated ground. [range 0 .. 100]
       ground_clearance: 0.5
       # Reject a candidate before ICP when its best bird's-eye overlay covers less than this fraction of occupied 0.5
-      # m cells (0 = always run ICP). [range 0 .. 1]
+      # m cells (0 = always run ICP; accepted loops overlap 0.47-0.70, rejected ones 0.08-0.20 in bench/pipeline.py).
+      # [range 0 .. 1]
       min_overlap: 0.3
     worker:
-      # Submaps waiting for encoding; when full the oldest is dropped (counted in /diagnostics). [range 1 .. 1000]
+      # Submaps waiting for encoding; when full the oldest is dropped (counted in /diagnostics)... [range 1 .. 1000]
       queue_size: 4
-      # When the encoding queue is full, make odometry wait for room instead of dropping the oldest submap (offline
-      # replay; in the node the intake queue then drops clouds instead).
+      # ...unless this is set: then odometry waits for room instead of dropping the oldest submap (offline replay; in
+      # the node the intake queue then drops clouds instead).
       block_when_full: false
-      # Python thread switch interval (s) set for the process, so the worker thread cannot hold up odometry for long
-      # (Python's default is 0.005); 0 = leave it. [range 0 .. 0.1]
+      # Python thread switch interval (s) set for the process by the runner, so the worker thread cannot hold up
+      # odometry for long (Python's default is 0.005: a busy worker added tens of milliseconds to every scan,
+      # bench/pipeline.py); 0 = leave it. [range 0 .. 0.1]
       switch_interval: 0.0005
     descriptor:
       # Descriptor back end. [one of: 'spherevlad++', 'spherevlad', 'scancontext']
@@ -92,26 +120,6 @@
       model_path: ""
       # Torch device: 'auto', 'cpu', 'cuda' or 'cuda:N'.
       device: "auto"
-    input:
-      # Subscribe to `points` with reliable QoS (bag playback, `ros2 bag play`); false = sensor-data QoS (best
-      # effort), what LiDAR drivers publish.
-      reliable: false
-      # History depth of the `points` subscription: DDS keeps the newest N clouds while the node is busy (KISS-ICP
-      # holds Python's GIL during a registration); older ones are lost and counted as stamp gaps. [range 1 .. 1000]
-      qos_depth: 10
-      # Clouds converted and waiting for odometry inside the node; when full the oldest waiting cloud is dropped and
-      # counted (`intake_dropped` in /diagnostics). Bounds memory under overload. [range 1 .. 1000]
-      queue_size: 4
-      # Clouds with more points are decimated (every k-th point) to at most this many, with a counted warning. [range
-      # 1000 .. 100000000]
-      max_points: 1000000
-      # What to do when a cloud's frame_id differs from the first one seen: 'drop' the cloud (counted warning) or
-      # 'accept' it (counted warning). ~/reset forgets the frame. [one of: 'drop', 'accept']
-      frame_id_change: "drop"
-      # An interval between consecutive cloud stamps longer than this many median intervals counts as a stamp gap
-      # (messages lost before the node); gaps and the estimated number of missing clouds go to /diagnostics. [range
-      # 1.1 .. 100]
-      gap_factor: 1.8
     frames:
       # Frame id of ~/odometry, ~/submap_poses and ~/loop_markers (the KISS-ICP world).
       odom: "odom"

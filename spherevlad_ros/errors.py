@@ -1,8 +1,15 @@
-"""Project error types: each names what was wrong with the input, so callers can log and count it."""
+"""Project error types: each names what was wrong with the input, so callers can log and count it.
+
+All are `ValueError` subclasses as well, so code written against plain `ValueError` keeps working.
+"""
 
 
 class SphereVladError(Exception):
     """Base class of all project errors."""
+
+
+class ConfigError(SphereVladError, ValueError):
+    """A parameter is unknown, of the wrong type or out of its documented range."""
 
 
 class PointCloudError(SphereVladError, ValueError):

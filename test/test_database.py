@@ -9,8 +9,8 @@ import shutil
 import numpy as np
 import pytest
 
+from spherevlad_ros.core.database import DatabaseEntry, DescriptorDatabase
 from spherevlad_ros.errors import DatabaseError
-from spherevlad_ros.pipeline.database import DatabaseEntry, DescriptorDatabase
 
 
 def unit_rows(n: int, dim: int = 32, seed: int = 0) -> np.ndarray:

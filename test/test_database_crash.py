@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spherevlad_ros.pipeline.database import DescriptorDatabase
+from spherevlad_ros.core.database import DescriptorDatabase
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -21,7 +21,7 @@ CHILD = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from spherevlad_ros.pipeline.database import DatabaseEntry, DescriptorDatabase
+    from spherevlad_ros.core.database import DatabaseEntry, DescriptorDatabase
 
     path = sys.argv[1]
     dbs = []

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from spherevlad_ros.datasets import BagDataset, FolderDataset, Frame, KittiDataset, interpolate_poses, open_dataset
 from spherevlad_ros.errors import DatasetError
-from spherevlad_ros.scan_io import write_kitti_bin
+from spherevlad_ros.io.datasets import BagDataset, FolderDataset, Frame, KittiDataset, interpolate_poses, open_dataset
+from spherevlad_ros.io.scan_io import write_kitti_bin
 
 
 def pose(x: float, y: float = 0.0, yaw: float = 0.0) -> np.ndarray:
@@ -167,7 +167,7 @@ def write_bag(path: Path, storage: str = "mcap", n: int = 5, odom: bool = True) 
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from spherevlad_ros.pointcloud import make_cloud, sec_to_stamp
+    from spherevlad_ros.io.pointcloud import make_cloud, sec_to_stamp
 
     ts = get_typestore(Stores.ROS2_JAZZY)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
@@ -249,7 +249,7 @@ def test_bag_with_kiss_icp_on_the_fly(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from spherevlad_ros.pointcloud import make_cloud
+    from spherevlad_ros.io.pointcloud import make_cloud
 
     rng = np.random.default_rng(0)
     walls = np.vstack(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from spherevlad_ros.core.geometry import yaw_of
 from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
 from spherevlad_ros.evaluation.metrics import (
     chance_recall,
@@ -23,7 +24,6 @@ from spherevlad_ros.evaluation.protocol import (
     strip_private,
 )
 from spherevlad_ros.evaluation.synthetic import synthetic_drive
-from spherevlad_ros.submaps import yaw_of
 
 # ---------------------------------------------------------------- metrics
 
@@ -228,7 +228,7 @@ def test_real_kitti_perturbed_queries(kitti_root):
 
     Each of three sequences is shifted 10 km apart so that their places never coincide in one database.
     """
-    from spherevlad_ros.datasets import KittiDataset
+    from spherevlad_ros.io.datasets import KittiDataset
 
     frames = []
     for k, seq in enumerate(("00", "02", "05")):
@@ -250,7 +250,7 @@ def test_cli_evaluate_kitti_layout(tmp_path, capsys):
     import json
 
     from spherevlad_ros.cli import main
-    from spherevlad_ros.scan_io import write_kitti_bin
+    from spherevlad_ros.io.scan_io import write_kitti_bin
 
     seq = tmp_path / "kitti" / "sequences" / "07"
     (seq / "velodyne").mkdir(parents=True)
@@ -280,9 +280,9 @@ def test_render_source_moves_the_scans_and_frames_the_query(monkeypatch):
     from scipy.spatial import cKDTree
 
     import spherevlad_ros.sim.render as render
+    from spherevlad_ros.core.submaps import build_submaps
     from spherevlad_ros.evaluation.protocol import Renderer
     from spherevlad_ros.evaluation.synthetic import synthetic_world
-    from spherevlad_ros.submaps import build_submaps
 
     world = synthetic_world(0)
     cast_from = []

@@ -30,7 +30,7 @@ PUBLISHER = textwrap.dedent(
     import time, numpy as np, rclpy
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import PointCloud2
-    from spherevlad_ros.pointcloud import make_cloud
+    from spherevlad_ros.io.pointcloud import make_cloud
     rclpy.init()
     node = rclpy.create_node("big_cloud_player")
     pub = node.create_publisher(PointCloud2, "/points", qos_profile_sensor_data)

@@ -136,7 +136,7 @@ def test_effective_parameters_are_declared_with_descriptions():
         assert desc.description and desc.read_only
         assert desc.floating_point_range[0].from_value > 0
         assert np.isclose(node.get_parameter("odometry.voxel_size").value, 0.0)
-        assert node.pipeline.config.odometry.voxel_size is None  # 0 = auto
+        assert node.pipeline.config.odometry.voxel_size == 0.0  # 0 = auto
 
 
 def test_autosave_on_shutdown_and_load_on_start_continue_the_session(tmp_path):

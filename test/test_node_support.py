@@ -297,7 +297,7 @@ class FakePipeline:
 
 def place_cloud(place: float, stamp: float, n: int = 200, frame_id: str = "lidar", seed: int = 0) -> Any:
     """A PointCloud2 whose FakePipeline "place" is `place` (mean x)."""
-    from spherevlad_ros.pointcloud import make_cloud
+    from spherevlad_ros.io.pointcloud import make_cloud
 
     rng = np.random.default_rng(seed)
     xyz = rng.normal(size=(n, 3)).astype(np.float32)
@@ -338,7 +338,7 @@ def sim_drive() -> Any:
 
 def frame_cloud(frame: Any, stamp: float | None = None, frame_id: str = "velodyne") -> Any:
     """PointCloud2 of a simulated frame (x, y, z, intensity, Velodyne-style relative `time`)."""
-    from spherevlad_ros.pointcloud import make_cloud
+    from spherevlad_ros.io.pointcloud import make_cloud
 
     return make_cloud(
         frame.points[:, :3],

@@ -13,17 +13,19 @@ import numpy as np
 import pytest
 import yaml
 
+from spherevlad_ros.core.config import InputConfig, PipelineConfig
+from spherevlad_ros.core.guard import FrameGuard, InputGuard, Rejected, StampGuard
+from spherevlad_ros.core.ratelimit import WarningCounter
+from spherevlad_ros.core.runner import IntakeQueue
+from spherevlad_ros.core.types import LoopCandidate
+from spherevlad_ros.io.pointcloud import message_to_scan
 from spherevlad_ros.node import params
-from spherevlad_ros.node.intake import FrameGuard, IntakeQueue, Rejected, StampGuard, message_to_scan
-from spherevlad_ros.node.ratelimit import WarningCounter
-from spherevlad_ros.pipeline.config import PipelineConfig
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "config"
 
 
 def test_every_pipeline_key_is_a_documented_parameter():
-    assert params.undocumented_pipeline_keys() == []
     names = [s.name for s in params.all_params()]
     assert len(names) == len(set(names))
     assert set(PipelineConfig().to_flat()) <= set(names)
@@ -57,6 +59,7 @@ def test_sensor_profiles_only_name_known_parameters(profile):
         spec = known[name]
         if spec.low is not None:
             assert spec.low <= value <= spec.high, name
+    PipelineConfig.from_file(CONFIG / f"{profile}.yaml")  # validated against the same field metadata
 
 
 def test_fastdds_profile_enlarges_shared_memory_segment():
@@ -120,13 +123,14 @@ def test_frame_guard_policies():
 
 
 def test_message_to_scan_removes_nonfinite_and_decimates():
-    from spherevlad_ros.pointcloud import make_cloud
+    from spherevlad_ros.io.pointcloud import make_cloud
 
     xyz = np.random.default_rng(0).normal(size=(5000, 3)).astype(np.float32)
     xyz[:10] = np.nan
     times = np.linspace(0, 0.1, 5000)
-    scan, notes = message_to_scan(make_cloud(xyz, times=times, stamp=12.5, frame_id="velo"), max_points=1000)
-    kinds = {n.kind for n in notes}
+    scan, notes = message_to_scan(make_cloud(xyz, times=times, stamp=12.5, frame_id="velo"))
+    scan, limited = InputGuard(InputConfig(max_points=1000)).limit(scan)
+    kinds = {n.kind for n in notes + [limited]}
     assert kinds == {"nonfinite_points", "cloud_decimated"}
     assert scan.points.shape[0] <= 1000 and scan.points.dtype == np.float32
     assert np.isfinite(scan.points).all()
@@ -135,19 +139,19 @@ def test_message_to_scan_removes_nonfinite_and_decimates():
 
 
 def test_message_to_scan_rejects_unreadable_clouds():
-    from spherevlad_ros.pointcloud import make_cloud
+    from spherevlad_ros.io.pointcloud import make_cloud
 
     good = make_cloud(np.ones((10, 3), np.float32))
     good.data = good.data[:-7]  # truncated buffer
     with pytest.raises(Rejected) as exc:
-        message_to_scan(good, 1000)
+        message_to_scan(good)
     assert exc.value.kind == "bad_cloud"
     nan = make_cloud(np.full((10, 3), np.nan, np.float32))
     with pytest.raises(Rejected) as exc:
-        message_to_scan(nan, 1000)
+        message_to_scan(nan)
     assert exc.value.kind == "empty_cloud"
     with pytest.raises(Rejected):
-        message_to_scan(SimpleNamespace(header=None), 1000)
+        message_to_scan(SimpleNamespace(header=None))
 
 
 def test_intake_queue_drops_the_oldest_when_full():
@@ -167,7 +171,7 @@ def test_messages_from_a_candidate():
     T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
     T[:3, 3] = [1.0, 2.0, 3.0]
     cov = np.diag([0.1, 0.2, 0.3, 0.01, 0.02, 0.03])
-    cand = SimpleNamespace(
+    cand = LoopCandidate(
         query_id=7,
         match_id=2,
         query_stamp=1700000123.25,
@@ -178,6 +182,8 @@ def test_messages_from_a_candidate():
         yaw=yaw,
         relative_pose=T,
         covariance=cov,
+        query_pose=np.eye(4),
+        match_pose=np.eye(4),
     )
     loop = messages.loop_closure_msg(cand)
     assert list(loop.data) == [1700000123.25, 1700000001.5]
@@ -196,11 +202,11 @@ def test_messages_from_a_candidate():
 def test_quaternion_of_rotations_about_each_axis(angle):
     from scipy.spatial.transform import Rotation
 
-    from spherevlad_ros.node.messages import quaternion_from_matrix
+    from spherevlad_ros.core.geometry import quaternion_xyzw
 
     for axis in "xyz":
         R = Rotation.from_euler(axis, angle).as_matrix()
-        q = np.array(quaternion_from_matrix(R))
+        q = np.array(quaternion_xyzw(R))
         ref = Rotation.from_matrix(R).as_quat()
         assert np.allclose(q, ref, atol=1e-9) or np.allclose(q, -ref, atol=1e-9)
 

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spherevlad_ros.pipeline.config import OdometryConfig
-from spherevlad_ros.pipeline.odometry import GuardedOdometry
+from spherevlad_ros.core.config import OdometryConfig
+from spherevlad_ros.core.odometry import GuardedOdometry
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -107,7 +107,7 @@ def test_guard_survives_every_known_aborting_input():
         lines.append(f"    ({name!r}, lambda: {points}, lambda: {times}),")
     code = (
         "import json, numpy as np\n"
-        "from spherevlad_ros.pipeline.odometry import GuardedOdometry\n"
+        "from spherevlad_ros.core.odometry import GuardedOdometry\n"
         "rng = np.random.default_rng(0)\n"
         "good = rng.uniform(-30, 30, (5000, 3)); good[:, 2] *= 0.2; n = len(good)\n"
         "cases = [\n" + "\n".join(lines) + "\n]\n"
@@ -144,7 +144,7 @@ def test_guard_fuzzed_in_subprocess():
         import numpy as np
         from hypothesis import HealthCheck, given, settings, strategies as st
         from hypothesis.extra.numpy import arrays
-        from spherevlad_ros.pipeline.odometry import GuardedOdometry
+        from spherevlad_ros.core.odometry import GuardedOdometry
         odo = GuardedOdometry()
         floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
         count = [0]

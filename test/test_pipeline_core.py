@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 from test_pipeline_support import loop_drive
 
-from spherevlad_ros.pipeline.config import PipelineConfig, VerificationConfig
-from spherevlad_ros.pipeline.pipeline import PlaceRecognitionPipeline, Scan
-from spherevlad_ros.pipeline.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
-from spherevlad_ros.pipeline.verification import bev_translation, panorama_yaws, prepare_cloud, verify, yaw_matrix
+from spherevlad_ros.core.config import PipelineConfig, VerificationConfig
+from spherevlad_ros.core.geometry import yaw_matrix
+from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline, Scan
+from spherevlad_ros.core.runner import ScanRunner
+from spherevlad_ros.core.verification import bev_translation, panorama_yaws, prepare_cloud, verify
+from spherevlad_ros.evaluation.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
 
 
 class TinyDescriptor:
@@ -64,7 +66,7 @@ def test_config_from_nested_and_flat_dicts():
     cfg = PipelineConfig.from_dict(
         {"submap.spacing": "5", "odometry": {"deskew": "false", "voxel_size": "auto"}, "worker.queue_size": 2.0}
     )
-    assert cfg.submap.spacing == 5.0 and cfg.odometry.deskew is False and cfg.odometry.voxel_size is None
+    assert cfg.submap.spacing == 5.0 and cfg.odometry.deskew is False and cfg.odometry.voxel_size == 0.0
     assert cfg.worker.queue_size == 2 and isinstance(cfg.worker.queue_size, int)
     back = PipelineConfig.from_dict(cfg.to_dict())
     assert back.to_flat() == cfg.to_flat()
@@ -98,15 +100,13 @@ def test_process_scan_never_raises_and_counts_warnings(frames):
         result = pipeline.process_scan(scan)
         assert not result.accepted and result.warning, scan.stamp
     assert pipeline.process_scan(Scan(2.0, good, np.zeros(len(good)))).warning == "times_constant"
-    assert pipeline.process_scan(Scan(2.0, good)).warning == "stamp_repeated"
-    assert pipeline.process_scan(Scan(1.9, good)).warning == "stamp_backwards"
     accepted = pipeline.process_scan(Scan(2.1, frames[1].points, np.full(len(frames[1].points), np.nan)))
     assert accepted.accepted and accepted.warning == "times_nonfinite"
     stats = pipeline.stats()
-    assert stats["frames_in"] == len(bad) + 4
-    assert stats["frames_dropped"] == len(bad) + 2
-    assert stats["warnings.stamp_invalid"] == 3 and stats["warnings.too_few_points"] >= 3
-    assert stats["warnings_total"] == len(bad) + 4
+    assert stats["frames_in"] == len(bad) + 2
+    assert stats["frames_dropped"] == len(bad)
+    assert stats["warnings.bad_stamp"] == 3 and stats["warnings.too_few_points"] >= 3
+    assert stats["warnings_total"] == len(bad) + 2
     pipeline.close()
 
 
@@ -218,9 +218,28 @@ def test_pose_graph_removes_drift_with_a_loop():
     assert after < 0.3 * before, (before, after)
 
 
-def test_changing_frame_id_is_counted_and_the_cloud_still_used(frames):
-    with PlaceRecognitionPipeline(fast_config(), descriptor=TinyDescriptor()) as pipeline:
-        assert pipeline.process_scan(Scan(1.0, frames[0].points, frame_id="lidar")).warning is None
-        result = pipeline.process_scan(Scan(1.1, frames[1].points, frame_id="velodyne"))
-        assert result.accepted and result.warning == "frame_id_changed"
-        assert pipeline.stats()["warnings.frame_id_changed"] == 1
+def test_runner_applies_the_guard_rules_of_the_node(frames):
+    """Frame changes are dropped by default (accepted and counted with 'accept'); repeated and backward stamps
+    are dropped; a cloud over input.max_points is decimated."""
+    for policy, used in (("drop", 4), ("accept", 4)):
+        warned: list[str] = []
+        config = fast_config(**{"input.frame_id_change": policy, "input.max_points": 1000})
+        with PlaceRecognitionPipeline(config, descriptor=TinyDescriptor()) as pipeline:
+            warn = lambda kind, _msg, w=warned: w.append(kind)  # noqa: E731
+            runner = ScanRunner(pipeline, config.input, warn, block_when_full=True)
+            scans = [
+                Scan(1.0, frames[0].points, frame_id="lidar"),
+                Scan(1.1, frames[1].points, frame_id="velodyne"),
+                Scan(1.1, frames[2].points, frame_id="lidar"),
+                Scan(1.05, frames[2].points, frame_id="lidar"),
+                Scan(1.2, frames[2].points, frame_id="lidar"),
+                Scan(1.3, np.repeat(frames[3].points, 3, axis=0), frame_id="lidar"),
+            ]
+            for scan in scans:
+                runner.submit(lambda scan=scan: (scan.stamp, scan.frame_id), lambda scan=scan: (scan, []))
+            assert runner.wait_idle(60.0)
+            runner.close()
+            assert runner.scans_processed == used
+            assert warned.count("frame_id_changed") == 1 and "cloud_decimated" in warned
+            expected = {"stamp_repeated", "stamp_backwards"} if policy == "accept" else {"stamp_backwards"}
+            assert expected <= set(warned)

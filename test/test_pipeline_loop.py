@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from test_pipeline_support import loop_drive
 
+from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline, Scan
 from spherevlad_ros.errors import DatabaseError
-from spherevlad_ros.pipeline.config import PipelineConfig
-from spherevlad_ros.pipeline.pipeline import PlaceRecognitionPipeline, Scan
 
 SETTINGS = {
     "descriptor.backend": "scancontext",

@@ -72,7 +72,7 @@ def write_bag(path: Path, frames: list[SynthFrame], storage: str, topic: str = "
     from rosbags.typesys import Stores, get_typestore
     from scipy.spatial.transform import Rotation
 
-    from spherevlad_ros.pointcloud import make_cloud, sec_to_stamp
+    from spherevlad_ros.io.pointcloud import make_cloud, sec_to_stamp
 
     ros2 = get_typestore(Stores.ROS2_JAZZY)
     pc_type, od_type = "sensor_msgs/msg/PointCloud2", "nav_msgs/msg/Odometry"

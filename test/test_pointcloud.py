@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spherevlad_ros.errors import PointCloudError
-from spherevlad_ros.pointcloud import (
+from spherevlad_ros.io.pointcloud import (
     DATATYPES,
     FLOAT32,
     build_message,
@@ -22,7 +22,7 @@ from spherevlad_ros.pointcloud import (
     sec_to_stamp,
     stamp_to_sec,
 )
-from spherevlad_ros.scan_io import read_kitti_bin, read_pcd_structured
+from spherevlad_ros.io.scan_io import read_kitti_bin, read_pcd_structured
 
 FLAVOURS = ("rclpy", "rosbags")
 STAMP = 1_700_000_000.25

@@ -7,8 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from spherevlad_ros.pointcloud import make_cloud_structured, read_cloud, read_structured
-from spherevlad_ros.scan_io import read_pcd_structured
+from spherevlad_ros.io.pointcloud import make_cloud_structured, read_cloud, read_structured
+from spherevlad_ros.io.scan_io import read_pcd_structured
 
 pytestmark = [pytest.mark.ros, pytest.mark.shared]
 

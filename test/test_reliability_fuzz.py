@@ -21,7 +21,7 @@ from hypothesis import strategies as st  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from test_node_support import FAST_PIPELINE, frame_cloud, ros_harness, sim_drive, wait_until  # noqa: E402
 
-from spherevlad_ros.pointcloud import TIME_FIELDS, make_cloud_structured  # noqa: E402
+from spherevlad_ros.io.pointcloud import TIME_FIELDS, make_cloud_structured  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

@@ -18,7 +18,7 @@ rclpy = pytest.importorskip("rclpy")
 from nav_msgs.msg import Odometry  # noqa: E402
 from test_node_support import FAST_PIPELINE, frame_cloud, ros_harness, sim_drive, wait_until  # noqa: E402
 
-from spherevlad_ros.pointcloud import make_cloud  # noqa: E402
+from spherevlad_ros.io.pointcloud import make_cloud  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

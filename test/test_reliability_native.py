@@ -21,7 +21,7 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from test_node_support import FAST_PIPELINE, Recorder, frame_cloud, process_tester, sim_drive, wait_until  # noqa: E402
 
-from spherevlad_ros.pointcloud import make_cloud  # noqa: E402
+from spherevlad_ros.io.pointcloud import make_cloud  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

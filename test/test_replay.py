@@ -9,8 +9,8 @@ import pytest
 from test_pipeline_support import loop_drive, write_bag
 
 from spherevlad_ros.cli import main as cli_main
-from spherevlad_ros.pipeline.config import PipelineConfig
-from spherevlad_ros.pipeline.replay import replay
+from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.replay import replay
 
 SETTINGS = {
     "descriptor.backend": "scancontext",
@@ -103,7 +103,7 @@ def test_cli_replay_errors_are_clear(tmp_path, capsys):
 def test_ground_truth_from_tum_and_kitti_files(tmp_path):
     from scipy.spatial.transform import Rotation
 
-    from spherevlad_ros.pipeline.replay import GroundTruth
+    from spherevlad_ros.replay import GroundTruth
 
     frames = loop_drive(laps=0.05, step=2.0, density=0.01)
     stamps = np.array([f.stamp for f in frames])

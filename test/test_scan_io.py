@@ -7,7 +7,7 @@ import pytest
 from pypcd4 import Encoding, PointCloud
 
 from spherevlad_ros.errors import PointCloudError
-from spherevlad_ros.scan_io import (
+from spherevlad_ros.io.scan_io import (
     read_kitti_bin,
     read_pcd,
     read_pcd_structured,

@@ -57,8 +57,8 @@ def test_shipped_model_loads_with_complete_metadata(name: str) -> None:
 @pytest.fixture(scope="module")
 def held_out_drive() -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:
     """Panoramas, positions, headings and travelled distances of a held-out drive's submaps."""
+    from spherevlad_ros.core.submaps import SubmapConfig, build_submaps
     from spherevlad_ros.sim.simulation import simulate_drive
-    from spherevlad_ros.submaps import SubmapConfig, build_submaps
 
     drive = simulate_drive("urban", "vlp16", seed=4242, length=300.0, revisit="both", scan_spacing=2.0)
     submaps = build_submaps(drive.frames, SubmapConfig())

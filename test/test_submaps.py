@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from spherevlad_ros.errors import PointCloudError
-from spherevlad_ros.submaps import (
+from spherevlad_ros.core.geometry import gravity_aligned
+from spherevlad_ros.core.submaps import (
     Submap,
     SubmapBuilder,
     SubmapCache,
     SubmapConfig,
     build_submaps,
-    gravity_aligned,
     voxel_downsample,
 )
+from spherevlad_ros.errors import PointCloudError
 
 
 def pose(x: float, y: float = 0.0, z: float = 0.0, yaw: float = 0.0, roll: float = 0.0, pitch: float = 0.0):
@@ -230,7 +230,7 @@ def test_cache_content_fingerprint_without_dataset_identity(tmp_path):
 
 
 def test_thin_scan_keeps_one_original_point_per_voxel():
-    from spherevlad_ros.submaps import thin_scan
+    from spherevlad_ros.core.submaps import thin_scan
 
     rng = np.random.default_rng(3)
     cloud = rng.uniform(-10, 10, (4000, 3)).astype(np.float32)

@@ -31,10 +31,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from spherevlad_ros.cli.replay import print_summary
+    from spherevlad_ros.core.config import PipelineConfig
     from spherevlad_ros.errors import SphereVladError
     from spherevlad_ros.model.model_file import default_model_path
-    from spherevlad_ros.pipeline.config import PipelineConfig
-    from spherevlad_ros.pipeline.replay import replay
+    from spherevlad_ros.replay import replay
     from spherevlad_ros.sim.simulation import simulate_drive
     from spherevlad_ros.sim.writers import write_rosbag
 

@@ -94,8 +94,8 @@ def register(subparsers: Any) -> None:
 
 
 def _source(args: argparse.Namespace) -> Any:
-    from spherevlad_ros import datasets
     from spherevlad_ros.evaluation import sources
+    from spherevlad_ros.io import datasets
 
     chosen = [n for n in ("sim", "kitti", "folder", "bag") if getattr(args, n)]
     if len(chosen) != 1:

@@ -7,6 +7,11 @@ import logging
 import sys
 from pathlib import Path
 
+from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.errors import ConfigError, SphereVladError
+from spherevlad_ros.evaluation.closures import GT_RADIUS
+from spherevlad_ros.replay import ReplayResult, replay
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -15,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Replay a bag through the pipeline; write closures (CSV/JSON), and with ground truth report "
         "loop-closure precision/recall, ATE before/after a pose graph, and a PNG of the trajectory.",
     )
-    p.add_argument("bag", type=Path, help="bag directory (rosbag2) or .bag file (ROS 1)")
+    p.add_argument("bag", type=Path, nargs="?", help="bag directory (rosbag2) or .bag file (ROS 1)")
     p.add_argument("--topic", default="/points", help="sensor_msgs/PointCloud2 topic (default /points)")
     p.add_argument("--poses", default=None, help="ground truth: TUM/KITTI pose file or a nav_msgs/Odometry topic")
     p.add_argument("--database", type=Path, default=None, help="prior database directory to load first")
@@ -23,29 +28,47 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("replay_out"), help="output directory (default replay_out)")
     p.add_argument("--rate", type=float, default=None, help="real-time factor (default: as fast as possible)")
     p.add_argument("--config", type=Path, default=None, help="pipeline parameters (YAML/JSON, or a node params file)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one parameter")
-    p.add_argument("--gt-radius", type=float, default=8.0, help="metres within which a closure counts as correct")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override one parameter (see --help-params)"
+    )
+    p.add_argument("--help-params", action="store_true", help="list every pipeline parameter and exit")
+    p.add_argument(
+        "--gt-radius",
+        type=float,
+        default=GT_RADIUS,
+        help=f"metres within which a closure counts as correct (default {GT_RADIUS:g})",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
-def load_config(path: Path | None, overrides: list[str]):
-    """PipelineConfig from an optional YAML/JSON file (or a node params file) plus KEY=VALUE overrides."""
-    from spherevlad_ros.pipeline.config import PipelineConfig
+def params_help() -> str:
+    """The pipeline parameters with their defaults, allowed values and descriptions (from the config fields)."""
+    lines = []
+    for spec in PipelineConfig().specs():
+        allowed = f" [{spec.constraints}]" if spec.constraints else ""
+        lines.append(f"{spec.name} = {spec.default!r}{allowed}\n    {spec.description}")
+    return "\n".join(lines)
 
+
+def load_config(path: Path | None, overrides: list[str]) -> PipelineConfig:
+    """PipelineConfig from an optional YAML/JSON file (or a node params file) plus KEY=VALUE overrides."""
     data: dict = {}
     for item in overrides:
         key, sep, value = item.partition("=")
         if not sep:
-            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
         data[key.strip()] = value.strip()
     return PipelineConfig.from_file(path, data) if path is not None else PipelineConfig.from_dict(data)
 
 
 def run(args: argparse.Namespace) -> int:
-    from spherevlad_ros.errors import SphereVladError
-    from spherevlad_ros.pipeline.replay import replay
-
+    if args.help_params:
+        print(params_help())
+        return 0
+    if args.bag is None:
+        print("error: the bag argument is required", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.rate is not None and not args.rate > 0:
         print("error: --rate must be > 0", file=sys.stderr)
@@ -64,19 +87,20 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             gt_radius=args.gt_radius,
         )
-    except (SphereVladError, ValueError, OSError) as exc:
+    except (SphereVladError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print_summary(result)
     return 0
 
 
-def print_summary(result) -> None:
+def print_summary(result: ReplayResult) -> None:
     """Human-readable summary of a ReplayResult."""
     st = result.stats
     print(
         f"{result.scans} scans in {result.wall_s:.1f} s ({result.unreadable} unreadable, "
-        f"{st['frames_dropped']} rejected), {st['submaps']} submaps, {len(result.candidates)} loop closures"
+        f"{st['frames_dropped'] + st.get('rejected', 0)} rejected), {st['submaps']} submaps, "
+        f"{len(result.candidates)} loop closures"
     )
     if not st.get("model_trained", 1):
         print("WARNING: the model is UNTRAINED (no shipped model file): closures are not meaningful")

@@ -6,9 +6,9 @@ import logging
 import tempfile
 from pathlib import Path
 
+from spherevlad_ros.core.config import DescriptorConfig
 from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.errors import ModelFileError
-from spherevlad_ros.pipeline.config import DescriptorConfig
 
 UNTRAINED_WARNING = (
     "!!! NO SHIPPED MODEL FILE at {path}: using an UNTRAINED (randomly initialised) {name} network. "

@@ -1,4 +1,10 @@
-"""Configuration of the place-recognition pipeline: nested dataclasses with dict / dotted-key round trips."""
+"""Configuration of the place-recognition pipeline: nested dataclasses with dict / dotted-key round trips.
+
+Every field is declared with `param(default, description, low, high, choices)`: this is the one place where a
+parameter's default, meaning and allowed values are written. The node's parameter declarations, the
+documented `config/place_node.yaml`, the table in docs/node.md and `spherevlad replay --help-params` are
+generated from it (spherevlad_ros/node/params.py).
+"""
 
 from __future__ import annotations
 
@@ -8,109 +14,204 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from spherevlad_ros.submaps import SubmapConfig
+import yaml
+
+from spherevlad_ros.core.schema import ParamSpec, check_fields, field_specs, param
+from spherevlad_ros.core.submaps import SubmapConfig
+from spherevlad_ros.errors import ConfigError
 
 BACKENDS = ("spherevlad++", "spherevlad", "scancontext")
+
+
+@dataclass
+class InputConfig:
+    """What reaches the pipeline: the input guard (stamps, frames, size) and the intake queue before odometry."""
+
+    reliable: bool = param(
+        False,
+        "Subscribe to `points` with reliable QoS (bag playback, `ros2 bag play`); false = sensor-data QoS "
+        "(best effort), what LiDAR drivers publish. Node only.",
+    )
+    qos_depth: int = param(
+        10,
+        "History depth of the `points` subscription: DDS keeps the newest N clouds while the node is busy (KISS-ICP "
+        "holds Python's GIL during a registration); older ones are lost and counted as stamp gaps. Node only.",
+        1,
+        1000,
+    )
+    queue_size: int = param(
+        4,
+        "Clouds converted and waiting for odometry; when full the oldest waiting cloud is dropped and counted "
+        "(`intake_dropped` in /diagnostics), unless the replay runs as fast as possible (then it waits). Bounds "
+        "memory under overload.",
+        1,
+        1000,
+    )
+    max_points: int = param(
+        1_000_000,
+        "Clouds with more points are decimated (every k-th point) to at most this many, with a counted warning.",
+        1000,
+        100_000_000,
+    )
+    frame_id_change: str = param(
+        "drop",
+        "What to do when a cloud's frame_id differs from the first one seen: 'drop' the cloud (counted warning) "
+        "or 'accept' it (counted warning). ~/reset forgets the frame.",
+        choices=("drop", "accept"),
+    )
+    gap_factor: float = param(
+        1.8,
+        "An interval between consecutive cloud stamps longer than this many median intervals counts as a stamp "
+        "gap (messages lost before the node); gaps and the estimated number of missing clouds go to /diagnostics.",
+        1.1,
+        100.0,
+    )
 
 
 @dataclass
 class OdometryConfig:
     """KISS-ICP settings plus the guard's limits."""
 
-    max_range: float = 100.0
-    min_range: float = 0.0
-    voxel_size: float | None = None
-    """KISS-ICP map voxel size in metres; None = max_range / 100 (KISS-ICP's own default)."""
-    deskew: bool = True
-    """Motion-compensate with per-point times when the cloud has usable ones."""
-    min_points: int = 100
-    """Frames with fewer valid points in range are skipped (counted warning)."""
-    max_time_span: float = 1.0
-    """Per-point times spreading over more seconds than this are implausible: deskew off for that frame."""
-    max_threads: int = 0
-    """KISS-ICP registration threads, 0 = automatic."""
-    max_points: int = 60000
-    """Clouds with more points are thinned by a uniform stride before registration; 0 = never.
-
-    Deskewing and voxelising cost grows with the raw point count while KISS-ICP registers ~1-2k voxel points
-    either way: a 120k-point HDL-64 sweep thinned to 60k costs half as much with the same drift (bench/pipeline.py).
-    """
+    max_range: float = param(
+        100.0, "Points farther than this (m) from the sensor are ignored by KISS-ICP.", 1.0, 1000.0
+    )
+    min_range: float = param(0.0, "Points closer than this (m) are ignored (the robot itself).", 0.0, 100.0)
+    voxel_size: float = param(0.0, "KISS-ICP map voxel size (m); 0 = auto (max_range / 100).", 0.0, 10.0)
+    deskew: bool = param(
+        True,
+        "Motion-compensate clouds that have usable per-point times (constant, non-finite or out-of-order times "
+        "turn it off for that frame with a counted warning).",
+    )
+    min_points: int = param(100, "Frames with fewer valid points in range are skipped (counted).", 1, 10_000_000)
+    max_time_span: float = param(
+        1.0,
+        "Per-point times spread over more seconds than this are implausible: deskew off for that frame.",
+        0.001,
+        60.0,
+    )
+    max_threads: int = param(0, "KISS-ICP registration threads; 0 = automatic.", 0, 256)
+    max_points: int = param(
+        60000,
+        "Clouds with more points are thinned by a uniform stride before odometry and submaps; 0 = never. "
+        "Deskewing and voxelising cost grows with the raw point count while KISS-ICP registers ~1-2k voxel points "
+        "either way: a 120k-point sweep thinned to 60k costs half as much with the same drift (bench/pipeline.py).",
+        0,
+        100_000_000,
+    )
 
     @property
     def voxel_size_or_auto(self) -> float:
-        return float(self.voxel_size) if self.voxel_size else float(self.max_range) / 100.0
+        return float(self.voxel_size) if self.voxel_size > 0 else float(self.max_range) / 100.0
 
 
 @dataclass
 class MatchingConfig:
     """Database search: top-k, acceptance threshold, exclusion of the recent past."""
 
-    top_k: int = 5
-    max_distance: float = 0.9
-    """Accept a match only when its descriptor distance is at most this (L2 for SphereVLAD, cosine for Scan Context)."""
-    exclude_recent_s: float = 10.0
-    """Submaps younger than this many seconds (before the query) are not searched."""
-    exclude_recent_m: float = 40.0
-    """Submaps less than this many metres of travelled distance before the query are not searched."""
-    localisation_only: bool = False
-    """Match against the loaded database without adding new submaps to it."""
-    index: str = "exact"
-    """"exact" (numpy) or "faiss" (flat L2 index, same results, faster for large maps)."""
+    top_k: int = param(5, "Database neighbours considered per query submap.", 1, 1000)
+    max_distance: float = param(
+        0.9,
+        "Accept a match only when its descriptor distance is at most this (L2 for SphereVLAD, cosine for Scan "
+        "Context).",
+        0.0,
+        1e6,
+    )
+    exclude_recent_s: float = param(10.0, "Submaps younger than this (s) before the query are not searched.", 0.0, 1e7)
+    exclude_recent_m: float = param(
+        40.0, "Submaps less than this many metres of travel before the query are not searched.", 0.0, 1e7
+    )
+    localisation_only: bool = param(
+        False, "Match against the loaded database without adding new submaps to it (localisation mode)."
+    )
+    index: str = param(
+        "exact",
+        "Database search: 'exact' (numpy) or 'faiss' (flat L2 index, same results, faster for large maps).",
+        choices=("exact", "faiss"),
+    )
 
 
 @dataclass
 class VerificationConfig:
     """Geometric verification: initial yaw from the descriptor, then point-to-point ICP between the submaps."""
 
-    enabled: bool = True
-    max_icp_rmse: float = 0.7
-    """Accept when the RMSE (metres) of the inlier correspondences is at most this..."""
-    min_fitness: float = 0.75
-    """...and at least this fraction of the query submap's points have a correspondence."""
-    icp_max_iter: int = 20
-    max_correspondence: float = 1.0
-    """Largest point-to-point distance (metres) counted as a correspondence at the final iteration."""
-    voxel_size: float = 0.8
-    """Submaps are downsampled to this voxel size (metres) before ICP and when stored for verification."""
-    yaw_candidates: int = 2
-    """How many best yaw hypotheses from the descriptor are tried."""
-    max_candidates: int = 3
-    """At most this many of the top-k database hits are verified (closest first; the first accepted wins)."""
-    max_points: int = 2500
-    """The query submap is randomly subsampled to at most this many points for ICP (bounds the latency)."""
-    ground_clearance: float = 0.5
-    """Fitness counts only query points this far (metres) above the estimated ground."""
-    min_overlap: float = 0.3
-    """Candidates whose best bird's-eye overlay covers less than this fraction of occupied cells are rejected
-    before ICP (a cheap test: accepted loops overlap 0.47-0.70, rejected ones 0.08-0.20 in bench/pipeline.py)."""
+    enabled: bool = param(True, "Verify candidates geometrically (descriptor yaw, then ICP).")
+    max_icp_rmse: float = param(0.7, "Accept when the ICP inlier RMSE (m) is at most this...", 0.0, 100.0)
+    min_fitness: float = param(
+        0.75, "...and at least this fraction of the query submap's points have a correspondence.", 0.0, 1.0
+    )
+    icp_max_iter: int = param(20, "ICP iterations.", 1, 10000)
+    max_correspondence: float = param(
+        1.0, "Largest point distance (m) counted as a correspondence at the final ICP iteration.", 0.01, 100.0
+    )
+    voxel_size: float = param(
+        0.8, "Submaps are downsampled to this voxel size (m) before ICP and when stored for verification.", 0.01, 10.0
+    )
+    yaw_candidates: int = param(2, "How many best yaw hypotheses from the descriptor are tried.", 1, 360)
+    max_candidates: int = param(
+        3,
+        "At most this many of the top-k database hits are verified (closest first; the first accepted wins).",
+        1,
+        1000,
+    )
+    max_points: int = param(
+        2500,
+        "The query submap is randomly subsampled to at most this many points for ICP (bounds the latency).",
+        10,
+        10_000_000,
+    )
+    ground_clearance: float = param(
+        0.5, "Fitness counts only query points this far (m) above the estimated ground.", 0.0, 100.0
+    )
+    min_overlap: float = param(
+        0.3,
+        "Reject a candidate before ICP when its best bird's-eye overlay covers less than this fraction of "
+        "occupied 0.5 m cells (0 = always run ICP; accepted loops overlap 0.47-0.70, rejected ones 0.08-0.20 in "
+        "bench/pipeline.py).",
+        0.0,
+        1.0,
+    )
 
 
 @dataclass
 class WorkerConfig:
-    queue_size: int = 4
-    """Submaps waiting for encoding; when full the oldest waiting one is dropped (counted)..."""
-    block_when_full: bool = False
-    """...unless this is set (offline replay): then `process_scan` waits for room instead of dropping."""
-    switch_interval: float = 0.0005
-    """Python thread switch interval (s) the pipeline sets for the process; 0 leaves it alone.
+    """The encoding worker: its queue and the thread switch interval."""
 
-    The scan thread and the worker share one interpreter. KISS-ICP's Python steps wait for the GIL, and at
-    Python's default 5 ms a busy worker added tens of milliseconds to every scan (bench/pipeline.py).
-    """
+    queue_size: int = param(
+        4, "Submaps waiting for encoding; when full the oldest is dropped (counted in /diagnostics)...", 1, 1000
+    )
+    block_when_full: bool = param(
+        False,
+        "...unless this is set: then odometry waits for room instead of dropping the oldest submap (offline "
+        "replay; in the node the intake queue then drops clouds instead).",
+    )
+    switch_interval: float = param(
+        0.0005,
+        "Python thread switch interval (s) set for the process by the runner, so the worker thread cannot hold up "
+        "odometry for long (Python's default is 0.005: a busy worker added tens of milliseconds to every scan, "
+        "bench/pipeline.py); 0 = leave it.",
+        0.0,
+        0.1,
+    )
 
 
 @dataclass
 class DescriptorConfig:
-    backend: str = "spherevlad++"
-    model_path: str = ""
-    """TorchScript model file; "" = the shipped default for the back end."""
-    device: str = "auto"
+    """Which descriptor back end encodes the submaps."""
+
+    backend: str = param("spherevlad++", "Descriptor back end.", choices=BACKENDS)
+    model_path: str = param(
+        "",
+        "TorchScript model file; '' = the shipped default for the back end. Model files execute code: load only "
+        "files from trusted sources.",
+    )
+    device: str = param("auto", "Torch device: 'auto', 'cpu', 'cuda' or 'cuda:N'.")
 
 
 @dataclass
 class PipelineConfig:
     """Everything the pipeline, the node and the replay need."""
 
+    input: InputConfig = field(default_factory=InputConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     submap: SubmapConfig = field(default_factory=SubmapConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
@@ -126,15 +227,23 @@ class PipelineConfig:
         """Flat dotted keys, e.g. {"submap.spacing": 3.0}."""
         return {f"{sec}.{key}": value for sec, values in self.to_dict().items() for key, value in values.items()}
 
+    def specs(self) -> list[ParamSpec]:
+        """Every parameter with its description and range, defaults from this config."""
+        return [s for name in SECTIONS for s in field_specs(getattr(self, name), name, pipeline=True)]
+
+    def copy(self) -> PipelineConfig:
+        """An independent copy (callers that adjust a config for one run leave the caller's alone)."""
+        return PipelineConfig.from_dict(self.to_flat())
+
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> PipelineConfig:
-        """Build from a nested dict, flat dotted keys, or a mix; unknown keys raise ValueError naming them."""
+        """Build from a nested dict, flat dotted keys, or a mix; unknown keys raise ConfigError naming them."""
         config = cls()
         for key, value in _flatten(data or {}).items():
             section, _, name = key.partition(".")
-            target = getattr(config, section, None) if section in _SECTIONS else None
+            target = getattr(config, section, None) if section in SECTIONS else None
             if target is None or not name or name not in {f.name for f in dataclasses.fields(target)}:
-                raise ValueError(f"unknown pipeline parameter {key!r}")
+                raise ConfigError(f"unknown pipeline parameter {key!r}")
             setattr(target, name, _coerce(getattr(target, name), value, key))
         config.validate()
         return config
@@ -144,49 +253,33 @@ class PipelineConfig:
         """Read YAML or JSON (nested or dotted keys), also a ROS 2 params file of the node.
 
         A params file (`<node>: ros__parameters: ...`, e.g. config/hdl64.yaml) is unwrapped and its node-only
-        sections (input, frames, database, ...) are ignored, so the offline tools run with a sensor profile.
+        sections (frames, database, ...) are ignored, so the offline tools run with a sensor profile.
         """
         path = Path(path)
-        text = path.read_text()
-        if path.suffix in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text) or {}
-        else:
-            data = json.loads(text)
+        try:
+            text = path.read_text()
+            data = yaml.safe_load(text) if path.suffix in (".yaml", ".yml") else json.loads(text)
+        except (OSError, yaml.YAMLError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"{path}: cannot read parameters: {exc}") from exc
+        data = data or {}
         if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of parameters, got {type(data).__name__}")
+            raise ConfigError(f"{path}: expected a mapping of parameters, got {type(data).__name__}")
         params = [v["ros__parameters"] for v in data.values() if isinstance(v, dict) and "ros__parameters" in v]
         if params:
             data = {}
             for block in params:
-                data.update({k: v for k, v in _flatten(block).items() if k.partition(".")[0] in _SECTIONS})
+                data.update({k: v for k, v in _flatten(block).items() if k.partition(".")[0] in SECTIONS})
         return cls.from_dict({**_flatten(data), **(overrides or {})})
 
     def validate(self) -> None:
-        """Raise ValueError naming the first parameter that is out of range."""
-        checks = [
-            (self.odometry.max_range > self.odometry.min_range >= 0, "odometry.max_range must exceed min_range >= 0"),
-            (self.odometry.voxel_size is None or self.odometry.voxel_size > 0, "odometry.voxel_size must be > 0"),
-            (self.odometry.min_points >= 1, "odometry.min_points must be >= 1"),
-            (self.odometry.max_points >= 0, "odometry.max_points must be >= 0 (0 = no thinning)"),
-            (self.submap.spacing > 0, "submap.spacing must be > 0"),
-            (self.matching.top_k >= 1, "matching.top_k must be >= 1"),
-            (self.matching.max_distance > 0, "matching.max_distance must be > 0"),
-            (self.matching.index in ("exact", "faiss"), "matching.index must be 'exact' or 'faiss'"),
-            (self.worker.queue_size >= 1, "worker.queue_size must be >= 1"),
-            (0.0 <= self.worker.switch_interval <= 0.1, "worker.switch_interval must be in [0, 0.1] s"),
-            (self.verification.icp_max_iter >= 1, "verification.icp_max_iter must be >= 1"),
-            (self.verification.max_candidates >= 1, "verification.max_candidates must be >= 1"),
-            (0.0 <= self.verification.min_fitness <= 1.0, "verification.min_fitness must be in [0, 1]"),
-            (self.descriptor.backend in BACKENDS, f"descriptor.backend must be one of {BACKENDS}"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(message)
+        """Raise ConfigError naming the first parameter that is outside its declared range or choices."""
+        for name in SECTIONS:
+            check_fields(getattr(self, name), name)
+        if not self.odometry.max_range > self.odometry.min_range:
+            raise ConfigError("odometry.max_range must exceed odometry.min_range")
 
 
-_SECTIONS = ("odometry", "submap", "matching", "verification", "worker", "descriptor")
+SECTIONS = tuple(f.name for f in dataclasses.fields(PipelineConfig))
 
 
 def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -213,13 +306,12 @@ def _coerce(current: Any, value: Any, key: str) -> Any:
             if isinstance(value, float) and not value.is_integer():
                 raise ValueError(value)
             return int(value)
-        if isinstance(current, float) or current is None:
+        if isinstance(current, float):
             if value is None or (isinstance(value, str) and value.lower() in ("", "none", "auto")):
-                return None if current is None else float(current)
-            number = float(value)
-            return None if current is None and number <= 0 else number
+                return float(current)
+            return float(value)
         if isinstance(current, str):
             return str(value)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"pipeline parameter {key!r}: cannot use {value!r}") from exc
+        raise ConfigError(f"pipeline parameter {key!r}: cannot use {value!r}") from exc
     return value

@@ -1,27 +1,25 @@
-"""Everything between a PointCloud2 arriving and the pipeline seeing it: checks, conversion, a bounded queue.
+"""The one input guard: what the node and the replay check before a scan reaches the pipeline.
 
-ROS-free (duck-typed messages) so it is unit-tested without DDS. Each rejected cloud has a kind (for the counted,
-rate-limited warning) and a message naming the problem.
+ROS-free, so it is unit-tested without DDS. Each rejected cloud has a kind (for the counted, rate-limited
+warning) and a message naming the problem; rules and kinds are documented in docs/node.md ("Bad input").
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import statistics
-import threading
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from spherevlad_ros.errors import PointCloudError
-from spherevlad_ros.pipeline.pipeline import Scan
-from spherevlad_ros.pointcloud import read_cloud
+from spherevlad_ros.core.config import InputConfig
+from spherevlad_ros.core.types import Scan
 
 
 class Rejected(Exception):
-    """A cloud the node does not pass on; `kind` names the counter, the message says why."""
+    """A cloud that is not passed on; `kind` names the counter, the message says why."""
 
     def __init__(self, kind: str, message: str):
         super().__init__(message)
@@ -102,77 +100,33 @@ class FrameGuard:
         self.frame_id = None
 
 
-def message_to_scan(msg: Any, max_points: int) -> tuple[Scan, list[IntakeNote]]:
-    """Convert a PointCloud2 to a pipeline Scan (non-finite points removed, decimated above max_points).
+class InputGuard:
+    """Frame, stamp and size rules of `InputConfig`, applied in that order (see the module docstring)."""
 
-    Raises Rejected("bad_cloud" | "empty_cloud", ...) for clouds that cannot be used.
-    """
-    notes: list[IntakeNote] = []
-    try:
-        cloud = read_cloud(msg, remove_nonfinite=True)
-    except PointCloudError as exc:
-        kind = "empty_cloud" if "zero points" in str(exc) or "no finite point" in str(exc) else "bad_cloud"
-        raise Rejected(kind, f"unusable PointCloud2: {exc}") from exc
-    except (AttributeError, TypeError, ValueError, OverflowError, MemoryError) as exc:
-        raise Rejected("bad_cloud", f"unusable PointCloud2: {type(exc).__name__}: {exc}") from exc
-    xyz, times = cloud.xyz, cloud.times
-    if cloud.num_removed:
-        notes.append(IntakeNote("nonfinite_points", f"{cloud.num_removed} points with NaN/Inf coordinates removed"))
-    for text in cloud.warnings:
-        notes.append(IntakeNote("point_times", text))
-    n = xyz.shape[0]  # read_cloud raised if no finite point is left
-    if n > max_points:
-        step = math.ceil(n / max_points)
-        xyz = xyz[::step]
-        times = None if times is None else times[::step]
-        notes.append(IntakeNote("cloud_decimated", f"cloud of {n} points decimated by {step} to {xyz.shape[0]}"))
-    xyz = np.ascontiguousarray(xyz, dtype=np.float32)
-    return Scan(stamp=cloud.stamp, points=xyz, times=times, frame_id=cloud.frame_id), notes
+    def __init__(self, config: InputConfig | None = None) -> None:
+        config = config or InputConfig()
+        self.max_points = int(config.max_points)
+        self.frames = FrameGuard(config.frame_id_change)
+        self.stamps = StampGuard(config.gap_factor)
 
+    def check_header(self, stamp: float, frame_id: str) -> list[IntakeNote]:
+        """Accept a cloud's header (remembering its frame and stamp) or raise Rejected; notes for accepted ones."""
+        note = self.frames.check(str(frame_id))
+        self.stamps.check(float(stamp))
+        return [note] if note is not None else []
 
-class IntakeQueue:
-    """Bounded FIFO of scans between the subscription callback and the processing thread.
+    def limit(self, scan: Scan) -> tuple[Scan, IntakeNote | None]:
+        """`scan` decimated (every k-th point) to at most `max_points`, with a note when it was."""
+        n = len(scan.points)
+        if n <= self.max_points:
+            return scan, None
+        step = math.ceil(n / self.max_points)
+        times = None if scan.times is None else np.ascontiguousarray(scan.times[::step])
+        thinned = dataclasses.replace(scan, points=np.ascontiguousarray(scan.points[::step]), times=times)
+        note = IntakeNote("cloud_decimated", f"cloud of {n} points decimated by {step} to {len(thinned.points)}")
+        return thinned, note
 
-    When full, the oldest waiting scan is dropped (counted): under overload the node keeps up with the newest
-    data and its memory stays bounded.
-    """
-
-    def __init__(self, maxsize: int):
-        self._items: collections.deque[Scan] = collections.deque()
-        self._maxsize = int(maxsize)
-        self._cond = threading.Condition()
-        self.dropped = 0
-        self.max_depth = 0
-
-    def put(self, item: Scan) -> Scan | None:
-        """Enqueue; returns the dropped oldest item when the queue was full."""
-        with self._cond:
-            dropped = None
-            if len(self._items) >= self._maxsize:
-                dropped = self._items.popleft()
-                self.dropped += 1
-            self._items.append(item)
-            self.max_depth = max(self.max_depth, len(self._items))
-            self._cond.notify()
-            return dropped
-
-    def get(self, timeout: float) -> Scan | None:
-        """Oldest item, or None after `timeout` seconds."""
-        with self._cond:
-            if not self._items:
-                self._cond.wait(timeout)
-            return self._items.popleft() if self._items else None
-
-    def clear(self) -> int:
-        with self._cond:
-            n = len(self._items)
-            self._items.clear()
-            return n
-
-    def wake(self) -> None:
-        with self._cond:
-            self._cond.notify_all()
-
-    def __len__(self) -> int:
-        with self._cond:
-            return len(self._items)
+    def reset(self) -> None:
+        """Forget the frame and the last stamp (after ~/reset or a restarted bag)."""
+        self.frames.reset()
+        self.stamps.reset()

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spherevlad_ros.pipeline.config import MatchingConfig
-from spherevlad_ros.pipeline.database import DescriptorDatabase
+from spherevlad_ros.core.config import MatchingConfig
+from spherevlad_ros.core.database import DescriptorDatabase
 
 
 @dataclass

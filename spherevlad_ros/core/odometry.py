@@ -17,7 +17,7 @@ from kiss_icp.config import KISSConfig
 from kiss_icp.kiss_icp import KissICP
 from kiss_icp.preprocess import Preprocessor
 
-from spherevlad_ros.pipeline.config import OdometryConfig
+from spherevlad_ros.core.config import OdometryConfig
 
 # Coordinates beyond this (metres) are garbage, not geometry; they would also overflow voxel keys.
 _MAX_ABS_COORD = 1.0e4

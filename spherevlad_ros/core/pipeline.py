@@ -4,6 +4,9 @@ Per scan, in the calling thread: guarded KISS-ICP odometry and the submap builde
 goes into a bounded queue; one worker thread encodes it, searches the database (recent submaps excluded),
 verifies the best hits geometrically and reports an accepted loop closure through `on_candidate` (called
 from the worker thread). Bad input never raises out of `process_scan`: it is a counted warning.
+
+Stamps, frame ids and cloud sizes are checked before a scan gets here, by the one `InputGuard` that the
+`ScanRunner` (core/runner.py) applies for the node and the replay alike.
 """
 
 from __future__ import annotations
@@ -11,81 +14,27 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
-import sys
 import threading
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from spherevlad_ros.core.backend import make_descriptor
+from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.core.database import DatabaseEntry, DescriptorDatabase
+from spherevlad_ros.core.geometry import yaw_matrix
+from spherevlad_ros.core.matching import find_matches
+from spherevlad_ros.core.odometry import GuardedOdometry
+from spherevlad_ros.core.submaps import PendingSubmap, Submap, SubmapBuilder
+from spherevlad_ros.core.types import LoopCandidate, Scan, ScanResult
+from spherevlad_ros.core.verification import VerificationResult, panorama_yaws, prepare_cloud, verify
 from spherevlad_ros.descriptors.base import Descriptor
-from spherevlad_ros.pipeline.backend import make_descriptor
-from spherevlad_ros.pipeline.config import PipelineConfig
-from spherevlad_ros.pipeline.database import DatabaseEntry, DescriptorDatabase
-from spherevlad_ros.pipeline.matching import find_matches
-from spherevlad_ros.pipeline.odometry import GuardedOdometry
-from spherevlad_ros.pipeline.verification import VerificationResult, panorama_yaws, prepare_cloud, verify, yaw_matrix
-from spherevlad_ros.submaps import PendingSubmap, Submap, SubmapBuilder
-
-
-@dataclass
-class Scan:
-    """One LiDAR scan: header stamp (s), points (N, 3) float32 in the sensor frame, per-point times or None."""
-
-    stamp: float
-    points: np.ndarray
-    times: np.ndarray | None = None
-    frame_id: str = ""
-
-
-@dataclass
-class LoopCandidate:
-    """A verified loop closure between two submaps.
-
-    relative_pose is T_match_query (query submap frame -> match submap frame); covariance is 6x6 in the order
-    x, y, z, roll, pitch, yaw; query_pose / match_pose are the submaps' T_world_submap (the match's in the
-    map frame of its own session when it came from a loaded database). Stamps are the key scans' stamps.
-    """
-
-    query_id: int
-    match_id: int
-    query_stamp: float
-    match_stamp: float
-    descriptor_distance: float
-    fitness: float
-    rmse: float
-    relative_pose: np.ndarray
-    covariance: np.ndarray
-    yaw: float
-    query_pose: np.ndarray
-    match_pose: np.ndarray
-    verified: bool = True
-    match_session: str = ""
-    latency_ms: float = 0.0
-    """Time from the submap's completion to this candidate, milliseconds."""
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly dict (matrices as nested lists)."""
-        out = dataclasses.asdict(self)
-        for key in ("relative_pose", "covariance", "query_pose", "match_pose"):
-            out[key] = np.asarray(out[key]).tolist()
-        return out
-
-
-@dataclass
-class ScanResult:
-    """Outcome of one scan: its pose (None when skipped), whether it was used, a warning kind, new submaps."""
-
-    pose: np.ndarray | None
-    accepted: bool
-    warning: str | None
-    new_submap_ids: list[int] = field(default_factory=list)
-    pose_stamp: float | None = None
-    """When the pose holds: the stamp plus the sweep time of the last point when deskewed (else the stamp)."""
+from spherevlad_ros.model.projection import project_numpy
 
 
 @dataclass
@@ -136,8 +85,6 @@ class PlaceRecognitionPipeline:
         self._encode_ms: list[float] = []
         self._worker_ms: list[float] = []  # dequeue -> done per submap: the latency when nothing waits
         self._latency_ms: list[float] = []
-        if self.config.worker.switch_interval > 0:
-            sys.setswitchinterval(self.config.worker.switch_interval)
         self.odometry = GuardedOdometry(self.config.odometry)
         self.builder = SubmapBuilder(self.config.submap, deferred=True)  # merged on the worker thread
         self._new_session()
@@ -152,8 +99,6 @@ class PlaceRecognitionPipeline:
         self._id_offset = self.db.next_id
         self._candidates: list[LoopCandidate] = []
         self._submaps: list[tuple[int, float, np.ndarray]] = []
-        self._last_stamp: float | None = None
-        self._frame_id = ""
         self._frames_in = 0
         self._frames_dropped = 0
         self._submaps_dropped = 0
@@ -193,26 +138,17 @@ class PlaceRecognitionPipeline:
         return ScanResult(None, False, kind, [])
 
     def _process(self, scan: Scan) -> ScanResult:
+        # The guard's rules (repeats, order, frames) are applied before; a stamp must still be a number.
         try:
             stamp = float(scan.stamp)
         except (TypeError, ValueError):
-            return self._reject("stamp_invalid")
+            return self._reject("bad_stamp")
         if not np.isfinite(stamp):
-            return self._reject("stamp_invalid")
-        if self._last_stamp is not None:
-            if stamp == self._last_stamp:
-                return self._reject("stamp_repeated")
-            if stamp < self._last_stamp:
-                return self._reject("stamp_backwards")
+            return self._reject("bad_stamp")
         result = self.odometry.register_full(scan.points, scan.times)
         warning = result.warning
         if result.pose is None:
             return self._reject(warning or "odometry_skipped")
-        self._last_stamp = stamp
-        frame_id = str(getattr(scan, "frame_id", "") or "")
-        if frame_id and self._frame_id and frame_id != self._frame_id:
-            warning = warning or "frame_id_changed"  # counted; the cloud is still used (same sensor, renamed)
-        self._frame_id = frame_id or self._frame_id
         if warning:
             with self._lock:
                 self._warnings[warning] += 1
@@ -328,11 +264,8 @@ class PlaceRecognitionPipeline:
     def _yaw_hypotheses(self, query: np.ndarray, match: np.ndarray, hint: float | None) -> list[float]:
         if hint is not None:
             return [hint]
-        project = getattr(getattr(self.descriptor, "model", None), "project", None)
-        if project is None:
-            from spherevlad_ros.model.projection import project_numpy
-
-            project = project_numpy
+        # A SphereVLAD descriptor projects with its model's own settings; other back ends use the defaults.
+        project = getattr(getattr(self.descriptor, "model", None), "project", None) or project_numpy
         return panorama_yaws(project(query), project(match), self.config.verification.yaw_candidates)
 
     def _verify(

@@ -16,7 +16,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import math
 import os
 import tempfile
 from collections import deque
@@ -27,40 +26,13 @@ from typing import Any
 
 import numpy as np
 
+from spherevlad_ros.core.geometry import gravity_aligned, transform_points, yaw_of
+from spherevlad_ros.core.schema import check_fields, param
 from spherevlad_ros.errors import PointCloudError
 
 LOG = logging.getLogger(__name__)
 
 CACHE_FORMAT = 1
-
-
-def gravity_aligned(T: np.ndarray) -> np.ndarray:
-    """Same position as `T`, roll and pitch removed, yaw (heading of the x axis) kept."""
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"pose must be a finite 4x4 matrix, got shape {T.shape}")
-    out = yaw_matrix(yaw_of(T))
-    out[:3, 3] = T[:3, 3]
-    return out
-
-
-def yaw_matrix(yaw: float) -> np.ndarray:
-    """4x4 rotation about z."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    T = np.eye(4)
-    T[:2, :2] = [[c, -s], [s, c]]
-    return T
-
-
-def yaw_of(T: np.ndarray) -> float:
-    """Heading (radians) of the x axis of pose `T` in the world x-y plane."""
-    return float(np.arctan2(T[1, 0], T[0, 0]))
-
-
-def transform_points(points: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """Points (N, 3) mapped by the 4x4 transform `T`, float32 out (computed in float64)."""
-    p = np.asarray(points[:, :3], dtype=np.float64)
-    return (p @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -126,33 +98,20 @@ def accumulate(
 
 @dataclass
 class SubmapConfig:
-    """How submaps are made; the same settings online and offline.
+    """How submaps are made; the same settings online and offline (max_scans also sets the thinning step
+    window / max_scans)."""
 
-    spacing: metres of travelled distance between key poses.
-    window: metres of trajectory around the key pose whose scans are accumulated (+-window/2).
-    radius: crop radius (metres, 3-D) around the key pose.
-    voxel_size: voxel edge (metres) of the final downsampling (0 disables it).
-    max_scans: most scans in one submap; also sets the thinning step window / max_scans.
-    """
-
-    spacing: float = 3.0
-    window: float = 20.0
-    radius: float = 50.0
-    voxel_size: float = 0.4
-    max_scans: int = 40
+    spacing: float = param(3.0, "A new submap every this many metres of travelled distance.", 0.1, 1000.0)
+    window: float = param(
+        20.0, "Metres of trajectory around the key pose whose scans are accumulated (+- window/2).", 0.0, 1000.0
+    )
+    radius: float = param(50.0, "Submap points farther than this (m, 3-D) from the key pose are dropped.", 1.0, 1000.0)
+    voxel_size: float = param(0.4, "Voxel edge (m) of the submap's final downsampling; 0 disables it.", 0.0, 10.0)
+    max_scans: int = param(40, "Most scans accumulated into one submap.", 1, 100000)
 
     def __post_init__(self) -> None:
-        if not self.spacing > 0:
-            raise ValueError(f"submap spacing must be > 0, got {self.spacing}")
-        if not self.window >= 0:
-            raise ValueError(f"submap window must be >= 0, got {self.window}")
-        if not self.radius > 0:
-            raise ValueError(f"submap radius must be > 0, got {self.radius}")
-        if not self.voxel_size >= 0:
-            raise ValueError(f"submap voxel_size must be >= 0, got {self.voxel_size}")
-        if int(self.max_scans) < 1:
-            raise ValueError(f"submap max_scans must be >= 1, got {self.max_scans}")
         self.max_scans = int(self.max_scans)
+        check_fields(self, "submap")
 
     @property
     def min_step(self) -> float:

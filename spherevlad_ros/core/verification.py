@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from spherevlad_ros.pipeline.config import VerificationConfig
-from spherevlad_ros.pipeline.pose_graph import align_rigid
-from spherevlad_ros.submaps import voxel_downsample, yaw_matrix
+from spherevlad_ros.core.config import VerificationConfig
+from spherevlad_ros.core.geometry import align_rigid, yaw_matrix
+from spherevlad_ros.core.submaps import voxel_downsample
 
 
 @dataclass

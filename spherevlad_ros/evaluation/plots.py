@@ -6,9 +6,13 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 from matplotlib import pyplot as plt
+
+from spherevlad_ros.core.geometry import align_points
+from spherevlad_ros.core.types import LoopCandidate
 
 CURVE_SETS = ("perturbed", "revisits_same", "revisits_reverse", "revisits_oblique", "sweep_0", "sweep_180")
 
@@ -88,3 +92,55 @@ def plot_all(report: dict[str, Any], out_dir: str | Path) -> list[Path]:
         plot_clusters(report, out_dir / "cluster_assignment.png"),
     ]
     return [p for p in written if p is not None]
+
+
+def plot_replay(
+    path: Path,
+    submaps: list[Any],
+    candidates: list[LoopCandidate],
+    evaluation: dict[str, Any] | None,
+    optimised: np.ndarray | None = None,
+    title: str = "",
+) -> Path:
+    """PNG of the trajectory (ground truth when known, else odometry) with the closures drawn."""
+    odo = np.array([s[2][:3, 3] for s in submaps]).reshape(-1, 3)
+    fig, ax = plt.subplots(figsize=(8, 8))
+    if evaluation is not None and len(odo) >= 3 and np.isfinite(evaluation["gt_positions"]).all():
+        gt = np.c_[evaluation["gt_positions"], np.zeros(len(odo))]
+        ax.plot(gt[:, 0], gt[:, 1], "k-", lw=1.0, label="ground truth")
+        xy = align_points(odo, gt)[:, :2]
+        ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:blue", lw=0.8, alpha=0.8, label="KISS-ICP odometry")
+        if optimised is not None and len(optimised) == len(odo):
+            o = align_points(optimised[:, :3, 3], gt)
+            ax.plot(o[:, 0], o[:, 1], "-", color="tab:orange", lw=0.8, label="pose graph")
+        base = gt[:, :2]
+    else:
+        ax.plot(odo[:, 0], odo[:, 1], "-", color="tab:blue", lw=1.0, label="KISS-ICP odometry")
+        base = odo[:, :2]
+    row = {int(s[0]): k for k, s in enumerate(submaps)}
+    marks = (evaluation or {}).get("per_candidate") or [None] * len(candidates)
+    labelled = set()
+    for c, mark in zip(candidates, marks, strict=False):
+        if c.query_id not in row or c.match_id not in row:
+            continue
+        a, b = base[row[c.query_id]], base[row[c.match_id]]
+        if mark is None:
+            kind = "closure"
+        elif mark["correct"]:
+            kind = "correct closure"
+        elif mark.get("constraint_ok"):
+            kind = "places further apart, right relative pose"
+        else:
+            kind = "wrong closure"
+        color = {"wrong closure": "tab:red", "places further apart, right relative pose": "tab:olive"}.get(
+            kind, "tab:green"
+        )
+        ax.plot([a[0], b[0]], [a[1], b[1]], "-", color=color, lw=2.0, label=None if kind in labelled else kind)
+        ax.plot(a[0], a[1], "o", color=color, ms=3)
+        labelled.add(kind)
+    ax.set_aspect("equal", adjustable="datalim")  # a square plot even for a long, straight drive
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title or "loop closures")
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)

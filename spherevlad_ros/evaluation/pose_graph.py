@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from spherevlad_ros.core.geometry import align_points
+
 
 @dataclass
 class LoopConstraint:
@@ -80,26 +82,6 @@ def optimise_pose_graph(
     params.setMaxIterations(100)
     result = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
     return np.stack([result.atPose3(i).matrix() for i in range(n)])
-
-
-def align_rigid(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """4x4 rigid transform (Umeyama, no scale) that best maps points `source` (n, 3) onto `target` (n, 3)."""
-    src, dst = np.asarray(source, np.float64), np.asarray(target, np.float64)
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
-    R = Vt.T @ D @ U.T
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = cd - R @ cs
-    return T
-
-
-def align_points(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """`source` (n, 3) moved by the rigid transform `align_rigid` finds onto `target` (n, 3)."""
-    T = align_rigid(source, target)
-    return source @ T[:3, :3].T + T[:3, 3]
 
 
 def absolute_trajectory_error(estimate: np.ndarray, truth: np.ndarray) -> float:

@@ -33,19 +33,18 @@ from typing import Any
 
 import numpy as np
 
-from spherevlad_ros.descriptors.base import Descriptor
-from spherevlad_ros.evaluation.metrics import MAX_N, horizontal_distances, positives_within, recall_from_distances
-from spherevlad_ros.submaps import (
+from spherevlad_ros.core.geometry import transform_points, yaw_matrix
+from spherevlad_ros.core.submaps import (
     Submap,
     SubmapCache,
     SubmapConfig,
     accumulate,
     build_submaps,
     crop_radius,
-    transform_points,
     voxel_downsample,
-    yaw_matrix,
 )
+from spherevlad_ros.descriptors.base import Descriptor
+from spherevlad_ros.evaluation.metrics import MAX_N, horizontal_distances, positives_within, recall_from_distances
 
 LOG = logging.getLogger(__name__)
 

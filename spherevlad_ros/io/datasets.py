@@ -18,20 +18,30 @@ import hashlib
 import logging
 import re
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
+from spherevlad_ros.core.odometry import GuardedOdometry
 from spherevlad_ros.errors import DatasetError, PointCloudError
+from spherevlad_ros.io import scan_io
+from spherevlad_ros.io.bags import bag_info, iter_messages, read_pose_topic
+from spherevlad_ros.io.pointcloud import read_cloud
+from spherevlad_ros.io.poses import (
+    POSE_FORMATS,
+    detect_pose_format,
+    interpolate_poses,
+    numeric_rows,
+    pose_source,
+    read_kitti_poses,
+    read_tum_poses,
+)
 
 LOG = logging.getLogger(__name__)
 
 SCAN_SUFFIXES = (".bin", ".pcd")
-POSE_FORMATS = ("kitti", "tum", "auto")
 
 
 @dataclass
@@ -45,112 +55,11 @@ class Frame:
     times: np.ndarray | None = None
 
 
-# ---------------------------------------------------------------- pose files
-
-
-def _numeric_rows(path: Path, width: int | None = None) -> np.ndarray:
-    """Rows of numbers of a text file (blank lines and '#' comments skipped); DatasetError on bad rows."""
-    try:
-        lines = Path(path).read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"cannot read pose file {path}: {exc}") from exc
-    rows: list[list[float]] = []
-    for number, line in enumerate(lines, 1):
-        line = line.split("#", 1)[0].strip().replace(",", " ")
-        if not line:
-            continue
-        try:
-            values = [float(v) for v in line.split()]
-        except ValueError as exc:
-            raise DatasetError(f"{path}:{number}: not numbers: {line[:60]!r}") from exc
-        if width is not None and len(values) != width:
-            raise DatasetError(f"{path}:{number}: expected {width} numbers, got {len(values)}")
-        if not all(np.isfinite(values)):
-            raise DatasetError(f"{path}:{number}: non-finite value")
-        rows.append(values)
-    if not rows:
-        raise DatasetError(f"pose file {path} holds no poses")
-    widths = {len(r) for r in rows}
-    if len(widths) != 1:
-        raise DatasetError(f"pose file {path} mixes rows of {sorted(widths)} numbers")
-    return np.array(rows, dtype=np.float64)
-
-
-def detect_pose_format(path: Path) -> str:
-    """ "kitti" (12 numbers a line) or "tum" (8 numbers a line)."""
-    width = _numeric_rows(path).shape[1]
-    if width == 12:
-        return "kitti"
-    if width == 8:
-        return "tum"
-    raise DatasetError(f"pose file {path}: {width} numbers a line is neither KITTI (12) nor TUM (8)")
-
-
-def read_kitti_poses(path: Path) -> np.ndarray:
-    """KITTI pose file -> (N, 4, 4) float64 (each line a row-major 3x4 matrix)."""
-    rows = _numeric_rows(path, 12)
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :4] = rows.reshape(-1, 3, 4)
-    return poses
-
-
-def read_tum_poses(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """TUM pose file -> (stamps (N,), poses (N, 4, 4)), sorted by stamp."""
-    rows = _numeric_rows(path, 8)
-    rows = rows[np.argsort(rows[:, 0], kind="stable")]
-    if np.any(np.diff(rows[:, 0]) <= 0):
-        raise DatasetError(f"pose file {path}: repeated stamps")
-    return rows[:, 0], poses_from_tq(rows[:, 1:4], rows[:, 4:8])
-
-
-def poses_from_tq(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) poses from translations (N, 3) and quaternions (N, 4) x, y, z, w."""
-    norms = np.linalg.norm(q_xyzw, axis=1)
-    if np.any(norms < 1e-9):
-        raise DatasetError("zero quaternion in poses")
-    poses = np.tile(np.eye(4), (len(t), 1, 1))
-    poses[:, :3, :3] = Rotation.from_quat(q_xyzw / norms[:, None]).as_matrix()
-    poses[:, :3, 3] = t
-    return poses
-
-
-def trajectory_from_tq(stamps: Any, t: Any, q_xyzw: Any) -> tuple[np.ndarray, np.ndarray]:
-    """(stamps, (N, 4, 4) poses) sorted by stamp, repeated stamps dropped (the first kept), from t and q lists."""
-    order = np.argsort(stamps, kind="stable")
-    st = np.asarray(stamps)[order]
-    keep = np.r_[True, np.diff(st) > 0]
-    return st[keep], poses_from_tq(np.asarray(t)[order], np.asarray(q_xyzw)[order])[keep]
-
-
-def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, query: np.ndarray, tolerance: float = 0.05) -> np.ndarray:
-    """Poses at `query` stamps: linear translation, slerp rotation; NaN poses where outside the coverage.
-
-    Stamps up to `tolerance` seconds outside the first/last pose take that pose.
-    """
-    query = np.asarray(query, dtype=np.float64)
-    out = np.full((len(query), 4, 4), np.nan)
-    if len(stamps) == 1:
-        ok = np.abs(query - stamps[0]) <= tolerance
-        out[ok] = poses[0]
-        return out
-    inside = (query >= stamps[0] - tolerance) & (query <= stamps[-1] + tolerance)
-    q = np.clip(query[inside], stamps[0], stamps[-1])
-    slerp = Slerp(stamps, Rotation.from_matrix(poses[:, :3, :3]))
-    res = np.tile(np.eye(4), (len(q), 1, 1))
-    res[:, :3, :3] = slerp(q).as_matrix()
-    for axis in range(3):
-        res[:, axis, 3] = np.interp(q, stamps, poses[:, axis, 3])
-    out[inside] = res
-    return out
-
-
 # ---------------------------------------------------------------- scans
 
 
 def read_scan(path: Path) -> np.ndarray:
     """A `.bin` (KITTI float32 x, y, z, reflectance) or `.pcd` scan as (N, 4) float32; DatasetError if unreadable."""
-    from spherevlad_ros import scan_io
-
     try:
         points = scan_io.read_scan(path)
     except (OSError, PointCloudError) as exc:
@@ -249,7 +158,7 @@ class KittiDataset(_ListDataset):
             LOG.warning("%s has no calib.txt: poses taken as LiDAR poses", seq_dir)
         times_file = seq_dir / "times.txt"
         if times_file.exists():
-            stamps = _numeric_rows(times_file, 1)[:, 0]
+            stamps = numeric_rows(times_file, 1)[:, 0]
             if len(stamps) < len(scans):
                 raise DatasetError(f"{times_file} has {len(stamps)} stamps for {len(scans)} scans")
             stamps = stamps[: len(scans)]
@@ -258,38 +167,6 @@ class KittiDataset(_ListDataset):
         self.sequence_dir = seq_dir
         identity = f"kitti|{seq_dir.resolve()}|{pose_file.read_bytes().hex()[:4096]}"
         super().__init__(scans, stamps, poses, identity)
-
-
-def _pose_source(
-    pose_file: Path, fmt: str, scan_stamps: np.ndarray | None, count: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(kept indices, stamps, poses) of `count` scans from a pose file; TUM poses are interpolated by stamp."""
-    pose_file = Path(pose_file)
-    if fmt not in POSE_FORMATS:
-        raise DatasetError(f"pose format must be one of {POSE_FORMATS}, got {fmt!r}")
-    if fmt == "auto":
-        fmt = detect_pose_format(pose_file)
-    if fmt == "kitti":
-        poses = read_kitti_poses(pose_file)
-        if len(poses) != count:
-            raise DatasetError(f"{pose_file} has {len(poses)} poses for {count} scans (KITTI format pairs by order)")
-        stamps = scan_stamps if scan_stamps is not None else 0.1 * np.arange(count)
-        return np.arange(count), stamps, poses
-    tum_stamps, tum_poses = read_tum_poses(pose_file)
-    if scan_stamps is None:
-        if len(tum_stamps) != count:
-            raise DatasetError(
-                f"{pose_file} has {len(tum_poses)} poses for {count} scans whose names carry no stamps"
-                " (TUM poses pair by order only when the counts agree)"
-            )
-        return np.arange(count), tum_stamps, tum_poses
-    poses = interpolate_poses(tum_stamps, tum_poses, scan_stamps)
-    kept = np.flatnonzero(np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1))
-    if len(kept) < count:
-        LOG.warning("%d of %d scans lie outside the poses of %s: skipped", count - len(kept), count, pose_file)
-    if len(kept) == 0:
-        raise DatasetError(f"no scan stamp lies within the poses of {pose_file}")
-    return kept, scan_stamps[kept], poses[kept]
 
 
 class FolderDataset(_ListDataset):
@@ -311,7 +188,7 @@ class FolderDataset(_ListDataset):
         if not Path(pose_file).is_file():
             raise DatasetError(f"pose file {pose_file} does not exist")
         scan_stamps = self._scan_stamps(scans_dir, scans)
-        kept, stamps, poses = _pose_source(Path(pose_file), fmt, scan_stamps, len(scans))
+        kept, stamps, poses = pose_source(Path(pose_file), fmt, scan_stamps, len(scans))
         identity = f"folder|{scans_dir.resolve()}|{Path(pose_file).resolve()}|{fmt}"
         super().__init__([scans[i] for i in kept], np.asarray(stamps, np.float64), poses, identity)
 
@@ -319,7 +196,7 @@ class FolderDataset(_ListDataset):
     def _scan_stamps(scans_dir: Path, scans: list[Path]) -> np.ndarray | None:
         for times in (scans_dir / "times.txt", scans_dir.parent / "times.txt"):
             if times.exists():
-                stamps = _numeric_rows(times, 1)[:, 0]
+                stamps = numeric_rows(times, 1)[:, 0]
                 if len(stamps) == len(scans):
                     return stamps
                 LOG.warning("%s has %d stamps for %d scans: ignored", times, len(stamps), len(scans))
@@ -362,17 +239,12 @@ class BagDataset:
         self.extrinsic = np.eye(4) if extrinsic is None else np.asarray(extrinsic, np.float64)
         self.odometry_config = odometry
         self.skipped = 0
-        if not self.bag.exists():
-            raise DatasetError(f"bag {self.bag} does not exist")
-        with self._reader() as reader:
-            topics = {c.topic: c for c in reader.connections}
-            if topic not in topics:
-                raise DatasetError(f"bag {self.bag} has no topic {topic!r}; topics: {sorted(topics)}")
-            self._count = sum(c.msgcount for c in reader.connections if c.topic == topic)
-            if isinstance(self.poses, str) and self.poses.startswith("/") and self.poses in topics:
-                self._pose_stamps, self._pose_table = self._read_odometry(reader, self.poses)
-            elif self.poses != "kiss-icp":
-                self._load_pose_file(Path(self.poses))
+        info = bag_info(self.bag, topic)
+        self._count = info.count
+        if isinstance(self.poses, str) and self.poses in info.pose_topics:
+            self._pose_stamps, self._pose_table = read_pose_topic(self.bag, self.poses, self.extrinsic)
+        elif self.poses != "kiss-icp":
+            self._load_pose_file(Path(self.poses))
 
     def _load_pose_file(self, path: Path) -> None:
         if not path.is_file():
@@ -389,49 +261,6 @@ class BagDataset:
         else:
             raise DatasetError(f"pose format must be one of {POSE_FORMATS}, got {fmt!r}")
 
-    @contextmanager
-    def _reader(self) -> Iterator[Any]:
-        from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
-
-        try:
-            reader = AnyReader([self.bag], default_typestore=get_typestore(Stores.ROS2_JAZZY))
-            reader.open()
-        except Exception as exc:  # rosbags raises several unrelated types for unreadable bags
-            raise DatasetError(f"cannot open bag {self.bag}: {exc}") from exc
-        try:
-            yield reader
-        finally:
-            reader.close()
-
-    def _read_odometry(self, reader: Any, topic: str) -> tuple[np.ndarray, np.ndarray]:
-        from spherevlad_ros.pointcloud import stamp_to_sec
-
-        stamps, t, q = [], [], []
-        bad = 0
-        conns = [c for c in reader.connections if c.topic == topic]
-        for conn, _, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
-            # nav_msgs/Odometry and PoseWithCovarianceStamped nest pose.pose; PoseStamped has pose directly.
-            pose = getattr(msg, "pose", None)
-            pose = getattr(pose, "pose", pose)
-            if pose is None or not hasattr(pose, "position") or not hasattr(msg, "header"):
-                raise DatasetError(f"topic {topic} ({conn.msgtype}) carries no stamped pose")
-            tq = [pose.position.x, pose.position.y, pose.position.z]
-            tq += [pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w]
-            if not np.all(np.isfinite(tq)) or np.linalg.norm(tq[3:]) < 1e-9:
-                bad += 1
-                continue
-            stamps.append(stamp_to_sec(msg.header.stamp))
-            t.append(tq[:3])
-            q.append(tq[3:])
-        if bad:
-            LOG.warning("pose topic %s: %d messages with non-finite or zero-quaternion poses ignored", topic, bad)
-        if not stamps:
-            raise DatasetError(f"pose topic {topic} holds no usable pose")
-        st, poses = trajectory_from_tq(stamps, t, q)
-        return st, poses @ self.extrinsic
-
     def __len__(self) -> int:
         """Cloud messages on the topic (frames without a pose are skipped when iterating)."""
         return self._count
@@ -447,20 +276,18 @@ class BagDataset:
 
     def _clouds(self) -> Iterator[tuple[int, float, np.ndarray, np.ndarray | None]]:
         """(message index, header stamp, (N, 4) points, per-point times) of each readable cloud."""
-        from spherevlad_ros.pointcloud import read_cloud
-
-        with self._reader() as reader:
-            conns = [c for c in reader.connections if c.topic == self.topic]
-            for index, (conn, _, raw) in enumerate(reader.messages(connections=conns)):
-                try:
-                    cloud = read_cloud(reader.deserialize(raw, conn.msgtype))
-                except PointCloudError as exc:
-                    self.skipped += 1
-                    LOG.warning("bag %s: unreadable cloud skipped (%s)", self.bag, exc)
-                    continue
-                inten = cloud.intensity if cloud.intensity is not None else np.zeros(len(cloud.xyz), np.float32)
-                points = np.c_[cloud.xyz, inten].astype(np.float32)
-                yield index, float(cloud.stamp), points, cloud.times
+        for index, msg in iter_messages(self.bag, self.topic):
+            try:
+                if msg is None:
+                    raise PointCloudError("message cannot be decoded")
+                cloud = read_cloud(msg)
+            except PointCloudError as exc:
+                self.skipped += 1
+                LOG.warning("bag %s: unreadable cloud skipped (%s)", self.bag, exc)
+                continue
+            inten = cloud.intensity if cloud.intensity is not None else np.zeros(len(cloud.xyz), np.float32)
+            points = np.c_[cloud.xyz, inten].astype(np.float32)
+            yield index, float(cloud.stamp), points, cloud.times
 
     def __iter__(self) -> Iterator[Frame]:
         self.skipped = 0
@@ -479,8 +306,6 @@ class BagDataset:
         self._warn_skipped()
 
     def _iter_kiss_icp(self) -> Iterator[Frame]:
-        from spherevlad_ros.pipeline.odometry import GuardedOdometry
-
         odometry = GuardedOdometry(self.odometry_config)
         for _, stamp, points, times in self._clouds():
             pose, _warning = odometry.register(points[:, :3], times)

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from spherevlad_ros.core.guard import IntakeNote, Rejected
+from spherevlad_ros.core.types import Scan
 from spherevlad_ros.errors import PointCloudError
 
 # sensor_msgs/PointField datatypes.
@@ -495,3 +497,30 @@ def make_cloud(
             values = np.asarray(values, dtype=np.float64) + stamp
         points[name] = values
     return make_cloud_structured(points, stamp=stamp, frame_id=frame_id, flavour=flavour)
+
+
+def cloud_header(msg: Any) -> tuple[float, str]:
+    """(stamp in seconds, frame_id) of a PointCloud2; raises Rejected("bad_cloud") when the header is unusable."""
+    try:
+        return stamp_to_sec(msg.header.stamp), str(msg.header.frame_id)
+    except (AttributeError, TypeError, ValueError, OverflowError) as exc:
+        raise Rejected("bad_cloud", f"unusable header: {type(exc).__name__}: {exc}") from exc
+
+
+def message_to_scan(msg: Any) -> tuple[Scan, list[IntakeNote]]:
+    """A PointCloud2 as a pipeline Scan (non-finite points removed), with notes on what was changed.
+
+    Raises Rejected("bad_cloud" | "empty_cloud", ...) for clouds that cannot be used.
+    """
+    try:
+        cloud = read_cloud(msg, remove_nonfinite=True)
+    except PointCloudError as exc:
+        kind = "empty_cloud" if "zero points" in str(exc) or "no finite point" in str(exc) else "bad_cloud"
+        raise Rejected(kind, f"unusable PointCloud2: {exc}") from exc
+    except (AttributeError, TypeError, ValueError, OverflowError, MemoryError) as exc:
+        raise Rejected("bad_cloud", f"unusable PointCloud2: {type(exc).__name__}: {exc}") from exc
+    notes = [IntakeNote("point_times", text) for text in cloud.warnings]
+    if cloud.num_removed:
+        notes.insert(0, IntakeNote("nonfinite_points", f"{cloud.num_removed} points with NaN/Inf coordinates removed"))
+    xyz = np.ascontiguousarray(cloud.xyz, dtype=np.float32)
+    return Scan(stamp=cloud.stamp, points=xyz, times=cloud.times, frame_id=cloud.frame_id), notes

@@ -22,29 +22,11 @@ from nav_msgs.msg import Odometry
 from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimension, String
 from visualization_msgs.msg import Marker, MarkerArray
 
-from spherevlad_ros.pointcloud import sec_to_stamp
+from spherevlad_ros.core.geometry import quaternion_xyzw
+from spherevlad_ros.core.types import LoopCandidate
+from spherevlad_ros.io.pointcloud import sec_to_stamp
 
 CANDIDATE_FORMAT_VERSION = 1
-
-
-def quaternion_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w) unit quaternion of a 3x3 rotation matrix (Shepperd's method, robust for every angle)."""
-    R = np.asarray(R, dtype=np.float64)
-    trace = R[0, 0] + R[1, 1] + R[2, 2]
-    if trace > 0:
-        s = 2.0 * math.sqrt(trace + 1.0)
-        w, x, y, z = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        w, x, y, z = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        w, x, y, z = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        w, x, y, z = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
-    norm = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
-    return x / norm, y / norm, z / norm, w / norm
 
 
 def pose_msg(T: np.ndarray) -> Pose:
@@ -52,7 +34,7 @@ def pose_msg(T: np.ndarray) -> Pose:
     T = np.asarray(T, dtype=np.float64)
     pose = Pose()
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in T[:3, 3])
-    q = quaternion_from_matrix(T[:3, :3])
+    q = quaternion_xyzw(T[:3, :3])
     pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = q
     return pose
 
@@ -69,37 +51,28 @@ def loop_closure_msg(candidate: Any) -> Float64MultiArray:
     return msg
 
 
-def candidate_dict(candidate: Any) -> dict[str, Any]:
-    """The JSON-ready fields of a LoopCandidate (layout in the module docstring)."""
-    return {
-        "version": CANDIDATE_FORMAT_VERSION,
-        "query_id": int(candidate.query_id),
-        "match_id": int(candidate.match_id),
-        "query_stamp": float(candidate.query_stamp),
-        "match_stamp": float(candidate.match_stamp),
-        "descriptor_distance": float(candidate.descriptor_distance),
-        "fitness": float(candidate.fitness),
-        "rmse": float(candidate.rmse),
-        "yaw": float(candidate.yaw),
-        "relative_pose": [float(v) for v in np.asarray(candidate.relative_pose, dtype=np.float64).reshape(-1)],
-        "covariance": [float(v) for v in np.asarray(candidate.covariance, dtype=np.float64).reshape(-1)],
-    }
+MESSAGE_FIELDS = (
+    "query_id",
+    "match_id",
+    "query_stamp",
+    "match_stamp",
+    "descriptor_distance",
+    "fitness",
+    "rmse",
+    "yaw",
+    "relative_pose",
+    "covariance",
+)
 
 
-def candidate_msg(candidate: Any) -> String:
+def candidate_dict(candidate: LoopCandidate) -> dict[str, Any]:
+    """The JSON-ready fields of a LoopCandidate (layout in the module docstring; matrices row-major, flat)."""
+    return {"version": CANDIDATE_FORMAT_VERSION, **candidate.to_dict(MESSAGE_FIELDS, flat=True)}
+
+
+def candidate_msg(candidate: LoopCandidate) -> String:
     """`~/loop_candidates`: one candidate as JSON (non-finite numbers become null so any JSON parser reads it)."""
-    data = candidate_dict(candidate)
-    return String(data=json.dumps(_finite_or_none(data), allow_nan=False))
-
-
-def _finite_or_none(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, list):
-        return [_finite_or_none(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _finite_or_none(v) for k, v in value.items()}
-    return value
+    return String(data=json.dumps(candidate_dict(candidate), allow_nan=False))
 
 
 def constraint_msg(candidate: Any, submap_prefix: str) -> Odometry:

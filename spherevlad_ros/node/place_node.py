@@ -14,13 +14,20 @@ import logging
 import os
 import signal
 import sys
-import threading
 import time
-import traceback
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
+
+from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
+from spherevlad_ros.core.ratelimit import WarningCounter
+from spherevlad_ros.core.runner import ScanRunner
+from spherevlad_ros.core.types import Scan, ScanResult
+from spherevlad_ros.errors import ConfigError, SphereVladError
+from spherevlad_ros.io.pointcloud import cloud_header, message_to_scan
+from spherevlad_ros.node import params
 
 NODE_NAME = "place_node"
 
@@ -55,17 +62,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help / bad option: argparse already printed
         return int(exc.code or 0)
     if options.list_parameters:
-        from spherevlad_ros.node.params import all_params
-
-        for spec in all_params():
+        for spec in params.all_params():
             print(f"{spec.name} = {spec.default!r}  # {spec.description} {spec.constraints}".rstrip())
         return 0
 
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
-
-    from spherevlad_ros.errors import SphereVladError
 
     # Our own SIGINT/SIGTERM handling (KeyboardInterrupt out of spin_once) keeps the ROS context valid while the
     # node closes, so the autosave and the last log lines still reach /rosout.
@@ -82,7 +85,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             executor.spin_once(timeout_sec=0.2)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (SphereVladError, ValueError, OSError, RuntimeError) as exc:  # bad parameter or model file: one clear line
+    except (SphereVladError, OSError, RuntimeError) as exc:  # bad parameter or model file: one clear line
         print(f"[{NODE_NAME}] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
         code = 2
     finally:
@@ -102,6 +105,7 @@ def _raise_keyboard_interrupt(signum: int, frame: Any) -> None:
 
 # The ROS part is imported lazily so `place_node --help` works without a ROS environment.
 try:
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     from rclpy.node import Node as _NodeBase
 except ImportError:  # pragma: no cover - rclpy is present wherever the node runs
     _NodeBase = object  # type: ignore[assignment,misc]
@@ -118,37 +122,25 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         **kwargs: Any,
     ):
         super().__init__(node_name, **kwargs)
-        from spherevlad_ros.node import messages, params
-        from spherevlad_ros.node.intake import FrameGuard, IntakeQueue, StampGuard
-        from spherevlad_ros.node.ratelimit import WarningCounter
-        from spherevlad_ros.pipeline.config import PipelineConfig
+        from spherevlad_ros.node import messages  # ROS message packages: only where the node runs
 
         self._messages = messages
         self._closed = False
-        self._lock = threading.RLock()  # the pipeline: processing thread vs services
-        self._values = self._declare_parameters(params)
-        node_cfg = {k: v for k, v in self._values.items() if not params_is_pipeline(params, k)}
+        self._values = self._declare_parameters()
+        specs = {spec.name: spec for spec in params.all_params()}
+        node_cfg = {k: v for k, v in self._values.items() if not specs[k].pipeline}
         self._cfg = node_cfg
-        pipeline_cfg = PipelineConfig.from_dict(
-            {k: v for k, v in self._values.items() if params_is_pipeline(params, k)}
-        )
+        pipeline_cfg = PipelineConfig.from_dict({k: v for k, v in self._values.items() if specs[k].pipeline})
         self._pipeline_config = pipeline_cfg
-        self._log_effective_values(params)
+        self._log_effective_values()
 
         log = self.get_logger()
         self.warnings = WarningCounter(log.warning, period=node_cfg["warnings.period"])
-        self._stamps = StampGuard(node_cfg["input.gap_factor"])
-        self._frames = FrameGuard(node_cfg["input.frame_id_change"])
-        self._intake = IntakeQueue(node_cfg["input.queue_size"])
         self.messages_in = 0
-        self.rejected = 0
-        self.scans_processed = 0
         self.candidates_published = 0
         self.callback_ms = 0.0
-        self.process_ms = 0.0
         self._poses_cache: list[tuple[int, float, Any]] = []
         self._loops: deque[tuple[Any, Any]] = deque(maxlen=max(1, node_cfg["markers.max_loops"]))
-        self._last_stamp = 0.0
         self._last_diag_totals: tuple[int, int, int] = (0, 0, 0)
 
         self._create_publishers()
@@ -159,6 +151,8 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             on_submap=self._on_submap,
             logger=_python_logger(log, self.get_name(), node_cfg["warnings.period"]),
         )
+        self.runner = ScanRunner(self.pipeline, pipeline_cfg.input, self.warnings.warn, self._on_result)
+        self._lock = self.runner.lock
         if node_cfg["database.load_on_start"]:
             path = self.database_path()
             if path.exists():
@@ -171,9 +165,6 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         self._create_services()
         self._subscription = self._create_subscription()
         self._diag_timer = self.create_timer(node_cfg["diagnostics.period"], self._publish_diagnostics)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._process_loop, name="place_node_processing", daemon=True)
-        self._thread.start()
         log.info(
             f"ready: listening on {self._subscription.topic_name} "
             f"({'reliable' if node_cfg['input.reliable'] else 'sensor-data'} QoS), "
@@ -183,7 +174,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
 
     # ----------------------------------------------------------------------------------------------- parameters
 
-    def _declare_parameters(self, params: Any) -> dict[str, Any]:
+    def _declare_parameters(self) -> dict[str, Any]:
         from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
         values: dict[str, Any] = {}
@@ -203,16 +194,16 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
                     ]
             try:
                 value = self.declare_parameter(spec.name, spec.default, descriptor).value
-            except Exception as exc:  # rclpy's InvalidParameterValue/TypeException: name the parameter
+            except (InvalidParameterValueException, InvalidParameterTypeException) as exc:
                 allowed = spec.constraints or spec.type_name
-                raise ValueError(f"parameter {spec.name!r}: {exc} (allowed: {allowed})") from exc
-            problem = params.check_value(spec, value)
+                raise ConfigError(f"parameter {spec.name!r}: {exc} (allowed: {allowed})") from exc
+            problem = spec.problem(value)
             if problem:
-                raise ValueError(problem)
+                raise ConfigError(problem)
             values[spec.name] = value
         return values
 
-    def _log_effective_values(self, params: Any) -> None:
+    def _log_effective_values(self) -> None:
         lines = []
         for spec in params.all_params():
             value = self._values[spec.name]
@@ -275,73 +266,22 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
     # ----------------------------------------------------------------------------------------------- input path
 
     def _on_cloud(self, msg: Any) -> None:
-        """Executor thread: check, convert, enqueue. Never raises."""
-        from spherevlad_ros.node.intake import Rejected, message_to_scan
-
+        """Executor thread: the runner checks, converts and queues the cloud. Never raises."""
         start = time.perf_counter()
         self.messages_in += 1
         try:
-            try:
-                from spherevlad_ros.pointcloud import stamp_to_sec
-
-                stamp = stamp_to_sec(msg.header.stamp)
-                frame_note = self._frames.check(str(msg.header.frame_id))
-            except Rejected:
-                raise
-            except Exception as exc:
-                raise Rejected("bad_cloud", f"unusable header: {exc}") from exc
-            self._stamps.check(stamp)
-            scan, notes = message_to_scan(msg, self._cfg["input.max_points"])
-            if frame_note is not None:
-                notes.insert(0, frame_note)
-            for note in notes:
-                self.warnings.warn(note.kind, note.message)
-            dropped = self._intake.put(scan)
-            if dropped is not None:
-                self.warnings.warn(
-                    "intake_dropped",
-                    f"processing is behind: dropped the waiting cloud of stamp {dropped.stamp:.3f} "
-                    f"(input.queue_size = {self._cfg['input.queue_size']})",
-                )
-        except Rejected as rej:
-            self.rejected += 1
-            self.warnings.warn(rej.kind, str(rej))
-        except Exception as exc:  # the node never dies on input
-            self.rejected += 1
+            self.runner.submit(lambda: cloud_header(msg), lambda: message_to_scan(msg))
+        except Exception as exc:  # the node never dies on input: a bug on odd data is a counted warning
             self.warnings.warn("internal_error", f"cloud callback failed: {type(exc).__name__}: {exc}")
         finally:
             self.callback_ms = (time.perf_counter() - start) * 1e3
 
-    def _process_loop(self) -> None:
-        """Processing thread: pipeline.process_scan for each queued scan, odometry out."""
-        while not self._stop.is_set():
-            scan = self._intake.get(timeout=0.1)
-            if scan is None:
-                continue
-            start = time.perf_counter()
-            try:
-                with self._lock:
-                    result = self.pipeline.process_scan(scan)
-                self.scans_processed += 1
-                self._last_stamp = scan.stamp
-                if result.warning:
-                    what = "cloud skipped" if not result.accepted else "cloud used"
-                    self.warnings.warn(
-                        _warning_kind(result.warning),
-                        f"pipeline: {result.warning} ({what}, stamp {scan.stamp:.3f}, {len(scan.points)} points)",
-                    )
-                if result.pose is not None:
-                    child = self._cfg["frames.base"] or scan.frame_id or "base_link"
-                    stamp = scan.stamp if result.pose_stamp is None else result.pose_stamp  # when the pose holds
-                    self.pub_odometry.publish(
-                        self._messages.odometry_msg(stamp, result.pose, self._cfg["frames.odom"], child)
-                    )
-            except Exception as exc:
-                self.warnings.warn(
-                    "internal_error", f"processing failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}"
-                )
-            finally:
-                self.process_ms = (time.perf_counter() - start) * 1e3
+    def _on_result(self, scan: Scan, result: ScanResult) -> None:
+        """Processing thread: publish the odometry of a scan the pipeline used."""
+        if result.pose is not None:
+            child = self._cfg["frames.base"] or scan.frame_id or "base_link"
+            stamp = scan.stamp if result.pose_stamp is None else result.pose_stamp  # when the pose holds
+            self.pub_odometry.publish(self._messages.odometry_msg(stamp, result.pose, self._cfg["frames.odom"], child))
 
     # ----------------------------------------------------------------------------------------------- outputs
 
@@ -375,7 +315,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
     def _publish_submap_poses(self) -> None:
         self._poses_cache = [(int(i), float(s), p) for i, s, p in self.pipeline.submap_poses()]
         self.pub_submaps.publish(
-            self._messages.submap_poses_msg(self._poses_cache, self._cfg["frames.odom"], self._last_stamp)
+            self._messages.submap_poses_msg(self._poses_cache, self._cfg["frames.odom"], self.runner.last_stamp)
         )
         self._publish_markers()
 
@@ -393,17 +333,9 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         warnings = self.warnings.counts()
         out: dict[str, Any] = {
             "messages_in": self.messages_in,
-            "scans_processed": self.scans_processed,
-            "rejected": self.rejected,
-            "intake_dropped": self._intake.dropped,
-            "intake_queue_depth": len(self._intake),
-            "intake_queue_max_depth": self._intake.max_depth,
-            "stamp_gaps": self._stamps.gaps,
-            "frames_missing_estimate": self._stamps.missing,
-            "max_stamp_gap_s": self._stamps.max_gap,
+            **self.runner.stats(),
             "candidates_published": self.candidates_published,
             "callback_ms_last": self.callback_ms,
-            "process_ms_last": self.process_ms,
         }
         for key, value in pipeline_stats.items():
             if isinstance(value, dict):
@@ -420,9 +352,9 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             from diagnostic_msgs.msg import DiagnosticStatus
 
             values = self.stats()
-            totals = (self.warnings.total(), self._intake.dropped, self._stamps.missing)
+            totals = (self.warnings.total(), self.runner.queue.dropped, self.runner.guard.stamps.missing)
             level, message = DiagnosticStatus.OK, "ok"
-            if not self._thread.is_alive() and not self._closed:
+            if not self.runner.is_alive() and not self._closed:
                 level, message = DiagnosticStatus.ERROR, "processing thread stopped"
             elif totals != self._last_diag_totals:
                 level, message = DiagnosticStatus.WARN, "bad input or drops since the last report (see values)"
@@ -481,11 +413,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
 
     def _srv_reset(self, request: Any, response: Any) -> Any:
         def work() -> str:
-            with self._lock:
-                waiting = self._intake.clear()
-                self.pipeline.reset()
-                self._stamps.reset()
-                self._frames.reset()
+            waiting = self.runner.reset()
             self._loops.clear()
             self._poses_cache = []
             self._publish_submap_poses()
@@ -501,11 +429,9 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             return
         self._closed = True
         log = self.get_logger()
-        stop = getattr(self, "_stop", None)
-        if stop is not None:
-            stop.set()
-            self._intake.wake()
-            self._thread.join(timeout=10.0)
+        runner = getattr(self, "runner", None)
+        if runner is not None:
+            runner.close()
         pipeline = getattr(self, "pipeline", None)
         if pipeline is None:
             return
@@ -522,18 +448,6 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         log.info(f"stopped after {self.messages_in} clouds, {self.candidates_published} loop closures")
 
 
-def params_is_pipeline(params: Any, name: str) -> bool:
-    return any(spec.name == name and spec.pipeline for spec in params.all_params())
-
-
-def _warning_kind(text: str) -> str:
-    """Counter name for a pipeline warning: the pipeline reports kinds ("times_constant", "too_few_points")."""
-    kind = text.strip().split(":")[0].strip()
-    if kind and len(kind) <= 60 and kind.replace("_", "").replace(".", "").isalnum():
-        return f"pipeline.{kind}"
-    return "pipeline.other"
-
-
 class _RosLogHandler(logging.Handler):
     """Forwards Python logging records (the pipeline's) to the node's ROS logger.
 
@@ -543,8 +457,6 @@ class _RosLogHandler(logging.Handler):
 
     def __init__(self, ros_logger: Any, period: float):
         super().__init__()
-        from spherevlad_ros.node.ratelimit import WarningCounter
-
         self._ros = ros_logger
         self._warn = WarningCounter(ros_logger.warning, period=period)
         self._error = WarningCounter(ros_logger.error, period=period)
@@ -573,9 +485,7 @@ def _python_logger(ros_logger: Any, name: str, period: float) -> logging.Logger:
     return logger
 
 
-def _default_pipeline(config: Any, **kwargs: Any) -> Any:
-    from spherevlad_ros.pipeline.pipeline import PlaceRecognitionPipeline
-
+def _default_pipeline(config: PipelineConfig, **kwargs: Any) -> PlaceRecognitionPipeline:
     return PlaceRecognitionPipeline(config, **kwargs)
 
 

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from spherevlad_ros.core.submaps import voxel_downsample
 from spherevlad_ros.model.projection import ProjectionConfig, project_points
-from spherevlad_ros.submaps import voxel_downsample
 
 
 def yaw_matrix(yaw: float) -> np.ndarray:

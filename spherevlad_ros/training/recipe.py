@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from spherevlad_ros.core.submaps import Submap, SubmapCache, SubmapConfig, build_submaps, crop_radius, voxel_downsample
 from spherevlad_ros.model.projection import ProjectionConfig, project_numpy
-from spherevlad_ros.submaps import Submap, SubmapCache, SubmapConfig, build_submaps, crop_radius, voxel_downsample
 
 LOG = logging.getLogger(__name__)
 
@@ -112,8 +112,8 @@ def kitti_sources(spec: dict, submap_cfg: SubmapConfig) -> list[Source]:
         if sequences:
             LOG.warning("KITTI root %s is absent: training without real scans", root)
         return []
-    from spherevlad_ros.datasets import KittiDataset
-    from spherevlad_ros.submaps import gravity_aligned, transform_points
+    from spherevlad_ros.core.geometry import gravity_aligned, transform_points
+    from spherevlad_ros.io.datasets import KittiDataset
 
     out = []
     for seq in sequences:
@@ -134,7 +134,7 @@ def kitti_sources(spec: dict, submap_cfg: SubmapConfig) -> list[Source]:
 
 def dataset_source(spec: dict, submap_cfg: SubmapConfig, cache: SubmapCache | None) -> Source:
     """Submaps of a user's dataset: {"kitti": root, "sequence": ..}, {"folder": .., "poses": ..} or {"bag": ..}."""
-    from spherevlad_ros.datasets import open_dataset
+    from spherevlad_ros.io.datasets import open_dataset
 
     dataset = open_dataset(spec)
     if cache is None:

@@ -94,7 +94,7 @@ def evaluate_models(
         log(f"evaluation {key} ({time.time() - t0:.0f} s): {result['sim'][key]}")
     kitti = ev.get("kitti")
     if kitti and Path(kitti["root"]).is_dir():
-        from spherevlad_ros.datasets import KittiDataset
+        from spherevlad_ros.io.datasets import KittiDataset
 
         repeats = int(kitti.get("repeats", 1))
         for label, seqs in (("kitti_heldout", kitti.get("sequences", [])), ("kitti_all", kitti.get("all", []))):

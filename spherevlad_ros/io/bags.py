@@ -1,0 +1,122 @@
+"""The one bag reader: rosbag2 (MCAP or sqlite3) and ROS 1 bags through rosbags' AnyReader.
+
+Used by `BagDataset` (training and evaluation) and by the offline replay. A bag that cannot be opened, a
+missing topic or a pose topic without usable poses raises DatasetError naming the bag and the topic.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.rosbag1 import ReaderError as Rosbag1Error
+from rosbags.rosbag2 import ReaderError as Rosbag2Error
+from rosbags.serde import SerdeError
+from rosbags.typesys import Stores, TypesysError, get_typestore
+
+from spherevlad_ros.errors import DatasetError
+from spherevlad_ros.io.pointcloud import stamp_to_sec
+from spherevlad_ros.io.poses import trajectory_from_tq
+
+LOG = logging.getLogger(__name__)
+
+_OPEN_ERRORS = (AnyReaderError, Rosbag1Error, Rosbag2Error, TypesysError, OSError, KeyError, ValueError)
+DECODE_ERRORS = (SerdeError, TypesysError, KeyError, ValueError, TypeError, AssertionError)
+"""What deserialising one damaged message raises (rosbags' own types, or the decoder's on short buffers)."""
+
+
+POSE_TYPES = ("/Odometry", "/PoseStamped", "/PoseWithCovarianceStamped")
+
+
+@dataclass
+class BagInfo:
+    """A bag's topic of clouds: message count and the pose topics it also holds (ground-truth candidates)."""
+
+    bag: Path
+    topic: str
+    count: int = 0
+    pose_topics: list[str] = field(default_factory=list)
+
+
+@contextmanager
+def open_bag(bag: str | Path) -> Iterator[Any]:
+    """An open AnyReader (ROS 2 Jazzy types for bags without their own definitions); closed on exit."""
+    bag = Path(bag)
+    if not bag.exists():
+        raise DatasetError(f"bag {bag} does not exist")
+    try:
+        reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+        reader.open()
+    except _OPEN_ERRORS as exc:
+        raise DatasetError(f"cannot open bag {bag}: {exc}") from exc
+    try:
+        yield reader
+    finally:
+        reader.close()
+
+
+def _connections(reader: Any, bag: Path, topic: str) -> list[Any]:
+    conns = [c for c in reader.connections if c.topic == topic]
+    if not conns:
+        topics = sorted({c.topic for c in reader.connections})
+        raise DatasetError(f"bag {bag} has no topic {topic!r}; topics: {topics}")
+    return conns
+
+
+def bag_info(bag: str | Path, topic: str) -> BagInfo:
+    """Check the bag has `topic` and count its messages; list its pose topics (Odometry, PoseStamped, ...)."""
+    info = BagInfo(Path(bag), topic)
+    with open_bag(info.bag) as reader:
+        info.count = sum(c.msgcount for c in _connections(reader, info.bag, topic))
+        info.pose_topics = sorted({c.topic for c in reader.connections if c.msgtype.endswith(POSE_TYPES)})
+    return info
+
+
+def iter_messages(bag: str | Path, topic: str) -> Iterator[tuple[int, Any | None]]:
+    """(index, deserialised message) of `topic` in bag order; a damaged message is logged and yields None (the
+    caller counts it; the index still advances, so poses paired by order stay paired)."""
+    bag = Path(bag)
+    with open_bag(bag) as reader:
+        for index, (conn, _, raw) in enumerate(reader.messages(connections=_connections(reader, bag, topic))):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except DECODE_ERRORS as exc:
+                LOG.warning("bag %s: message %d of %s cannot be decoded (%s)", bag, index, topic, exc)
+                msg = None
+            yield index, msg
+
+
+def read_pose_topic(bag: str | Path, topic: str, extrinsic: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps, T_world_child @ extrinsic) of a nav_msgs/Odometry, PoseStamped or PoseWithCovarianceStamped
+    topic, sorted, repeated stamps dropped; non-finite or zero-quaternion poses are skipped (logged)."""
+    stamps, t, q = [], [], []
+    bad = 0
+    for _, msg in iter_messages(bag, topic):
+        if msg is None:
+            bad += 1
+            continue
+        # nav_msgs/Odometry and PoseWithCovarianceStamped nest pose.pose; PoseStamped has pose directly.
+        pose = getattr(msg, "pose", None)
+        pose = getattr(pose, "pose", pose)
+        if pose is None or not hasattr(pose, "position") or not hasattr(msg, "header"):
+            raise DatasetError(f"topic {topic} of {bag} carries no stamped pose")
+        tq = [pose.position.x, pose.position.y, pose.position.z]
+        tq += [pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w]
+        if not np.all(np.isfinite(tq)) or np.linalg.norm(tq[3:]) < 1e-9:
+            bad += 1
+            continue
+        stamps.append(stamp_to_sec(msg.header.stamp))
+        t.append(tq[:3])
+        q.append(tq[3:])
+    if bad:
+        LOG.warning("pose topic %s: %d messages with non-finite or zero-quaternion poses ignored", topic, bad)
+    if not stamps:
+        raise DatasetError(f"pose topic {topic} of {bag} holds no usable pose")
+    st, poses = trajectory_from_tq(stamps, t, q)
+    return st, poses if extrinsic is None else poses @ np.asarray(extrinsic, np.float64)
