@@ -27,7 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from spherevlad_ros.core.config import PipelineConfig
 from spherevlad_ros.core.database import DatabaseEntry, DescriptorDatabase
-from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline, Scan
+from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
+from spherevlad_ros.core.runner import apply_switch_interval
+from spherevlad_ros.core.types import Scan
 
 
 def rss_mb() -> float:
@@ -49,6 +51,7 @@ def realtime_replay(frames: list, config: PipelineConfig, rate: float = 1.0) -> 
     done = threading.Event()
     dropped = 0
     callback_ms: list[float] = []
+    apply_switch_interval(config.worker)  # what the node's ScanRunner does
     pipeline = PlaceRecognitionPipeline(config)
 
     def callback_loop() -> None:
@@ -103,8 +106,10 @@ def realtime_replay(frames: list, config: PipelineConfig, rate: float = 1.0) -> 
 
 def offline_replay(frames: list, config: PipelineConfig) -> dict:
     """As fast as possible, nothing dropped: the cost of each stage without the real-time clock."""
+    config = config.copy()
     config.worker.block_when_full = True
     callback_ms = []
+    apply_switch_interval(config.worker)
     with PlaceRecognitionPipeline(config) as pipeline:
         for frame in frames:
             t = time.perf_counter()

@@ -92,7 +92,7 @@ def replay(
     if not pipeline.trained:
         log.warning("THE MODEL IS UNTRAINED: closures from this replay say nothing about SphereVLAD++ quality")
     warnings = WarningCounter(log.warning, period=5.0)
-    runner = ScanRunner(pipeline, config.input, warnings.warn, block_when_full=rate is None)
+    runner = ScanRunner(pipeline, config.input, warnings.warn, block_when_full=rate is None, worker=config.worker)
     try:
         if database is not None:
             pipeline.load_database(database, localisation_only=localisation_only)

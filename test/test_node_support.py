@@ -113,7 +113,7 @@ class Harness:
             stats = node.stats()
             handled = stats["scans_processed"] + stats["rejected"] + stats["intake_dropped"]
             arrived = stats["messages_in"] >= self.published
-            return arrived and len(node._intake) == 0 and handled >= stats["messages_in"]
+            return arrived and len(node.runner.queue) == 0 and handled >= stats["messages_in"]
 
         ok = wait_until(done, timeout)
         with node._lock:

@@ -11,8 +11,9 @@ from test_pipeline_support import loop_drive
 
 from spherevlad_ros.core.config import PipelineConfig, VerificationConfig
 from spherevlad_ros.core.geometry import yaw_matrix
-from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline, Scan
+from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
 from spherevlad_ros.core.runner import ScanRunner
+from spherevlad_ros.core.types import Scan
 from spherevlad_ros.core.verification import bev_translation, panorama_yaws, prepare_cloud, verify
 from spherevlad_ros.evaluation.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
 

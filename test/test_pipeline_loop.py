@@ -9,7 +9,8 @@ import pytest
 from test_pipeline_support import loop_drive
 
 from spherevlad_ros.core.config import PipelineConfig
-from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline, Scan
+from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
+from spherevlad_ros.core.types import Scan
 from spherevlad_ros.errors import DatabaseError
 
 SETTINGS = {

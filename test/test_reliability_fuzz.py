@@ -144,7 +144,7 @@ def _send_and_check(h, msg):
     before_processed, before_rejected = node.scans_processed, node.rejected
     h.publish(msg)
     assert h.idle(timeout=60.0), node.stats()
-    assert node._thread.is_alive()
+    assert node.runner.is_alive()
     RAN["examples"] += 1
     RAN["processed"] += node.scans_processed - before_processed
     RAN["rejected"] += node.rejected - before_rejected

@@ -53,7 +53,7 @@ class Feed:
         before = self.h.node.warnings.counts().get(kind, 0)
         self.h.publish(msg)
         assert self.h.idle(60.0)
-        assert self.h.node._thread.is_alive()
+        assert self.h.node.runner.is_alive()
         counts = self.h.node.warnings.counts()
         assert counts.get(kind, 0) == before + 1, (kind, counts)
 

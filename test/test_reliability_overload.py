@@ -46,7 +46,7 @@ def test_overload_is_counted_bounded_and_recovered_from():
             """Nothing arrived for a second and nothing waits: clouds can sit in the middleware's queue a while."""
             before = node.stats()["messages_in"]
             time.sleep(1.0)
-            return node.stats()["messages_in"] == before and len(node._intake) == 0
+            return node.stats()["messages_in"] == before and len(node.runner.queue) == 0
 
         # 5x real time: the sweeps' own spacing in time, divided by five.
         t0 = time.monotonic()
@@ -86,7 +86,7 @@ def test_overload_is_counted_bounded_and_recovered_from():
         # Recovery: at a pace the node can follow, every cloud is processed again, none dropped.
         assert wait_until(settled, 60.0)
         node.pipeline.wait_idle(60.0)
-        dropped = node._intake.dropped
+        dropped = node.runner.queue.dropped
 
         # Odometry of the bursts may still be on its way, so each cloud's own odometry is found by its stamp.
         def odometry_of(stamp: float) -> bool:
@@ -101,7 +101,7 @@ def test_overload_is_counted_bounded_and_recovered_from():
             # Deskewed: the pose holds at the sweep's last point (docs/node.md).
             when = frame.stamp + float(frame.times.max())
             assert wait_until(lambda s=when: odometry_of(s), 10.0), frame.stamp
-        assert node._intake.dropped == dropped
-        assert len(node._intake) == 0 and node._thread.is_alive()
+        assert node.runner.queue.dropped == dropped
+        assert len(node.runner.queue) == 0 and node.runner.is_alive()
         level = diags.last().status[0].level
         assert level in (b"\x00", b"\x01", 0, 1)

@@ -38,7 +38,7 @@ class IntakeQueue:
 
     def __init__(self, maxsize: int):
         self._items: collections.deque[Scan] = collections.deque()
-        self._maxsize = int(maxsize)
+        self.maxsize = int(maxsize)
         self._cond = threading.Condition()
         self.dropped = 0
         self.max_depth = 0
@@ -46,10 +46,10 @@ class IntakeQueue:
     def put(self, item: Scan, block: bool = False) -> Scan | None:
         """Enqueue; returns the dropped oldest item when the queue was full (never with `block`)."""
         with self._cond:
-            while block and len(self._items) >= self._maxsize:
+            while block and len(self._items) >= self.maxsize:
                 self._cond.wait(0.5)
             dropped = None
-            if len(self._items) >= self._maxsize:
+            if len(self._items) >= self.maxsize:
                 dropped = self._items.popleft()
                 self.dropped += 1
             self._items.append(item)
@@ -95,7 +95,8 @@ class ScanRunner:
 
     `warn(kind, message)` receives every rejected cloud, note and pipeline warning (a WarningCounter's `warn`);
     `on_result(scan, result)` is called from the processing thread after each scan. `lock` serialises the
-    pipeline between the processing thread and services (save, load, reset).
+    pipeline between the processing thread and services (save, load, reset). The runner sets the thread switch
+    interval of `worker` for the process (its two threads and the pipeline's worker share one interpreter).
     """
 
     def __init__(
@@ -106,6 +107,7 @@ class ScanRunner:
         on_result: Callable[[Scan, ScanResult], None] | None = None,
         *,
         block_when_full: bool = False,
+        worker: WorkerConfig | None = None,
     ) -> None:
         self.pipeline = pipeline
         self.guard = InputGuard(config)
@@ -121,7 +123,7 @@ class ScanRunner:
         self.last_stamp = 0.0
         self._busy = False
         self._idle = threading.Condition()
-        apply_switch_interval(pipeline.config.worker)
+        apply_switch_interval(worker or WorkerConfig())
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="spherevlad-processing", daemon=True)
         self._thread.start()
@@ -152,7 +154,7 @@ class ScanRunner:
             self.warn(
                 "intake_dropped",
                 f"processing is behind: dropped the waiting cloud of stamp {dropped.stamp:.3f} "
-                f"(input.queue_size = {self.queue._maxsize})",
+                f"(input.queue_size = {self.queue.maxsize})",
             )
         return True
 

@@ -151,7 +151,9 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             on_submap=self._on_submap,
             logger=_python_logger(log, self.get_name(), node_cfg["warnings.period"]),
         )
-        self.runner = ScanRunner(self.pipeline, pipeline_cfg.input, self.warnings.warn, self._on_result)
+        self.runner = ScanRunner(
+            self.pipeline, pipeline_cfg.input, self.warnings.warn, self._on_result, worker=pipeline_cfg.worker
+        )
         self._lock = self.runner.lock
         if node_cfg["database.load_on_start"]:
             path = self.database_path()
@@ -167,7 +169,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         self._diag_timer = self.create_timer(node_cfg["diagnostics.period"], self._publish_diagnostics)
         log.info(
             f"ready: listening on {self._subscription.topic_name} "
-            f"({'reliable' if node_cfg['input.reliable'] else 'sensor-data'} QoS), "
+            f"({'reliable' if pipeline_cfg.input.reliable else 'sensor-data'} QoS), "
             f"descriptor {self.pipeline.stats().get('backend', pipeline_cfg.descriptor.backend)}, "
             f"device {self.pipeline.stats().get('device', '?')}"
         )
@@ -251,8 +253,8 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
         from sensor_msgs.msg import PointCloud2
 
-        depth = self._cfg["input.qos_depth"]
-        if self._cfg["input.reliable"]:
+        depth = self._pipeline_config.input.qos_depth
+        if self._pipeline_config.input.reliable:
             qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
         else:
             qos = QoSProfile(
