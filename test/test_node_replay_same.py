@@ -74,8 +74,10 @@ def test_node_and_replay_agree_on_the_same_bag(tmp_path):
         counts = h.node.warnings.counts()
 
     assert HAZARDS <= set(counts), counts
-    assert {k: counts[k] for k in HAZARDS} == {k: offline.stats[f"input.{k}"] for k in HAZARDS} == dict.fromkeys(
-        HAZARDS, 1
+    assert (
+        {k: counts[k] for k in HAZARDS}
+        == {k: offline.stats[f"input.{k}"] for k in HAZARDS}
+        == dict.fromkeys(HAZARDS, 1)
     )
     assert [(i, s) for i, s, _ in live_submaps] == [(i, s) for i, s, _, _ in offline.submaps]
     for (_, _, live_pose), (_, _, pose, _) in zip(live_submaps, offline.submaps, strict=True):

@@ -25,6 +25,7 @@ from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noq
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
+from spherevlad_ros.core.types import LoopCandidate  # noqa: E402
 from spherevlad_ros.node.place_node import PlaceNode  # noqa: E402
 
 
@@ -180,20 +181,11 @@ def process_tester(name: str, proc: subprocess.Popen) -> Iterator[Any]:
 # --------------------------------------------------------------------------------------------------- fake pipeline
 
 
-@dataclass
-class FakeCandidate:
-    query_id: int
-    match_id: int
-    query_stamp: float
-    match_stamp: float
-    descriptor_distance: float = 0.1
-    fitness: float = 0.9
-    rmse: float = 0.2
-    yaw: float = 0.0
-    relative_pose: np.ndarray = field(default_factory=lambda: np.eye(4))
-    covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * 0.01)
-    query_pose: np.ndarray = field(default_factory=lambda: np.eye(4))
-    match_pose: np.ndarray = field(default_factory=lambda: np.eye(4))
+def FakeCandidate(query_id: int, match_id: int, query_stamp: float, match_stamp: float, **kw: Any) -> LoopCandidate:
+    """A LoopCandidate with plausible defaults for what the fake pipeline does not compute."""
+    values = dict(descriptor_distance=0.1, fitness=0.9, rmse=0.2, yaw=0.0, relative_pose=np.eye(4))
+    values.update(covariance=np.eye(6) * 0.01, query_pose=np.eye(4), match_pose=np.eye(4))
+    return LoopCandidate(query_id, match_id, query_stamp, match_stamp, **{**values, **kw})
 
 
 @dataclass

@@ -130,7 +130,7 @@ def test_message_to_scan_removes_nonfinite_and_decimates():
     times = np.linspace(0, 0.1, 5000)
     scan, notes = message_to_scan(make_cloud(xyz, times=times, stamp=12.5, frame_id="velo"))
     scan, limited = InputGuard(InputConfig(max_points=1000)).limit(scan)
-    kinds = {n.kind for n in notes + [limited]}
+    kinds = {n.kind for n in [*notes, limited]}
     assert kinds == {"nonfinite_points", "cloud_decimated"}
     assert scan.points.shape[0] <= 1000 and scan.points.dtype == np.float32
     assert np.isfinite(scan.points).all()

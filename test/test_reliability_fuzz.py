@@ -141,13 +141,13 @@ def _raw_message(spec, stamp, frame_id):
 
 def _send_and_check(h, msg):
     node = h.node
-    before_processed, before_rejected = node.scans_processed, node.rejected
+    before_processed, before_rejected = node.runner.scans_processed, node.runner.rejected
     h.publish(msg)
     assert h.idle(timeout=60.0), node.stats()
     assert node.runner.is_alive()
     RAN["examples"] += 1
-    RAN["processed"] += node.scans_processed - before_processed
-    RAN["rejected"] += node.rejected - before_rejected
+    RAN["processed"] += node.runner.scans_processed - before_processed
+    RAN["rejected"] += node.runner.rejected - before_rejected
 
 
 STAMP = {"t": 1000.0}

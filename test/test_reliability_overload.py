@@ -95,9 +95,9 @@ def test_overload_is_counted_bounded_and_recovered_from():
             return any(abs(s - stamp) < 1e-4 for s in stamps)
 
         for frame in frames[60:]:
-            processed = node.scans_processed
+            processed = node.runner.scans_processed
             publish(frame)
-            assert wait_until(lambda p=processed: node.scans_processed == p + 1, 60.0), node.stats()
+            assert wait_until(lambda p=processed: node.runner.scans_processed == p + 1, 60.0), node.stats()
             # Deskewed: the pose holds at the sweep's last point (docs/node.md).
             when = frame.stamp + float(frame.times.max())
             assert wait_until(lambda s=when: odometry_of(s), 10.0), frame.stamp
