@@ -8,8 +8,8 @@
       # Ouster clouds are organized and contain zero points for missing returns; drop those and the robot body.
       min_range: 0.8
       # KISS-ICP map voxel (auto would be max_range / 100). 1.5 m, with clouds thinned to 60k points
-      # (odometry.max_points), registers a 10 Hz sweep in under half the time of the auto voxel on a 2-core
-      # machine, with the same drift on the KITTI scans in ../shared (bench/pipeline.py, docs/node.md).
+      # (odometry.max_points), registers a 10 Hz sweep in under half the time of the auto voxel with the same
+      # drift (figures: bench/pipeline.py, docs/node.md).
       voxel_size: 1.5
     submap:
       window: 20.0

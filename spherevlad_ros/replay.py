@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from spherevlad_ros.core.backend import UNTRAINED_NOTE
 from spherevlad_ros.core.config import PipelineConfig
 from spherevlad_ros.core.guard import Rejected
 from spherevlad_ros.core.jsonsafe import json_safe
@@ -90,7 +91,7 @@ def replay(
     record = _Recorder()
     pipeline = PlaceRecognitionPipeline(config, descriptor=descriptor, on_submap=record.submap, logger=log)
     if not pipeline.trained:
-        log.warning("THE MODEL IS UNTRAINED: closures from this replay say nothing about SphereVLAD++ quality")
+        log.warning(UNTRAINED_NOTE)
     warnings = WarningCounter(log.warning, period=5.0)
     runner = ScanRunner(pipeline, config.input, warnings.warn, block_when_full=rate is None, worker=config.worker)
     try:

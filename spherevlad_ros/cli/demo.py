@@ -11,6 +11,15 @@ import sys
 import time
 from pathlib import Path
 
+from spherevlad_ros.cli.replay import print_summary
+from spherevlad_ros.core.backend import UNTRAINED_NOTE
+from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.errors import SphereVladError
+from spherevlad_ros.model.model_file import default_model_path
+from spherevlad_ros.replay import replay
+from spherevlad_ros.sim.simulation import simulate_drive
+from spherevlad_ros.sim.writers import write_rosbag
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -30,14 +39,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from spherevlad_ros.cli.replay import print_summary
-    from spherevlad_ros.core.config import PipelineConfig
-    from spherevlad_ros.errors import SphereVladError
-    from spherevlad_ros.model.model_file import default_model_path
-    from spherevlad_ros.replay import replay
-    from spherevlad_ros.sim.simulation import simulate_drive
-    from spherevlad_ros.sim.writers import write_rosbag
-
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -45,9 +46,8 @@ def run(args: argparse.Namespace) -> int:
         print(
             "\n"
             + "!" * 100
-            + f"\n!!! NO SHIPPED MODEL {default_model_path(args.backend)}: this demo runs an UNTRAINED "
-            f"{args.backend} network.\n!!! Closures then come from geometric verification alone; the figures below "
-            "say nothing about SphereVLAD++.\n" + "!" * 100 + "\n",
+            + f"\n!!! NO SHIPPED MODEL {default_model_path(args.backend)}: {UNTRAINED_NOTE}.\n!!! Closures then "
+            "come from geometric verification alone.\n" + "!" * 100 + "\n",
             flush=True,
         )
     t0 = time.perf_counter()

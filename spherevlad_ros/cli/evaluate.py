@@ -16,10 +16,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from spherevlad_ros.core.config import BACKENDS
 from spherevlad_ros.errors import SphereVladError
 
 LOG = logging.getLogger("spherevlad.evaluate")
-BACKENDS = ("spherevlad++", "spherevlad", "scancontext")
 
 
 def _default_cache() -> Path:

@@ -7,6 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
+from spherevlad_ros.core.backend import UNTRAINED_NOTE
 from spherevlad_ros.core.config import PipelineConfig
 from spherevlad_ros.errors import ConfigError, SphereVladError
 from spherevlad_ros.evaluation.closures import GT_RADIUS
@@ -103,7 +104,7 @@ def print_summary(result: ReplayResult) -> None:
         f"{len(result.candidates)} loop closures"
     )
     if not st.get("model_trained", 1):
-        print("WARNING: the model is UNTRAINED (no shipped model file): closures are not meaningful")
+        print(f"WARNING: {UNTRAINED_NOTE}")
     for c in result.candidates:
         print(
             f"  closure {c.query_id:4d} -> {c.match_id:4d}  t=[{c.query_stamp:.3f}, {c.match_stamp:.3f}]  "

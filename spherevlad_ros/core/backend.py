@@ -10,6 +10,9 @@ from spherevlad_ros.core.config import DescriptorConfig
 from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.errors import ModelFileError
 
+UNTRAINED_NOTE = "the model is UNTRAINED (no shipped model file): its loop closures say nothing about SphereVLAD++"
+"""The one line every tool prints or logs when it runs an untrained model."""
+
 UNTRAINED_WARNING = (
     "!!! NO SHIPPED MODEL FILE at {path}: using an UNTRAINED (randomly initialised) {name} network. "
     "Loop closures will be poor; train or install spherevlad_ros/models/{name}.pt !!!"

@@ -28,7 +28,7 @@ import numpy as np
 
 from spherevlad_ros.core.geometry import gravity_aligned, transform_points, yaw_of
 from spherevlad_ros.core.schema import check_fields, param
-from spherevlad_ros.errors import PointCloudError
+from spherevlad_ros.errors import DatasetError, PointCloudError
 
 LOG = logging.getLogger(__name__)
 
@@ -236,10 +236,10 @@ class SubmapBuilder:
             raise PointCloudError(f"scan points must be (N, >=3), got shape {points.shape}")
         T = np.asarray(T_world_sensor, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise ValueError("scan pose must be a finite 4x4 matrix")
+            raise PointCloudError("scan pose must be a finite 4x4 matrix")
         stamp = float(stamp)
         if not np.isfinite(stamp):
-            raise ValueError(f"scan stamp must be finite, got {stamp}")
+            raise PointCloudError(f"scan stamp must be finite, got {stamp}")
 
         position = T[:3, 3].copy()
         if self._last_position is not None:
@@ -439,7 +439,7 @@ class SubmapCache:
             with np.load(data_path, allow_pickle=False) as z:
                 d = {k: z[k] for k in z.files}
             if len(d["ids"]) != manifest["submaps"]:
-                raise ValueError("submap count differs from the manifest")
+                raise DatasetError("submap count differs from the manifest")
             offsets = np.concatenate([[0], np.cumsum(d["counts"])])
             scan_offsets = np.concatenate([[0], np.cumsum(d["scan_counts"])])
             return [

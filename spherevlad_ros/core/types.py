@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -73,3 +74,22 @@ class LoopCandidate:
                 value = matrix.reshape(-1).tolist() if flat else matrix.tolist()
             out[name] = value
         return json_safe(out)
+
+
+@dataclass
+class DatabaseEntry:
+    """What is known about one stored submap besides its descriptor."""
+
+    stamp: float
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4))
+    """T_world_submap (gravity aligned) in the map frame of its session."""
+    frame: str = ""
+    session: str = ""
+    distance: float = 0.0
+    """Travelled distance at the key pose (metres), for excluding recent submaps."""
+    cloud: np.ndarray | None = field(default=None, repr=False)
+    """Points (M, 3) float32 in the submap frame kept for verification (persisted), or None."""
+    stamp_start: float = math.nan
+    stamp_end: float = math.nan
+    id: int = -1
+    """-1 = assigned by `add`; a value >= the database's next id is kept (ids only ever increase)."""

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from spherevlad_ros.errors import PointCloudError
+from spherevlad_ros.errors import ConfigError, PointCloudError
 
 
 class ScanContextDescriptor:
@@ -41,9 +41,9 @@ class ScanContextDescriptor:
         candidates: int = 10,
     ) -> None:
         if rings < 1 or sectors < 2 or not max_range > 0:
-            raise ValueError(f"invalid Scan Context shape: rings={rings} sectors={sectors} max_range={max_range}")
+            raise ConfigError(f"invalid Scan Context shape: rings={rings} sectors={sectors} max_range={max_range}")
         if ring_key not in ("occupancy", "mean"):
-            raise ValueError(f"ring_key must be 'occupancy' or 'mean', got {ring_key!r}")
+            raise ConfigError(f"ring_key must be 'occupancy' or 'mean', got {ring_key!r}")
         self.rings = int(rings)
         self.sectors = int(sectors)
         self.max_range = float(max_range)

@@ -44,6 +44,7 @@ from spherevlad_ros.core.submaps import (
     voxel_downsample,
 )
 from spherevlad_ros.descriptors.base import Descriptor
+from spherevlad_ros.errors import ConfigError, DatasetError
 from spherevlad_ros.evaluation.metrics import MAX_N, horizontal_distances, positives_within, recall_from_distances
 
 LOG = logging.getLogger(__name__)
@@ -57,10 +58,10 @@ class ProtocolConfig:
     """Settings of the protocol (defaults: the paper's)."""
 
     database_spacing: float = 5.0
-    window: float = 20.0
-    radius: float = 50.0
-    voxel_size: float = 0.4
-    max_scans: int = 40
+    window: float = SubmapConfig.window
+    radius: float = SubmapConfig.radius
+    voxel_size: float = SubmapConfig.voxel_size
+    max_scans: int = SubmapConfig.max_scans
     success_radius: float = 5.0
     """A retrieved submap is correct within this horizontal distance (m); the paper uses 3 m on its Campus set."""
     perturb_translation: float = 3.0
@@ -84,12 +85,12 @@ class ProtocolConfig:
 
     def __post_init__(self) -> None:
         if self.query_source not in QUERY_SOURCES:
-            raise ValueError(f"query_source must be one of {QUERY_SOURCES}, got {self.query_source!r}")
+            raise ConfigError(f"query_source must be one of {QUERY_SOURCES}, got {self.query_source!r}")
         unknown = set(self.sets) - set(QUERY_SETS)
         if unknown:
-            raise ValueError(f"unknown query sets {sorted(unknown)}; choose from {QUERY_SETS}")
+            raise ConfigError(f"unknown query sets {sorted(unknown)}; choose from {QUERY_SETS}")
         if not self.success_radius > 0:
-            raise ValueError("success_radius must be > 0")
+            raise ConfigError("success_radius must be > 0")
         self.sweep_yaws_deg = tuple(float(y) for y in self.sweep_yaws_deg)
         self.sets = tuple(self.sets)
 
@@ -351,7 +352,7 @@ def prepare(
     hit reads no scan. `renderer_factory` is required for query_source "render".
     """
     if config.query_source == "render" and renderer_factory is None and ({"perturbed", "sweep"} & set(config.sets)):
-        raise ValueError('query_source "render" needs a simulated drive (its world and sensor)')
+        raise ConfigError('query_source "render" needs a simulated drive (its world and sensor)')
     t0 = time.perf_counter()
     need_sources = config.query_source == "map" and ({"perturbed", "sweep"} & set(config.sets))
     cfg_db, cfg_src = config.submap_config(), config.submap_config(config.map_margin)
@@ -369,7 +370,7 @@ def prepare(
         raise RuntimeError("source maps and database submaps have different key poses")
     t_submaps = time.perf_counter() - t0
     if not database:
-        raise ValueError("the drive produced no submap")
+        raise DatasetError("the drive produced no submap")
     renderer = None
     if config.query_source == "render" and ({"perturbed", "sweep"} & set(config.sets)):
         renderer = renderer_factory()  # type: ignore[misc]

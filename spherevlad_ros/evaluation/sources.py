@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from spherevlad_ros.errors import ConfigError
 from spherevlad_ros.evaluation.protocol import Renderer
 
 SEPARATION_M = 10000.0
@@ -94,7 +95,7 @@ def _separated(datasets: Sequence[Any]) -> Iterator[tuple[float, np.ndarray, np.
 def datasets_source(datasets: Sequence[Any], description: dict[str, Any]) -> DriveSource:
     """One or more datasets (KittiDataset, FolderDataset, BagDataset) evaluated as one database."""
     if not datasets:
-        raise ValueError("no dataset to evaluate")
+        raise ConfigError("no dataset to evaluate")
     h = hashlib.sha256()
     for ds in datasets:
         fp = getattr(ds, "fingerprint", None)
