@@ -16,8 +16,17 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from spherevlad_ros.core.config import BACKENDS
+from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
+from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
 from spherevlad_ros.errors import SphereVladError
+from spherevlad_ros.evaluation import sources
+from spherevlad_ros.evaluation.plots import plot_all
+from spherevlad_ros.evaluation.protocol import ProtocolConfig, prepare, run_protocol, strip_private
+from spherevlad_ros.io import datasets
+from spherevlad_ros.model.model_file import default_model_path
 
 LOG = logging.getLogger("spherevlad.evaluate")
 
@@ -94,8 +103,6 @@ def register(subparsers: Any) -> None:
 
 
 def _source(args: argparse.Namespace) -> Any:
-    from spherevlad_ros.evaluation import sources
-    from spherevlad_ros.io import datasets
 
     chosen = [n for n in ("sim", "kitti", "folder", "bag") if getattr(args, n)]
     if len(chosen) != 1:
@@ -125,7 +132,6 @@ def _source(args: argparse.Namespace) -> Any:
 
 
 def _descriptors(args: argparse.Namespace) -> dict[str, Any]:
-    from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
 
     models: dict[str, str] = {}
     for item in args.model:
@@ -140,8 +146,6 @@ def _descriptors(args: argparse.Namespace) -> dict[str, Any]:
         if name == "scancontext":
             out[name] = ScanContextDescriptor(max_range=args.sc_max_range)
             continue
-        from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
-        from spherevlad_ros.model.model_file import default_model_path
 
         path = Path(models.get(name, default_model_path(name)))
         if not path.is_file() and not explicit and name not in models:
@@ -154,7 +158,6 @@ def _descriptors(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _config(args: argparse.Namespace) -> Any:
-    from spherevlad_ros.evaluation.protocol import ProtocolConfig
 
     return ProtocolConfig(
         database_spacing=args.spacing,
@@ -203,12 +206,8 @@ def summary_table(report: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from spherevlad_ros.evaluation.plots import plot_all
-    from spherevlad_ros.evaluation.protocol import prepare, run_protocol, strip_private
 
     if args.threads:
-        import torch
-
         torch.set_num_threads(args.threads)
     try:
         config = _config(args)

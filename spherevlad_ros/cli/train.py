@@ -9,6 +9,13 @@ import os
 import sys
 from pathlib import Path
 
+import torch
+
+from spherevlad_ros.model import ProjectionConfig, build_model, export_model
+from spherevlad_ros.training.default_model import train_default
+from spherevlad_ros.training.recipe import load_recipe
+from spherevlad_ros.training.run import load_data, projection_of, train_model, training_metadata
+
 LOG = logging.getLogger("spherevlad.train")
 
 
@@ -29,9 +36,6 @@ def _overrides(args: argparse.Namespace) -> dict:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train one network on a config's data and export it as a TorchScript model file."""
-    from spherevlad_ros.model import export_model
-    from spherevlad_ros.training.recipe import load_recipe
-    from spherevlad_ros.training.run import load_data, projection_of, train_model, training_metadata
 
     recipe = load_recipe(args.config)
     data = load_data(recipe, "data", log=_log)
@@ -63,9 +67,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a training checkpoint (last.pt) as a TorchScript model file with metadata."""
-    import torch
-
-    from spherevlad_ros.model import ProjectionConfig, build_model, export_model
 
     state = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
     projection = ProjectionConfig(bandwidth=args.bandwidth, radius=args.radius)
@@ -84,7 +85,6 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def cmd_train_default(args: argparse.Namespace) -> int:
     """Train, evaluate and ship the default models described by the committed recipe."""
-    from spherevlad_ros.training.default_model import train_default
 
     summary = train_default(
         args.config,

@@ -8,7 +8,10 @@ from pathlib import Path
 
 from spherevlad_ros.core.config import DescriptorConfig
 from spherevlad_ros.descriptors.base import Descriptor
+from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
+from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
 from spherevlad_ros.errors import ModelFileError
+from spherevlad_ros.model.model_file import default_model_path, export_untrained_model, load_model
 
 UNTRAINED_NOTE = "the model is UNTRAINED (no shipped model file): its loop closures say nothing about SphereVLAD++"
 """The one line every tool prints or logs when it runs an untrained model."""
@@ -28,12 +31,7 @@ def make_descriptor(config: DescriptorConfig, logger: logging.Logger | None = No
     """
     log = logger or logging.getLogger(__name__)
     if config.backend == "scancontext":
-        from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
-
         return ScanContextDescriptor(), True
-    from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
-    from spherevlad_ros.model.model_file import default_model_path, export_untrained_model, load_model
-
     if config.model_path:
         return SphereVladDescriptor(load_model(config.model_path, device=config.device)), True
     path = default_model_path(config.backend)

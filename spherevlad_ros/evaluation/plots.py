@@ -13,6 +13,7 @@ from matplotlib import pyplot as plt
 
 from spherevlad_ros.core.geometry import align_points
 from spherevlad_ros.core.types import LoopCandidate
+from spherevlad_ros.model.snr import plot_assignment_histogram
 
 CURVE_SETS = ("perturbed", "revisits_same", "revisits_reverse", "revisits_oblique", "sweep_0", "sweep_180")
 
@@ -78,8 +79,6 @@ def plot_clusters(report: dict[str, Any], path: str | Path) -> Path | None:
     reports = {k: d["_snr_report"] for k, d in report["descriptors"].items() if d.get("_snr_report") is not None}
     if not reports:
         return None
-    from spherevlad_ros.model.snr import plot_assignment_histogram
-
     return plot_assignment_histogram(reports, path)
 
 

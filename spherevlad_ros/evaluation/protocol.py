@@ -46,6 +46,8 @@ from spherevlad_ros.core.submaps import (
 from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.errors import ConfigError, DatasetError
 from spherevlad_ros.evaluation.metrics import MAX_N, horizontal_distances, positives_within, recall_from_distances
+from spherevlad_ros.model.snr import model_statistics
+from spherevlad_ros.sim.render import render_scan
 
 LOG = logging.getLogger(__name__)
 
@@ -176,8 +178,6 @@ class Renderer:
     seed: int = 0
 
     def query(self, submap: Submap, T_submap_query: np.ndarray, config: SubmapConfig) -> np.ndarray:
-        from spherevlad_ros.sim.render import render_scan
-
         stamps = submap.scan_stamps[_pick(len(submap.scan_stamps), self.scans)]
         T_world_query = submap.pose @ T_submap_query
         delta = T_world_query[:3, 3] - submap.pose[:3, 3]
@@ -425,8 +425,6 @@ def snr_report(descriptor: Descriptor, database: Sequence[Submap], config: Proto
     model = getattr(descriptor, "model", None)
     if config.snr_submaps <= 0 or model is None or not hasattr(model, "soft_assignments"):
         return None
-    from spherevlad_ros.model.snr import model_statistics
-
     idx = _pick(len(database), config.snr_submaps)
     return model_statistics(model, [database[i].points for i in idx], batch_size=config.batch_size)
 

@@ -17,6 +17,10 @@ import numpy as np
 
 from spherevlad_ros.errors import ConfigError
 from spherevlad_ros.evaluation.protocol import Renderer
+from spherevlad_ros.sim.simulation import simulate_drive
+
+SIM_CODE = Path(simulate_drive.__code__.co_filename).parent
+"""The simulator's source folder: its code hash keys the cached drives."""
 
 SEPARATION_M = 10000.0
 """Sequences evaluated together are moved this far apart (x) so their places never coincide."""
@@ -50,8 +54,6 @@ def sim_source(
     render_scans: int = 5,
 ) -> DriveSource:
     """A simulated drive (spherevlad_ros.sim), simulated only when its frames are first needed."""
-    import spherevlad_ros.sim as sim_pkg
-
     args = {
         "preset": preset,
         "sensor": sensor,
@@ -61,14 +63,12 @@ def sim_source(
         "scan_spacing": scan_spacing,
     }
     fingerprint = hashlib.sha256(
-        json.dumps({"sim": args, "code": _code_hash(Path(sim_pkg.__file__).parent)}, sort_keys=True).encode()
+        json.dumps({"sim": args, "code": _code_hash(SIM_CODE)}, sort_keys=True).encode()
     ).hexdigest()
     source = DriveSource({"kind": "sim", **args}, lambda: [], fingerprint)
 
     def drive() -> Any:
         if "drive" not in source._cache:
-            from spherevlad_ros.sim.simulation import simulate_drive
-
             source._cache["drive"] = simulate_drive(
                 preset, sensor, int(seed), float(length), revisit, scan_spacing=scan_spacing
             )
