@@ -337,6 +337,31 @@ class ProtocolData:
     info: dict[str, Any] = field(default_factory=dict)
 
 
+def _database_and_sources(
+    frames: Iterable[Any] | Callable[[], Iterable[Any]],
+    config: ProtocolConfig,
+    cache_dir: str | Path | None,
+    fingerprint: str | None,
+    progress: bool,
+) -> tuple[list[Submap], list[Submap]]:
+    """The database submaps and, for map-cut queries, the larger source maps at the same key poses."""
+    need_sources = config.query_source == "map" and ({"perturbed", "sweep"} & set(config.sets))
+    cfg_db, cfg_src = config.submap_config(), config.submap_config(config.map_margin)
+    if cache_dir is not None:
+        cache = SubmapCache(Path(cache_dir))
+        database = cache.get_or_build(frames, cfg_db, fingerprint=fingerprint, progress=progress)
+        sources = (
+            cache.get_or_build(frames, cfg_src, fingerprint=fingerprint, progress=progress) if need_sources else []
+        )
+    else:
+        frame_list = list(frames() if callable(frames) else frames)
+        database = build_submaps(frame_list, cfg_db, progress=progress)
+        sources = build_submaps(frame_list, cfg_src, progress=progress) if need_sources else []
+    if need_sources and [s.stamp for s in sources] != [s.stamp for s in database]:
+        raise RuntimeError("source maps and database submaps have different key poses")
+    return database, sources
+
+
 def prepare(
     frames: Iterable[Any] | Callable[[], Iterable[Any]],
     config: ProtocolConfig,
@@ -354,20 +379,7 @@ def prepare(
     if config.query_source == "render" and renderer_factory is None and ({"perturbed", "sweep"} & set(config.sets)):
         raise ConfigError('query_source "render" needs a simulated drive (its world and sensor)')
     t0 = time.perf_counter()
-    need_sources = config.query_source == "map" and ({"perturbed", "sweep"} & set(config.sets))
-    cfg_db, cfg_src = config.submap_config(), config.submap_config(config.map_margin)
-    if cache_dir is not None:
-        cache = SubmapCache(Path(cache_dir))
-        database = cache.get_or_build(frames, cfg_db, fingerprint=fingerprint, progress=progress)
-        sources = (
-            cache.get_or_build(frames, cfg_src, fingerprint=fingerprint, progress=progress) if need_sources else []
-        )
-    else:
-        frame_list = list(frames() if callable(frames) else frames)
-        database = build_submaps(frame_list, cfg_db, progress=progress)
-        sources = build_submaps(frame_list, cfg_src, progress=progress) if need_sources else []
-    if need_sources and [s.stamp for s in sources] != [s.stamp for s in database]:
-        raise RuntimeError("source maps and database submaps have different key poses")
+    database, sources = _database_and_sources(frames, config, cache_dir, fingerprint, progress)
     t_submaps = time.perf_counter() - t0
     if not database:
         raise DatasetError("the drive produced no submap")
