@@ -5,6 +5,16 @@ Encoder: four blocks (spherical convolution, BatchNorm3d, ReLU): S2 b -> b/2 (8 
 is reshaped to [B, 16, b/4, b/4 * b/4] (for b = 32: [B, 16, 8, 64], gamma kept as positions, not integrated,
 as the official code does), L2-normalised over channels, passed through self-attention (SphereVLAD++ only)
 and aggregated by NetVLAD (32 clusters x 16) into a 512-D unit vector.
+
+Variants (same modules, same state_dict, so official checkpoints load into both):
+
+- ``"official"``: exactly the official network (s2cnn's outputs within 1e-4); invariant to yaw only in steps of
+  45 degrees, because the last SO(3) grids have 8 azimuth samples.
+- ``"invariant"``: NetVLAD pools the local features of the 8 copies of the panorama rolled by 0..7 columns (one
+  45-degree step), so the descriptor is the same for every column roll of the input. A roll of the input rolls
+  a layer's output once it spans a whole output sample (equivariance), so conv1 runs on 2 copies, conv2 on 4 and
+  only conv3/conv4 on all 8; the others are rolls. Batch statistics are those of the 8 copies (rolled copies
+  hold the same values), so training matches a batch of the 8 rolled panoramas.
 """
 
 from __future__ import annotations
@@ -19,6 +29,7 @@ from spherevlad_ros.model.attention import SpatialAttention
 from spherevlad_ros.model.netvlad import NetVLAD
 
 MODEL_NAMES = ("spherevlad++", "spherevlad")
+VARIANTS = ("invariant", "official")
 FEATURE_DIM = 16
 NUM_CLUSTERS = 32
 
@@ -30,7 +41,9 @@ def _block(conv: nn.Module, features: int, batch_norm: bool) -> nn.Sequential:
 class SphereVLADNet(nn.Module):
     """Panoramas [B, 1, 2b, 2b] -> descriptors [B, 512]; submodules conv1..conv4, attention (optional), vlad."""
 
-    def __init__(self, bandwidth: int = 32, *, batch_norm: bool = True, attention: bool = True):
+    def __init__(
+        self, bandwidth: int = 32, *, batch_norm: bool = True, attention: bool = True, variant: str = "official"
+    ):
         super().__init__()
         from spherevlad_ros.sphere import (
             S2Convolution,
@@ -41,8 +54,12 @@ class SphereVLADNet(nn.Module):
 
         if bandwidth < 8 or bandwidth % 8:
             raise ValueError(f"bandwidth must be a multiple of 8 (at least 8), got {bandwidth}")
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown variant {variant!r}; choose one of {VARIANTS}")
         self.bandwidth = bandwidth
         self.use_attention = attention
+        self.variant = variant
+        self.invariant = variant == "invariant"
         self.descriptor_dim = NUM_CLUSTERS * FEATURE_DIM
         b = bandwidth
         grid_s2 = s2_near_identity_grid(n_alpha=6, max_beta=math.pi / 16, n_beta=1)
@@ -60,12 +77,29 @@ class SphereVLADNet(nn.Module):
         self.attention = SpatialAttention(FEATURE_DIM) if attention else nn.Identity()
         self.vlad = NetVLAD(num_clusters=NUM_CLUSTERS, dim=FEATURE_DIM)
 
+    def encode_grid(self, x: torch.Tensor) -> torch.Tensor:
+        """Encoder output [B', 16, 2b/8, 2b/8, 2b/8]: B' = B, or 8 B rolled copies (copy-major) if invariant."""
+        if not self.invariant:
+            return self.conv4(self.conv3(self.conv2(self.conv1(x))))
+        # copy s is the network applied to the panorama rolled by s columns; alpha is dim 3 of every SO(3) grid
+        y = self.conv1(torch.cat([x, torch.roll(x, 1, dims=3)], 0))  # copies 0, 1
+        y = self.conv2(torch.cat([y, torch.roll(y, 1, dims=3)], 0))  # copies 0..3 (2 = roll of 0, 3 = roll of 1)
+        y = torch.cat([y, torch.roll(y, 1, dims=3)], 0)  # copies 0..7
+        return self.conv4(self.conv3(y))
+
     def local_features(self, x: torch.Tensor) -> torch.Tensor:
-        """Features NetVLAD aggregates: [B, 16, 2b/8, (2b/8)^2], unit length over channels, after attention."""
-        x = self.conv4(self.conv3(self.conv2(self.conv1(x))))
-        x = x.reshape(x.size(0), x.size(1), x.size(2), x.size(3) * x.size(4))
-        x = F.normalize(x, p=2.0, dim=1)
-        return self.attention(x)
+        """Features NetVLAD aggregates: [B, 16, 2b/8, P], unit length over channels, after attention.
+
+        P = (2b/8)^2 positions, or 8 (2b/8)^2 for the invariant variant (the rolled copies side by side).
+        """
+        n = x.size(0)
+        y = self.encode_grid(x)
+        y = y.reshape(y.size(0), y.size(1), y.size(2), y.size(3) * y.size(4))
+        y = self.attention(F.normalize(y, p=2.0, dim=1))
+        if self.invariant:
+            k, c, h, w = y.size(0) // n, y.size(1), y.size(2), y.size(3)
+            y = y.reshape(k, n, c, h, w).permute(1, 2, 3, 0, 4).reshape(n, c, h, k * w)
+        return y
 
     def soft_assignments(self, x: torch.Tensor) -> torch.Tensor:
         """NetVLAD soft assignment of every local feature of panoramas x: [B, 32, N]."""
@@ -77,21 +111,28 @@ class SphereVLADNet(nn.Module):
 
 
 def build_model(
-    name: str = "spherevlad++", bandwidth: int = 32, *, batch_norm: bool = True, attention: bool | None = None
+    name: str = "spherevlad++",
+    bandwidth: int = 32,
+    *,
+    batch_norm: bool = True,
+    attention: bool | None = None,
+    variant: str = "official",
 ) -> SphereVLADNet:
     """The named network ("spherevlad++" with attention, "spherevlad" without), freshly initialised.
 
     `attention` overrides the name's default; `batch_norm=False` replaces BatchNorm3d by identity (its
-    state_dict then lacks the conv*.1 entries).
+    state_dict then lacks the conv*.1 entries); `variant` is "official" or "invariant" (module docstring).
     """
     if name not in MODEL_NAMES:
         raise ValueError(f"unknown model {name!r}; choose one of {MODEL_NAMES}")
     if attention is None:
         attention = name == "spherevlad++"
-    return SphereVLADNet(bandwidth, batch_norm=batch_norm, attention=attention)
+    return SphereVLADNet(bandwidth, batch_norm=batch_norm, attention=attention, variant=variant)
 
 
-def from_official_state_dict(state: dict, name: str | None = None, bandwidth: int = 32) -> SphereVLADNet:
+def from_official_state_dict(
+    state: dict, name: str | None = None, bandwidth: int = 32, variant: str = "official"
+) -> SphereVLADNet:
     """Network (eval mode) holding official SphereVLAD(++) weights.
 
     Accepts a bare state_dict or a checkpoint dict with a "state_dict"/"model" entry, with or without the
@@ -104,7 +145,7 @@ def from_official_state_dict(state: dict, name: str | None = None, bandwidth: in
     state = {k.removeprefix("module."): v for k, v in state.items()}
     if name is None:
         name = "spherevlad++" if any(k.startswith("attention.") for k in state) else "spherevlad"
-    net = build_model(name, bandwidth, batch_norm=any(k.startswith("conv1.1.") for k in state))
+    net = build_model(name, bandwidth, batch_norm=any(k.startswith("conv1.1.") for k in state), variant=variant)
     try:
         net.load_state_dict(state)
     except RuntimeError as exc:

@@ -1,19 +1,24 @@
-"""S2 and SO(3) convolutions (spherical correlations) with s2cnn's semantics, in plain torch operations.
+"""S2 and SO(3) convolutions (spherical correlations) with s2cnn's semantics, as a short chain of real GEMMs.
 
 Each layer is: a partial DFT over the azimuthal angles (only |m|, |p| < b_out are needed, so small matmuls beat a
-full FFT), a batched matmul with Wigner-d over beta (forward transform), a batched complex matmul with the kernel's
-spectrum per degree l (s2cnn's s2_mm / so3_mm), a batched matmul back to beta (inverse transform) and an inverse
-real FFT over (alpha, gamma). Everything constant (Wigner-d with quadrature weights, DFT matrices, the kernel grid's
-spectra with the scaling) is computed once in float64 numpy and kept in non-persistent buffers, so the state_dict
-holds only `kernel` and `bias` exactly as s2cnn's; the forward is autograd-, TorchScript- and torch.export-friendly,
-on any device, in float32 or float64 (casting a module to float64 rebuilds the buffers from the float64 constants).
+full FFT), a batched matmul with Wigner-d over beta (forward transform), the product with the kernel's spectrum, a
+batched matmul back to beta and an inverse DFT over (alpha, gamma), also written as two GEMMs: torch's small
+batched FFTs are dominated by planning and strided passes at these sizes. Everything constant (Wigner-d with
+quadrature weights, DFT matrices, the kernel grid's spectra with the scaling) is computed once in float64 numpy and
+kept in non-persistent buffers, so the state_dict holds only `kernel` and `bias` exactly as s2cnn's; the forward is
+autograd-, TorchScript- and torch.export-friendly, on any device, in float32 or float64 (casting a module to float64
+rebuilds the buffers from the float64 constants).
+
+S2 layers never form the kernel's spectrum: the kernel lives on rings of constant beta, and a grid point's azimuth
+alpha_g is a shift of the output's gamma. So the signal is synthesised once per (input channel, ring) and the kernel
+weights, with their gamma shifts, are folded into the last GEMM (exactly the same sum, in another order).
 
 Packing: only degrees l < L = b_out are used. The alpha frequency m (and the contracted p of SO(3) inputs) runs over
 2L slots in FFT order 0..L-1, -L..-1 whose Nyquist slot -L has zero coefficients; the output's gamma frequency n is
-kept for n = 0..L only (the output is real, so irfftn restores n < 0). The packed layouts are thus the FFT grids
-themselves. Inputs are real, so their spectra are computed for m >= 0 and mirrored to m < 0.
-Complex constants are stored as real tensors with a trailing (re, im) axis and viewed as complex in forward, because
-nn.Module.to(dtype) would drop the imaginary part of complex buffers.
+kept for n = 0..L only (the output is real, so n < 0 are the conjugates). Inputs are real, so their spectra are
+computed for m >= 0 and mirrored to m < 0.
+Complex constants are stored as real tensors with a trailing (re, im) axis, because nn.Module.to(dtype) would drop
+the imaginary part of complex buffers.
 """
 
 from __future__ import annotations
@@ -26,8 +31,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from .fourier import s2_kernel_matrix, so3_kernel_matrix, wigner_block
+from .fourier import so3_kernel_matrix, wigner_block
 from .grids import check_bandwidth, quadrature_weights
+from .wigner import wigner_d_dense
 
 Constants = dict[str, np.ndarray]
 
@@ -59,23 +65,82 @@ def _synthesis_matrix(b_out: int, n_l: int) -> np.ndarray:
     return d.transpose(2, 3, 0, 1).reshape(2 * n_l * (n_l + 1), 2 * b_out, n_l)
 
 
+def _gamma_weights(n_l: int) -> np.ndarray:
+    """c_n of a real signal's one-sided gamma sum: 1 for n = 0, 2 for 0 < n < L, 0 for the unused n = L."""
+    c = np.full(n_l + 1, 2.0)
+    c[0], c[n_l] = 1.0, 0.0
+    return c
+
+
+def _inverse_gamma(b_out: int, n_l: int) -> np.ndarray:
+    """h_m(gamma) = sum_n c_n f_mn e^{i n gamma} as a real matrix [(n, re/im), (re/im, gamma)]."""
+    ang = np.arange(2 * b_out) * (np.pi / b_out)
+    cn = _gamma_weights(n_l)[:, None] * np.ones_like(ang)[None, :]
+    cos, sin = cn * np.cos(np.outer(np.arange(n_l + 1), ang)), cn * np.sin(np.outer(np.arange(n_l + 1), ang))
+    out = np.zeros((n_l + 1, 2, 2, 2 * b_out))
+    out[:, 0, 0], out[:, 1, 0], out[:, 0, 1], out[:, 1, 1] = cos, -sin, sin, cos
+    return out.reshape(2 * (n_l + 1), 4 * b_out)
+
+
+def _inverse_alpha_real(b_out: int, n_l: int) -> np.ndarray:
+    """Re sum_m h_m e^{i m alpha} as a real matrix [alpha, (m slot, re/im)]."""
+    ang = np.arange(2 * b_out) * (np.pi / b_out)
+    m = _fft_slots(n_l)
+    out = np.stack([np.cos(np.outer(ang, m)), -np.sin(np.outer(ang, m))], -1)
+    out[:, n_l] = 0.0  # the Nyquist slot holds no coefficient
+    return out.reshape(2 * b_out, 4 * n_l)
+
+
+def _inverse_alpha_complex(b_out: int, n_l: int) -> np.ndarray:
+    """sum_m g_m e^{i m alpha} (complex out) as a real matrix [(alpha, re/im), (m slot, re/im)]."""
+    ang = np.arange(2 * b_out) * (np.pi / b_out)
+    m = _fft_slots(n_l)
+    cos, sin = np.cos(np.outer(ang, m)), np.sin(np.outer(ang, m))
+    cos[:, n_l], sin[:, n_l] = 0.0, 0.0
+    out = np.zeros((2 * b_out, 2, 2 * n_l, 2))
+    out[:, 0, :, 0], out[:, 0, :, 1], out[:, 1, :, 0], out[:, 1, :, 1] = cos, -sin, sin, cos
+    return out.reshape(4 * b_out, 4 * n_l)
+
+
+def _kernel_rings(grid: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct betas of an S2 kernel grid and the ring index of every grid point."""
+    betas = np.array([g[0] for g in grid])
+    rings, ring_of = np.unique(betas, return_inverse=True)
+    return rings, ring_of
+
+
 @lru_cache(maxsize=32)
 def _s2_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Constants:
     n_l = b_out
+    b2 = 2 * b_out
     alpha = np.arange(2 * b_in) * (np.pi / b_in)
     # DFT over alpha for m = 0..L-1 with (re, im) interleaved columns.
     e_alpha = _complex(np.exp(-1j * np.outer(alpha, np.arange(n_l)))).reshape(2 * b_in, 2 * n_l)
     # Forward transform over beta: 2 b_in w_j d^l_{m0}(beta_j) as [m >= 0, l, beta].
     d = wigner_block(b_in, n_l)[:, :, n_l - 1 :, n_l - 1]
     w = (d * (quadrature_weights(b_in) * 2 * b_in)[:, None, None]).transpose(2, 1, 0)
-    # conj(kernel spectrum) per grid point, scaling included: [g, (l, n = 0..L, re/im)].
-    k = _to_slots(s2_kernel_matrix(n_l, grid, scaling), n_l, 2, half=True)  # [g, l, n]
+    # Synthesis over beta per kernel ring r: scaling 2L (2l + 1) d^l_{mn}(beta_j) d^l_{n0}(beta_r),
+    # as [m slot, (r, n = 0..L, beta), l] (s2cnn's kernel spectrum without the ring's alpha phases).
+    rings, ring_of = _kernel_rings(grid)
+    d_out = wigner_block(b_out, n_l)  # [j, l, m, n]
+    d_ring = wigner_d_dense(n_l, rings)[:, :, :, n_l - 1]  # [r, l, n]
+    syn = np.einsum("jlmn,rln->mrnjl", d_out, d_ring) * (scaling * 2 * n_l * (2 * np.arange(n_l) + 1))
+    syn = _to_slots(_to_slots(syn, n_l, 0, half=False), n_l, 2, half=True)
+    # Inverse DFT over gamma with each grid point's alpha as a shift: [g, r, (n, re/im), gamma], zero off its ring.
+    ang = np.arange(b2) * (np.pi / b_out)
+    n = np.arange(n_l + 1)
+    phase = np.zeros((len(grid), len(rings), n_l + 1, 2, b2))
+    for g, (ring, a) in enumerate(zip(ring_of, (p[1] for p in grid), strict=True)):
+        arg = np.outer(n, ang + a)
+        phase[g, ring, :, 0] = _gamma_weights(n_l)[:, None] * np.cos(arg)
+        phase[g, ring, :, 1] = -_gamma_weights(n_l)[:, None] * np.sin(arg)
     return {
         "e_alpha": e_alpha,
         "w_analysis": w,
         "m_sign": (-1.0) ** np.arange(1, n_l)[::-1, None],  # (-1)^m for the m < 0 slots, from m = L-1 down to 1
-        "k_spectrum": _complex(k).reshape(len(grid), -1),
-        "d_synthesis": _synthesis_matrix(b_out, n_l),
+        "d_ring": syn.reshape(2 * n_l, len(rings) * (n_l + 1) * b2, n_l),
+        "a_synthesis": _inverse_alpha_complex(b_out, n_l),
+        "g_phase": phase.reshape(len(grid), -1),
     }
 
 
@@ -106,6 +171,8 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
         "mp_sign": mp_sign,
         "k_spectrum": _complex(k).reshape(len(grid), -1),
         "d_synthesis": _synthesis_matrix(b_out, n_l),
+        "g_synthesis": _inverse_gamma(b_out, n_l),
+        "a_synthesis": _inverse_alpha_real(b_out, n_l),
     }
 
 
@@ -115,17 +182,17 @@ def _as_buffer(value: np.ndarray, dtype: torch.dtype, device: torch.device | Non
     return torch.tensor(np.ascontiguousarray(value), dtype=dtype, device=device).contiguous()
 
 
-def _so3_synthesis(z: torch.Tensor, d_syn: torch.Tensor, n_l: int, batch: int, nf: int) -> torch.Tensor:
+def _so3_synthesis(
+    z: torch.Tensor, d_syn: torch.Tensor, g_syn: torch.Tensor, a_syn: torch.Tensor, n_l: int, batch: int, nf: int
+) -> torch.Tensor:
     """Real signal [B, F, 2L, 2L, 2L] from the packed spectrum z [l, m*B, n*F] (m in 2L slots, n = 0..L)."""
     b2 = d_syn.shape[1]
     zc = z.reshape(n_l, 2 * n_l, batch, n_l + 1, nf).permute(1, 3, 0, 2, 4).contiguous()  # [m, n, l, B, F]
     # Real batched matmul over (m, n) with (re, im) as columns: torch's complex bmm loops over the batch on CPU.
-    f = torch.bmm(d_syn, torch.view_as_real(zc).reshape(-1, n_l, batch * nf * 2))  # [(m, n), beta, B*F*2]
-    # irfftn copies its input anyway (c2r overwrites it), so it gets the strided [B, F, beta, m, n] view directly and
-    # that copy does the transposition. The halved (gamma) axis is last with b + 1 entries: no padding needed.
-    f = torch.view_as_complex(f.reshape(-1, b2, batch * nf, 2)).permute(2, 1, 0)
-    f = f.reshape(batch, nf, b2, 2 * n_l, n_l + 1)
-    return torch.fft.irfftn(f, s=(b2, b2), dim=(-2, -1), norm="forward")
+    f = torch.bmm(d_syn, torch.view_as_real(zc).reshape(-1, n_l, batch * nf * 2))  # [(m, n), beta, (B, F, re/im)]
+    f = f.reshape(2 * n_l, n_l + 1, b2, batch, nf, 2).permute(3, 4, 2, 0, 1, 5).reshape(-1, 2 * (n_l + 1))
+    h = torch.mm(f, g_syn).reshape(batch * nf * b2, 4 * n_l, b2)  # [(B, F, beta), (m, re/im), gamma]
+    return torch.matmul(a_syn, h).reshape(batch, nf, b2, b2, b2)
 
 
 def _complex_mm(x: torch.Tensor, y: torch.Tensor, outer: bool) -> torch.Tensor:
@@ -191,7 +258,8 @@ class _SphericalConvolution(nn.Module):
     def freeze(self) -> _SphericalConvolution:
         """Cache the kernel's spectrum for inference (saves a matmul per call at batch 1); undone by train()."""
         with torch.no_grad():
-            self.frozen_spectrum = torch.view_as_real(self.kernel_spectrum().detach()).contiguous()
+            spectrum = self.kernel_spectrum().detach()
+            self.frozen_spectrum = (torch.view_as_real(spectrum) if spectrum.is_complex() else spectrum).contiguous()
         self.frozen = True
         return self
 
@@ -235,11 +303,10 @@ class S2Convolution(_SphericalConvolution):
         return _s2_constants(self.b_in, self.b_out, self.grid, self.scaling)
 
     def kernel_spectrum(self) -> torch.Tensor:
-        """conj of s2cnn's kernel spectrum (scaling included) as [l, I, n*O] complex, laid out for the product."""
-        fi, fo, n_l = self.nfeature_in, self.nfeature_out, self.b_out
-        ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
-        ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, n_l + 1, 2)).permute(2, 0, 3, 1)
-        return ys.reshape(n_l, fi, (n_l + 1) * fo)
+        """The last synthesis GEMM with the kernel folded in: [(I, ring, n, re/im), (O, gamma)] real."""
+        fi, fo, b2 = self.nfeature_in, self.nfeature_out, 2 * self.b_out
+        phase = self.g_phase.reshape(len(self.grid), -1, b2)  # [g, (ring, n, re/im), gamma]
+        return torch.einsum("iog,gkc->ikoc", self.kernel, phase).reshape(fi * phase.shape[1], fo * b2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b2 = 2 * self.b_in
@@ -248,6 +315,7 @@ class S2Convolution(_SphericalConvolution):
         ):
             raise ValueError(f"S2Convolution expects [B, {self.nfeature_in}, {b2}, {b2}], got {list(x.shape)}")
         n_l = self.b_out
+        bo2 = 2 * n_l
         nb = x.shape[0]
         fi, fo = self.nfeature_in, self.nfeature_out
         xf = torch.mm(x.reshape(nb * fi * b2, b2), self.e_alpha)  # [(B, I, beta), (m, re/im)]
@@ -256,11 +324,16 @@ class S2Convolution(_SphericalConvolution):
         xh = torch.view_as_complex(xh.reshape(n_l, n_l, nb * fi, 2))
         # m < 0 from the real input's symmetry x^l_{-m} = (-1)^m conj(x^l_m); slot L (Nyquist) stays zero.
         neg = torch.conj(xh[1:].flip(0)) * self.m_sign.reshape(n_l - 1, 1, 1)
-        xh = torch.cat([xh, torch.zeros_like(xh[:1]), neg], 0).transpose(0, 1).reshape(n_l, 2 * n_l * nb, fi)
-        ys = torch.view_as_complex(self.frozen_spectrum) if self.frozen else self.kernel_spectrum()
-        z = _complex_mm(xh, ys, fi == 1)  # [l, m*B, n*O]
-        z = _add_bias(z, self.bias, nb, fo)
-        return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo)
+        xh = torch.cat([xh, torch.zeros_like(xh[:1]), neg], 0)  # [m slot, l, B*I]
+        # Beta synthesis per (m, ring, n), then alpha, then gamma with the kernel folded in.
+        g = torch.bmm(self.d_ring, torch.view_as_real(xh).reshape(2 * n_l, n_l, nb * fi * 2))
+        g = g.reshape(2 * n_l, -1, nb * fi, 2).permute(0, 3, 1, 2).reshape(4 * n_l, -1)  # [(m, re/im), ...]
+        a = torch.mm(self.a_synthesis, g)  # [(alpha, re/im), (ring, n, beta, B, I)]
+        rings = a.shape[1] // ((n_l + 1) * bo2 * nb * fi)
+        a = a.reshape(bo2, 2, rings, n_l + 1, bo2, nb, fi).permute(5, 4, 0, 6, 2, 3, 1).reshape(nb * bo2 * bo2, -1)
+        w = self.frozen_spectrum if self.frozen else self.kernel_spectrum()
+        out = torch.mm(a, w).reshape(nb, bo2, bo2, fo, bo2).permute(0, 3, 1, 2, 4).contiguous()
+        return out.add_(self.bias)
 
 
 class SO3Convolution(_SphericalConvolution):
@@ -304,7 +377,7 @@ class SO3Convolution(_SphericalConvolution):
         ys = torch.view_as_complex(self.frozen_spectrum) if self.frozen else self.kernel_spectrum()
         z = _complex_mm(xh, ys, False)  # [l, m*B, n*O]
         z = _add_bias(z, self.bias, nb, fo)
-        return _so3_synthesis(z, self.d_synthesis, n_l, nb, fo)
+        return _so3_synthesis(z, self.d_synthesis, self.g_synthesis, self.a_synthesis, n_l, nb, fo)
 
 
 def so3_integrate(x: torch.Tensor) -> torch.Tensor:
