@@ -302,7 +302,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
                 f"fitness {candidate.fitness:.2f}, rmse {candidate.rmse:.2f} m"
             )
             self._publish_markers()
-        except Exception as exc:
+        except Exception as exc:  # runs on the pipeline's worker thread: a publishing bug must not stop it
             self.warnings.warn("internal_error", f"publishing a candidate failed: {type(exc).__name__}: {exc}")
 
     def _on_submap(self, submap: Any) -> None:
@@ -311,7 +311,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             self.pub_submaps.publish(
                 self._messages.submap_poses_msg(self._poses_cache, self._cfg["frames.odom"], float(submap.stamp))
             )
-        except Exception as exc:
+        except Exception as exc:  # runs on the pipeline's processing thread, which must keep going
             self.warnings.warn("internal_error", f"publishing submap poses failed: {type(exc).__name__}: {exc}")
 
     def _publish_submap_poses(self) -> None:
@@ -328,10 +328,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
 
     def stats(self) -> dict[str, Any]:
         """Node and pipeline counters (what /diagnostics carries)."""
-        try:
-            pipeline_stats = dict(self.pipeline.stats())
-        except Exception as exc:
-            pipeline_stats = {"pipeline_stats_error": str(exc)}
+        pipeline_stats = dict(self.pipeline.stats())
         warnings = self.warnings.counts()
         out: dict[str, Any] = {
             "messages_in": self.messages_in,
@@ -370,7 +367,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             )
             msg.header.stamp = self.get_clock().now().to_msg()
             self.pub_diagnostics.publish(msg)
-        except Exception as exc:
+        except Exception as exc:  # a timer callback that raises stops the executor, and with it the node
             self.warnings.warn("internal_error", f"diagnostics failed: {type(exc).__name__}: {exc}")
 
     # ----------------------------------------------------------------------------------------------- services
@@ -380,7 +377,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         try:
             response.success, response.message = True, work()
             self.get_logger().info(response.message)
-        except Exception as exc:
+        except Exception as exc:  # a service answers every failure (not only DatabaseError/OSError) instead of dying
             response.success, response.message = False, f"{action} failed: {type(exc).__name__}: {exc}"
             self.get_logger().error(response.message)
         return response
@@ -443,7 +440,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
                 path = self.database_path()
                 pipeline.save_database(str(path))
                 log.info(f"autosaved the database to {path}")
-        except Exception as exc:
+        except (SphereVladError, OSError) as exc:
             log.error(f"autosave failed: {type(exc).__name__}: {exc}")
         finally:
             pipeline.close()
