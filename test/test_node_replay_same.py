@@ -61,7 +61,9 @@ def test_node_and_replay_agree_on_the_same_bag(tmp_path):
     bag = tmp_path / "bag"
     _write_bag(bag, clouds)
     pipeline_params = {k: v for k, v in FAST_PIPELINE.items() if not k.startswith("input.")}
-    offline = replay(bag, "/points", PipelineConfig.from_dict(pipeline_params), progress=False, plot=False)
+    config = PipelineConfig.from_dict(pipeline_params)
+    offline = replay(bag, "/points", config, progress=False, plot=False)
+    assert config == PipelineConfig.from_dict(pipeline_params), "the replay must not change the caller's config"
 
     with ros_harness(FAST_PIPELINE) as h:
         for cloud in clouds:
