@@ -279,7 +279,7 @@ def test_render_source_moves_the_scans_and_frames_the_query(monkeypatch):
     """query_source "render": scans re-cast from poses moved by the perturbation, expressed in the query frame."""
     from scipy.spatial import cKDTree
 
-    import spherevlad_ros.sim.render as render
+    import spherevlad_ros.evaluation.protocol as protocol
     from spherevlad_ros.core.submaps import build_submaps
     from spherevlad_ros.evaluation.protocol import Renderer
     from spherevlad_ros.evaluation.synthetic import synthetic_world
@@ -293,7 +293,7 @@ def test_render_source_moves_the_scans_and_frames_the_query(monkeypatch):
         local = local[np.linalg.norm(local, axis=1) < 40.0]
         return np.c_[local, np.zeros(len(local))].astype(np.float32)
 
-    monkeypatch.setattr(render, "render_scan", fake_render_scan)
+    monkeypatch.setattr(protocol, "render_scan", fake_render_scan)
     frames = synthetic_drive(step=3.0, laps=1)[:20]
     config = ProtocolConfig(window=9.0, radius=30.0, voxel_size=0.5)
     submap = build_submaps(frames, config.submap_config())[3]

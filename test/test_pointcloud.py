@@ -336,7 +336,9 @@ def test_random_layouts_match_reference(case: tuple[np.ndarray, int, bool]) -> N
     reference = pointcloud2.read_points(msg)
     flat = grid.reshape(-1)
     with np.errstate(over="ignore"):  # float64 / int coordinates beyond float32 range become inf, as in read_cloud
-        assert same(cloud.xyz, np.stack([flat[a] for a in "xyz"], 1).astype(np.float32))
+        expected = np.stack([flat[a] for a in "xyz"], 1).astype(np.float32)
+        # NaN payload bits carry no meaning (a float64 round trip may quiet a signalling NaN).
+        assert cloud.xyz.dtype == np.float32 and np.array_equal(cloud.xyz, expected, equal_nan=True)
     for name in grid.dtype.names:
         assert same(cloud.fields[name], native(flat[name])), name
         if grid.dtype[name].shape == ():
