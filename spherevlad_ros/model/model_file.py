@@ -68,11 +68,12 @@ class ScriptedSphereVlad(nn.Module):
         self.bandwidth = int(projection.bandwidth)
         self.radius = float(projection.radius)
         self.normalisation = str(projection.normalisation)
+        self.voxel = float(projection.voxel)
 
     @torch.jit.export
     def project(self, points: torch.Tensor) -> torch.Tensor:
         """Panorama (2b, 2b) of points (N, >=3) (extra columns ignored, float32)."""
-        return project_tensor(points.to(torch.float32), self.bandwidth, self.radius, self.normalisation)
+        return project_tensor(points.to(torch.float32), self.bandwidth, self.radius, self.normalisation, self.voxel)
 
     @torch.jit.export
     def encode_panoramas(self, panoramas: torch.Tensor) -> torch.Tensor:
@@ -138,6 +139,8 @@ def export_model(
         "bandwidth": projection.bandwidth,
         "radius": projection.radius,
         "normalisation": projection.normalisation,
+        "voxel": projection.voxel,
+        "variant": str(getattr(net, "variant", "official")),
         "descriptor_dim": int(getattr(net, "descriptor_dim", 512)),
         "attention": bool(getattr(net, "use_attention", name == "spherevlad++")),
         "batch_norm": any(isinstance(m, nn.BatchNorm3d) for m in net.modules()),
@@ -230,9 +233,17 @@ def _check_metadata(metadata: dict, path: Path) -> None:
     if metadata["name"] not in MODEL_NAMES:
         raise ModelFileError(f"{path}: unknown model name {metadata['name']!r}")
     try:
-        ProjectionConfig(metadata["bandwidth"], metadata["radius"], metadata["normalisation"])
-    except ValueError as exc:
+        projection_from_metadata(metadata)
+    except (ValueError, TypeError) as exc:
         raise ModelFileError(f"{path}: invalid projection metadata: {exc}") from exc
+
+
+def projection_from_metadata(metadata: dict) -> ProjectionConfig:
+    """The projection a model file's metadata describes (files without a voxel entry project points as given)."""
+    voxel = metadata.get("voxel", 0.0)
+    if isinstance(voxel, bool) or not isinstance(voxel, (int, float)):
+        raise ValueError(f"voxel should be a number, got {voxel!r}")
+    return ProjectionConfig(metadata["bandwidth"], metadata["radius"], metadata["normalisation"], float(voxel))
 
 
 class LoadedModel:
@@ -247,11 +258,13 @@ class LoadedModel:
         self.sha256: str = metadata["weights_sha256"]
         self.name: str = metadata["name"]
         self.dim: int = int(metadata["descriptor_dim"])
-        self.projection = ProjectionConfig(metadata["bandwidth"], metadata["radius"], metadata["normalisation"])
+        self.projection = projection_from_metadata(metadata)
+        self.variant: str = str(metadata.get("variant", "official"))
         # what makes descriptors comparable: the weights AND the projection (same weights, other radius: other space)
-        settings = (
-            f"{self.sha256}|b={self.projection.bandwidth}|r={self.projection.radius!r}|{self.projection.normalisation}"
-        )
+        p = self.projection
+        settings = f"{self.sha256}|b={p.bandwidth}|r={p.radius!r}|{p.normalisation}"
+        if p.voxel or self.variant != "official":  # files from before these settings keep their identity
+            settings += f"|v={p.voxel!r}|{self.variant}"
         self.identity: str = hashlib.sha256(settings.encode()).hexdigest()
 
     def __repr__(self) -> str:
@@ -332,10 +345,13 @@ def load_model(
     for method in ("project", "encode_panoramas", "soft_assignments"):
         if not hasattr(module, method):
             raise ModelFileError(f"{path}: archive lacks the {method}() method")
-    for key in ("bandwidth", "radius", "normalisation"):
-        stored = getattr(module, key, None)
-        wanted = metadata[key]
-        same = stored == wanted if key != "radius" else stored is not None and math.isclose(stored, wanted)
+    for key in ("bandwidth", "radius", "normalisation", "voxel"):
+        stored = getattr(module, key, 0.0 if key == "voxel" else None)
+        wanted = metadata.get(key, 0.0)
+        if key in ("radius", "voxel"):
+            same = stored is not None and math.isclose(stored, wanted)
+        else:
+            same = stored == wanted
         if not same:
             raise ModelFileError(f"{path}: metadata {key}={wanted!r} but the archive projects with {stored!r}")
     tensors = {k.removeprefix("net."): v for k, v in _module_tensors(module).items()}

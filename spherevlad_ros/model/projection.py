@@ -16,6 +16,11 @@ Normalisations:
   range / max range), then mapped by (x - 0.5) / 0.5, so empty pixels become -1 and the farthest pixel +1.
 - ``"none"``: raw range in metres, 0 for empty pixels (for inspection).
 
+Input density: with ``voxel`` > 0 every point is first moved to the centre of its voxel (a cubic grid of that
+size, aligned with the submap frame). Points in one voxel then project to one pixel at one range, so a raw
+accumulated cloud and the same cloud voxelised finer than ``voxel`` give nearly the same panorama, whatever the
+submapper did. 0 (the official setting) leaves the points as they are.
+
 Defined degenerate results: an empty cloud, or one with no point inside the radius, gives an image of all -1
 (``"official"``) or all 0 (``"none"``); if every pixel holds the same range (max == min) the official image is
 all -1 too, instead of the NaN the official code would produce.
@@ -36,11 +41,12 @@ NORMALISATIONS = ("official", "none")
 
 @dataclass
 class ProjectionConfig:
-    """How points become a panorama: grid bandwidth (image is 2b x 2b), cut radius (m), normalisation."""
+    """How points become a panorama: grid bandwidth (image is 2b x 2b), cut radius (m), normalisation, voxel (m)."""
 
     bandwidth: int = 32
     radius: float = 50.0
     normalisation: str = "official"
+    voxel: float = 0.0
 
     def __post_init__(self) -> None:
         if int(self.bandwidth) != self.bandwidth or self.bandwidth < 1:
@@ -51,6 +57,9 @@ class ProjectionConfig:
             raise ValueError(f"radius must be a positive finite number of metres, got {self.radius!r}")
         if self.normalisation not in NORMALISATIONS:
             raise ValueError(f"normalisation must be one of {NORMALISATIONS}, got {self.normalisation!r}")
+        self.voxel = float(self.voxel)
+        if not math.isfinite(self.voxel) or self.voxel < 0.0:
+            raise ValueError(f"voxel must be a finite number of metres >= 0, got {self.voxel!r}")
 
     def to_dict(self) -> dict:
         """Plain dict (for model file metadata)."""
@@ -66,7 +75,9 @@ def _columns(points: torch.Tensor) -> torch.Tensor:
     return points[:, :3].t().contiguous()
 
 
-def project_tensor(points: torch.Tensor, bandwidth: int, radius: float, normalisation: str) -> torch.Tensor:
+def project_tensor(
+    points: torch.Tensor, bandwidth: int, radius: float, normalisation: str, voxel: float = 0.0
+) -> torch.Tensor:
     """TorchScript-friendly core of `project_points`: (N, >=3) float tensor -> (2b, 2b) tensor, same device.
 
     Written with float arithmetic only (no boolean masks, `where` or compaction), because those kernels are
@@ -78,6 +89,8 @@ def project_tensor(points: torch.Tensor, bandwidth: int, radius: float, normalis
     if not points.is_floating_point():
         points = points.to(torch.float32)
     xyz = _columns(points)
+    if voxel > 0.0:
+        xyz = (torch.floor(xyz * (1.0 / voxel)) + 0.5) * voxel
     x = xyz[0] + 0.0  # -0.0 -> +0.0, so the quadrant term below treats x = 0 as non-negative
     y = xyz[1]
     z = xyz[2]
@@ -116,7 +129,7 @@ def project_points(points: torch.Tensor, config: ProjectionConfig | None = None)
     if points.dim() != 2 or points.size(1) < 3:
         raise PointCloudError(f"points must have shape (N, 3), got {tuple(points.shape)}")
     # float32 like the model file's own projection, so training and deployment see identical panoramas
-    return project_tensor(points.to(torch.float32), config.bandwidth, config.radius, config.normalisation)
+    return project_tensor(points.to(torch.float32), config.bandwidth, config.radius, config.normalisation, config.voxel)
 
 
 def as_points_array(points: np.ndarray) -> np.ndarray:

@@ -66,6 +66,11 @@ class AugmentConfig:
     """Half width (m) of the uniform (x, y) translation applied when re-projecting."""
     revoxel: float = 0.0
     """Voxel size (m) the re-projected points are downsampled to again in their turned frame (0: not)."""
+    revoxel_choices: tuple[float, ...] = ()
+    """Density augmentation: each re-projection draws its re-voxelisation size from these (0: keep the points);
+    when given, it replaces `revoxel`."""
+    keep_fraction: float = 1.0
+    """Density augmentation: each re-projection keeps a random share in [keep_fraction, 1] of the points."""
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
 
     def __post_init__(self) -> None:
@@ -75,6 +80,11 @@ class AugmentConfig:
             raise ValueError("max_translation must be >= 0")
         if self.revoxel < 0.0:
             raise ValueError("revoxel must be >= 0")
+        self.revoxel_choices = tuple(float(v) for v in self.revoxel_choices)
+        if any(not math.isfinite(v) or v < 0.0 for v in self.revoxel_choices):
+            raise ValueError("revoxel_choices must be finite sizes >= 0")
+        if not 0.0 < self.keep_fraction <= 1.0:
+            raise ValueError("keep_fraction must be in (0, 1]")
 
 
 class Augmenter:
@@ -96,9 +106,13 @@ class Augmenter:
             if pts is not None and len(pts) > 0:
                 yaw = rng.uniform(0.0, 2.0 * math.pi) if cfg.roll else 0.0
                 shift = rng.uniform(-cfg.max_translation, cfg.max_translation, size=2)
+                if cfg.keep_fraction < 1.0:
+                    keep = rng.random(len(pts)) < rng.uniform(cfg.keep_fraction, 1.0)
+                    pts = pts[keep] if keep.any() else pts
                 moved = transform_points(pts, yaw, shift)
-                if cfg.revoxel > 0.0:
-                    moved = voxel_downsample(moved, cfg.revoxel)
+                voxel = float(rng.choice(cfg.revoxel_choices)) if cfg.revoxel_choices else cfg.revoxel
+                if voxel > 0.0:
+                    moved = voxel_downsample(moved, voxel)
                 return project_points(torch.from_numpy(moved), cfg.projection)
         if cfg.roll:
             return roll_panorama(panorama, int(rng.integers(0, panorama.shape[-1])))

@@ -16,7 +16,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 from spherevlad_ros.training.recipe import load_recipe
-from spherevlad_ros.training.run import _json_safe, load_data, projection_of, train_model, training_metadata
+from spherevlad_ros.training.run import (
+    _json_safe,
+    load_data,
+    projection_of,
+    train_model,
+    training_metadata,
+    variant_of,
+)
 
 LOG = logging.getLogger(__name__)
 
@@ -93,7 +100,7 @@ def _reexport(loaded, path: Path, name: str, recipe: dict, training: dict) -> No
     """Re-export the weights of a loaded model file with new training metadata (same weights, same sha256)."""
     from spherevlad_ros.model import build_model, export_model
 
-    net = build_model(name, projection_of(recipe).bandwidth)
+    net = build_model(name, projection_of(recipe).bandwidth, variant=variant_of(recipe, name))
     scripted = loaded.module.state_dict()
     net.load_state_dict({k: scripted[f"net.{k}"] for k in net.state_dict()})
     export_model(net.eval(), path, name=name, projection=projection_of(recipe), training=training)

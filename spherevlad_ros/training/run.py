@@ -29,6 +29,18 @@ def projection_of(recipe: dict) -> ProjectionConfig:
     return ProjectionConfig(**recipe["projection"])
 
 
+def variant_of(recipe: dict, name: str | None = None) -> str:
+    """The network variant a recipe ships for `name`: its last fine-tuning stage's, else the recipe's (default
+    "official")."""
+    variant = str(recipe.get("network", {}).get("variant", "official"))
+    stages = recipe.get("finetune", {}).get(name) if name else None
+    if isinstance(stages, dict):
+        stages = [stages]
+    for stage in stages or []:
+        variant = str(stage.get("variant", variant))
+    return variant
+
+
 def load_data(recipe: dict, key: str = "data", log: Callable[[str], None] = LOG.info) -> TrainingData | None:
     """Stacked panoramas of a recipe section (None when the section yields no submap)."""
     sources = collect_sources(recipe, key, log=log)
@@ -70,35 +82,53 @@ def train_model(
 ) -> tuple[torch.nn.Module, dict]:
     """Train network `name` on `data`; returns the trained network (CPU, eval mode) and its training record.
 
-    With a `finetune.<name>` section in the recipe, the network trained by the main stage (which resumes, so a
-    finished one takes no step) is then fine-tuned: fresh optimiser and learning-rate schedule, initialised from
-    the main stage's last checkpoint, with the section's `train` and `augment` settings over the recipe's, its
-    own `augment_schedule` (none by default) and its own checkpoint folder (`checkpoint`, default
-    `<name>-finetune`). The record is the fine-tuning stage's, with the main stage's under `stages`.
+    With a `finetune.<name>` section in the recipe (one stage, or a list of them), the network trained by the
+    main stage (which resumes, so a finished one takes no step) is then fine-tuned stage after stage: each with a
+    fresh optimiser and learning-rate schedule, initialised from the previous stage's last checkpoint, with its
+    own `train` and `augment` settings over the recipe's, its own `augment_schedule` (none by default), network
+    `variant` (default: the recipe's) and checkpoint folder (`checkpoint`, default `<name>-finetune` for the
+    first, `<name>-finetune<k>` after). The record is the last stage's, with the earlier ones under `stages`.
     """
     seed = int(recipe["seed"])
     train_cfg = merge(recipe["train"], recipe.get("train_per_model", {}).get(name, {}))
     ckpt_root = recipe["output"].get("checkpoint_dir")
-    finetune = recipe.get("finetune", {}).get(name)
-    if not finetune:
+    finetune = recipe.get("finetune", {}).get(name) or []
+    stages = [finetune] if isinstance(finetune, dict) else list(finetune)
+    if not stages:
         train_cfg = merge(train_cfg, overrides or {})
     train_cfg.setdefault("checkpoint_dir", str(Path(ckpt_root) / name) if ckpt_root else None)
     schedule = recipe.get("augment_schedule", [])
-    net, record = _train_stage(name, recipe, data, val, train_cfg, recipe["augment"], schedule, resume, log, seed)
-    if not finetune:
+    variant = variant_of(recipe)
+    net, record = _train_stage(
+        name, recipe, data, val, train_cfg, recipe["augment"], schedule, resume, log, seed, variant
+    )
+    if not stages:
         return net, record
     if train_cfg["checkpoint_dir"] is None:
         raise ValueError("a finetune stage needs output.checkpoint_dir (it starts from the main stage's checkpoint)")
-    ft_cfg = merge(train_cfg, finetune.get("train", {}))
-    ft_cfg = merge(ft_cfg, overrides or {})
-    ft_cfg["checkpoint_dir"] = str(Path(ckpt_root) / finetune.get("checkpoint", f"{name}-finetune"))
-    ft_cfg["init_from"] = str(Path(train_cfg["checkpoint_dir"]) / "last.pt")
-    augment = merge(recipe["augment"], finetune.get("augment", {}))
-    schedule = finetune.get("augment_schedule", [])
-    log(f"{name}: fine-tuning from {ft_cfg['init_from']} ({finetune})")
-    net, ft_record = _train_stage(name, recipe, data, val, ft_cfg, augment, schedule, resume, log, seed)
-    ft_record["stages"] = [{"stage": "main", **{k: v for k, v in record.items() if k != "validation_curve"}}]
-    return net, ft_record
+    done = [{"stage": "main", "variant": variant, **{k: v for k, v in record.items() if k != "validation_curve"}}]
+    previous = train_cfg
+    for k, stage in enumerate(stages):
+        ft_cfg = merge(previous, stage.get("train", {}))
+        if k == len(stages) - 1:
+            ft_cfg = merge(ft_cfg, overrides or {})
+        folder = stage.get("checkpoint", f"{name}-finetune" + (str(k + 1) if k else ""))
+        ft_cfg["checkpoint_dir"] = str(Path(ckpt_root) / folder)
+        ft_cfg["init_from"] = str(Path(previous["checkpoint_dir"]) / "last.pt")
+        augment = merge(recipe["augment"], stage.get("augment", {}))
+        variant = str(stage.get("variant", variant))
+        log(f"{name}: fine-tuning stage {k + 1} ({variant}) from {ft_cfg['init_from']}")
+        net, record = _train_stage(
+            name, recipe, data, val, ft_cfg, augment, stage.get("augment_schedule", []), resume, log, seed, variant
+        )
+        if k < len(stages) - 1:
+            done.append(
+                {"stage": folder, "variant": variant, **{a: b for a, b in record.items() if a != "validation_curve"}}
+            )
+        previous = ft_cfg
+    record["stages"] = done
+    record["variant"] = variant
+    return net, record
 
 
 def _train_stage(
@@ -112,6 +142,7 @@ def _train_stage(
     resume: bool,
     log: Callable[[str], None],
     seed: int,
+    variant: str = "official",
 ) -> tuple[torch.nn.Module, dict]:
     """One training run (resuming from its checkpoint folder); the network (CPU, eval mode) and its record."""
     from spherevlad_ros.model import build_model
@@ -119,11 +150,12 @@ def _train_stage(
     config = TrainConfig(**{**train_cfg, "seed": seed})
     projection = projection_of(recipe)
     torch.manual_seed(seed)
-    net = build_model(name, projection.bandwidth)
+    net = build_model(name, projection.bandwidth, variant=variant)
     miner = TupleMiner(data.positions, data.groups, TupleConfig(**recipe["tuples"]))
     augmenter = Augmenter(AugmentConfig(**augment, projection=projection))
     views = config.consistency_weight > 0.0
-    dataset = TupleDataset(data.panoramas, miner, augmenter, data.point_getter(), seed=seed, views=views)
+    lazy = config.mining == "cached"
+    dataset = TupleDataset(data.panoramas, miner, augmenter, data.point_getter(), seed=seed, views=views, lazy=lazy)
     trainer = Trainer(net, dataset, config)
     resumed = trainer.resume() if resume else trainer._init_weights()
     schedule = sorted(schedule, key=lambda e: e["step"])

@@ -104,7 +104,11 @@ class TrainConfig:
 class TupleDataset(Dataset):
     """Item i = {"panoramas": augmented (1 + P + N + 1, 1, 2b, 2b), "indices": their submaps (1 + P + N + 1,)}
     of the tuple anchored at anchors[i]; with `views`, also "view": a second augmentation of the anchor
-    (1, 2b, 2b), drawn after the members so the tuple itself stays the same."""
+    (1, 2b, 2b), drawn after the members so the tuple itself stays the same.
+
+    With `lazy`, items hold no panoramas but "seeds" (one per member, plus the view's last): the trainer then
+    augments only the members it forwards (`member`), which is what cached mining needs (5 of 22).
+    """
 
     def __init__(
         self,
@@ -115,6 +119,7 @@ class TupleDataset(Dataset):
         seed: int = 0,
         anchors: np.ndarray | None = None,
         views: bool = False,
+        lazy: bool = False,
     ):
         if panoramas.dim() != 3 or panoramas.shape[0] != len(miner):
             raise ValueError(f"panoramas must be (M, 2b, 2b) with M = {len(miner)} submaps")
@@ -128,14 +133,26 @@ class TupleDataset(Dataset):
             raise ValueError("no submap has enough positives and negatives to anchor a tuple")
         self.epoch = 0
         self.views = bool(views)
+        self.lazy = bool(lazy)
 
     def __len__(self) -> int:
         return len(self.anchors)
+
+    def member(self, index: int, seed: int) -> torch.Tensor:
+        """The augmented panorama (2b, 2b) of submap `index` drawn from `seed` (a lazy item's seeds)."""
+        pano = self.panoramas[index]
+        if self.augmenter is None:
+            return pano
+        getter = (lambda: self.points(int(index))) if self.points is not None else None
+        return self.augmenter(pano, np.random.default_rng(int(seed)), getter)
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         anchor = int(self.anchors[i])
         rng = np.random.default_rng([self.seed, self.epoch, anchor])
         members = self.miner.sample(anchor, rng).indices()
+        if self.lazy:
+            seeds = rng.integers(0, 2**62, size=len(members) + 1)
+            return {"indices": torch.from_numpy(members), "seeds": torch.from_numpy(seeds)}
         out = []
         for m in members:
             pano = self.panoramas[m]
@@ -298,24 +315,42 @@ class Trainer:
         self.cache = torch.cat(parts)
         self.cache_step = self.step
 
+    def _lazy_inputs(self, indices: torch.Tensor, seeds: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """Augmented panoramas (B * 5 [+ B views], 1, 2b, 2b) of the chosen members of lazy tuples."""
+        picked = [self.dataset.member(int(indices[r, c]), int(seeds[r, c])) for r in range(len(idx)) for c in idx[r]]
+        if self.config.consistency_weight > 0.0:
+            picked += [self.dataset.member(int(indices[r, 0]), int(seeds[r, -1])) for r in range(len(idx))]
+        return torch.stack(picked).unsqueeze(1).to(self.device)
+
     def loss_of(
-        self, batch: torch.Tensor, indices: torch.Tensor | None = None, view: torch.Tensor | None = None
+        self,
+        batch: torch.Tensor | None,
+        indices: torch.Tensor | None = None,
+        view: torch.Tensor | None = None,
+        seeds: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Loss of a batch of tuples (B, T, 1, 2b, 2b) (indices (B, T): their submaps), with its graph; `view`
-        (B, 1, 2b, 2b): second views of the anchors for the consistency term (consistency_weight > 0)."""
+        (B, 1, 2b, 2b): second views of the anchors for the consistency term (consistency_weight > 0).
+        Lazy tuples (cached mining only) give `seeds` (B, T + 1) instead of `batch` and `view`."""
         cfg = self.config
-        b, t = batch.shape[:2]
-        rows = torch.arange(b, device=batch.device).unsqueeze(1)
+        lazy = batch is None
+        if lazy and (seeds is None or indices is None or cfg.mining != "cached"):
+            raise ValueError("lazy tuples need cached mining, their indices and seeds")
+        b, t = indices.shape if lazy else batch.shape[:2]
+        rows = torch.arange(b, device=self.device).unsqueeze(1)
         if cfg.mining == "cached":
             if indices is None:
                 raise ValueError("cached mining needs the tuples' submap indices")
             if self.cache is None or self.step - self.cache_step >= cfg.cache_refresh:
                 self.refresh_cache()
             idx = hardest_indices(self.cache[indices.to(self.device)], self.num_pos, self.num_neg)
-            inputs = batch[rows, idx].flatten(0, 1)
-            consistency = cfg.consistency_weight > 0.0 and view is not None
-            if consistency:
-                inputs = torch.cat([inputs, view.to(self.device)])
+            consistency = cfg.consistency_weight > 0.0 and (view is not None or lazy)
+            if lazy:
+                inputs = self._lazy_inputs(indices, seeds, idx.cpu())
+            else:
+                inputs = batch[rows, idx].flatten(0, 1)
+                if consistency:
+                    inputs = torch.cat([inputs, view.to(self.device)])
             out = self.model(inputs)
             five = out[: b * 5].view(b, 5, -1)
             self.cache[indices.to(self.device)[rows, idx]] = five.detach().float()
@@ -360,16 +395,16 @@ class Trainer:
             )
             for item in loader:
                 t0 = time.monotonic()
-                batch = item["panoramas"].to(self.device, non_blocking=True)
+                batch = item["panoramas"].to(self.device, non_blocking=True) if "panoramas" in item else None
                 self.optimizer.zero_grad(set_to_none=True)
-                loss = self.loss_of(batch, item["indices"], item.get("view"))
+                loss = self.loss_of(batch, item["indices"], item.get("view"), item.get("seeds"))
                 if loss.requires_grad:
                     loss.backward()
                     self.optimizer.step()
                 self.scheduler.step()
                 self.step += 1
                 self.epoch_batches += 1
-                self.tuples_seen += batch.shape[0]
+                self.tuples_seen += item["indices"].shape[0]
                 value = float(loss.detach())
                 if not math.isfinite(value):
                     raise FloatingPointError(f"loss became {value} at step {self.step}")
