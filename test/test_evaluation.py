@@ -99,11 +99,11 @@ def test_query_sets_follow_the_paper(drive_data):
     _, config, data = drive_data
     names = {qs.name: qs for qs in data.query_sets}
     assert {"perturbed", "revisits_same", "revisits_reverse"} <= set(names)
-    assert [n for n in names if n.startswith("sweep_")] == [f"sweep_{y:g}" for y in range(0, 181, 30)]
+    assert [n for n in names if n.startswith("sweep_")] == [f"sweep_{y:g}" for y in range(0, 181, 15)]
     spacing = np.diff([s.distance for s in data.database])
     assert np.all(spacing[:-1] >= 5.0) and np.median(spacing) < 6.5
     for name, qs in names.items():
-        if name.startswith("revisits"):
+        if name.startswith(("revisits", "offset")):  # offsets: test_evaluation_sweeps.py
             continue
         src = np.array([data.database[i].pose for i in qs.source])
         rel = np.linalg.inv(src) @ qs.poses
@@ -190,7 +190,7 @@ def test_scancontext_and_random_end_to_end(drive_data):
         assert sc["sets"][name]["recall_at_1"] >= 0.9, name
         assert rnd["sets"][name]["recall_at_1"] <= 0.3, name
         assert len(sc["sets"][name]["recall"]) == 25
-    assert set(sc["recall_at_1_vs_yaw"]) == {f"{y}" for y in range(0, 181, 30)}
+    assert set(sc["recall_at_1_vs_yaw"]) == {f"{y}" for y in range(0, 181, 15)}
     assert sc["encode_ms_per_submap"] > 0 and sc["search_ms_per_query"] > 0
     assert report["data"]["database_submaps"] == len(data.database)
     import json

@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    if args.backend != "scancontext" and not default_model_path(args.backend).is_file():
+    if args.backend not in ("scancontext", "histogram") and not default_model_path(args.backend).is_file():
         print(
             "\n"
             + "!" * 100

@@ -19,7 +19,7 @@ from typing import Any
 from spherevlad_ros.errors import SphereVladError
 
 LOG = logging.getLogger("spherevlad.evaluate")
-BACKENDS = ("spherevlad++", "spherevlad", "scancontext")
+BACKENDS = ("spherevlad++", "spherevlad", "scancontext", "histogram")
 
 
 def _default_cache() -> Path:
@@ -73,8 +73,8 @@ def register(subparsers: Any) -> None:
     q.add_argument("--translation", type=float, default=3.0, help="perturbed queries: +-metres (default 3)")
     q.add_argument("--yaw", type=float, default=30.0, help="perturbed queries: +-degrees (default 30)")
     q.add_argument("--sweep-translation", type=float, default=1.0, help="viewpoint sweep: +-metres (default 1)")
-    q.add_argument("--sweep-yaws", default="0,30,60,90,120,150,180", help="viewpoint sweep yaws, degrees")
-    q.add_argument("--sets", default="perturbed,sweep,revisits", help="query sets to run")
+    q.add_argument("--sweep-yaws", default=",".join(map(str, range(0, 181, 15))), help="viewpoint sweep yaws, degrees")
+    q.add_argument("--sets", default="perturbed,sweep,revisits,offset", help="query sets to run (and: density)")
     q.add_argument("--max-queries", type=int, default=None, help="at most N queries per perturbed/sweep set")
     q.add_argument(
         "--query-source", default="map", choices=("map", "render"), help="re-crop the map (default) or ray cast (sim)"
@@ -125,6 +125,7 @@ def _source(args: argparse.Namespace) -> Any:
 
 
 def _descriptors(args: argparse.Namespace) -> dict[str, Any]:
+    from spherevlad_ros.descriptors.histogram import HistogramDescriptor
     from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
 
     models: dict[str, str] = {}
@@ -139,6 +140,9 @@ def _descriptors(args: argparse.Namespace) -> dict[str, Any]:
     for name in wanted:
         if name == "scancontext":
             out[name] = ScanContextDescriptor(max_range=args.sc_max_range)
+            continue
+        if name == "histogram":  # the floor: range x height histogram
+            out[name] = HistogramDescriptor(max_range=args.radius)
             continue
         from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
         from spherevlad_ros.model.model_file import default_model_path

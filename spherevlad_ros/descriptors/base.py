@@ -7,13 +7,15 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from spherevlad_ros.errors import PointCloudError
+
 
 @runtime_checkable
 class Descriptor(Protocol):
     """A global descriptor of a submap (points in its gravity-aligned frame, float32 (N, 3))."""
 
     name: str
-    """Back-end name: "spherevlad++", "spherevlad" or "scancontext"."""
+    """Back-end name: "spherevlad++", "spherevlad", "scancontext" or "histogram"."""
     dim: int
     """Length of the flattened descriptor vector."""
     identity: str
@@ -30,3 +32,21 @@ class Descriptor(Protocol):
     def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
         """Distance from one descriptor (dim,) to each row of database (M, dim): float64 (M,), smaller is closer."""
         ...
+
+
+def finite_xyz(points: np.ndarray) -> np.ndarray:
+    """The finite rows of a cloud's first three columns, float64 (N, 3); PointCloudError unless (N, >=3)."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise PointCloudError(f"points must be (N, >=3), got shape {pts.shape}")
+    pts = pts[:, :3].astype(np.float64)
+    return pts[np.all(np.isfinite(pts), axis=1)]
+
+
+def l2_distances(query: np.ndarray, database: np.ndarray, dim: int) -> np.ndarray:
+    """L2 distance float64 (M,) from query (dim,) to each row of database (M, dim); ValueError on shapes."""
+    query = np.asarray(query, dtype=np.float64).reshape(-1)
+    database = np.asarray(database, dtype=np.float64)
+    if database.ndim != 2 or database.shape[1] != query.shape[0] or query.shape[0] != dim:
+        raise ValueError(f"expected query ({dim},) and database (M, {dim}); got {query.shape}, {database.shape}")
+    return np.linalg.norm(database - query, axis=1)

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from spherevlad_ros.errors import PointCloudError
+from spherevlad_ros.descriptors.base import finite_xyz
 
 
 class ScanContextDescriptor:
@@ -65,11 +65,7 @@ class ScanContextDescriptor:
 
     def compute(self, points: np.ndarray) -> np.ndarray:
         """Scan Context of one cloud (N, >=3) in its own frame: float32 (rings * sectors,)."""
-        pts = np.asarray(points)
-        if pts.ndim != 2 or pts.shape[1] < 3:
-            raise PointCloudError(f"points must be (N, >=3), got shape {pts.shape}")
-        pts = pts[:, :3].astype(np.float64)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        pts = finite_xyz(points)
         r = np.hypot(pts[:, 0], pts[:, 1])
         keep = (r < self.max_range) & (r > 0)
         pts, r = pts[keep], r[keep]

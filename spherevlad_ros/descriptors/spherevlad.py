@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from spherevlad_ros.descriptors.base import l2_distances
 from spherevlad_ros.errors import ModelFileError
 from spherevlad_ros.model.model_file import LoadedModel, default_model_path, load_model
 
@@ -46,10 +47,4 @@ class SphereVladDescriptor:
 
     def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
         """L2 distance float64 (M,) from query (512,) to each row of database (M, 512)."""
-        query = np.asarray(query, dtype=np.float64).reshape(-1)
-        database = np.asarray(database, dtype=np.float64)
-        if database.ndim != 2 or database.shape[1] != query.shape[0] or query.shape[0] != self.dim:
-            raise ValueError(
-                f"expected query ({self.dim},) and database (M, {self.dim}); got {query.shape}, {database.shape}"
-            )
-        return np.linalg.norm(database - query, axis=1)
+        return l2_distances(query, database, self.dim)

@@ -5,7 +5,13 @@ Query sets, each scored with Recall@1..25 and Recall@1% (`metrics.py`):
 
 - "perturbed": one query per database submap, seen from a perturbed pose: translation uniform in
   [-3, 3] m along x and y of the submap frame, yaw uniform in [-30, 30] deg;
-- "sweep_<yaw>": the viewpoint sweep, yaw fixed at 0, 30, ..., 180 deg, translation uniform in [-1, 1] m;
+- "sweep_<yaw>": the viewpoint sweep, yaw fixed at 0, 15, ..., 180 deg, translation uniform in [-1, 1] m;
+- "offset_<m>": the offset sweep, the query moved by exactly 0 / 1 / 2 / 3 m in a random direction, at a
+  random yaw in [-180, 180) deg (the same draws at every offset, so "offset_0" is yaw alone);
+- "density_<voxel>" (on request, `sets` must name "density"): the perturbed queries' poses (new draws),
+  re-cropped from the raw map (scans merged without voxels) and voxelised at 0.1 / 0.25 / 0.4 / 0.8 m or
+  kept raw ("density_raw"), against the same database: does the place come back whatever density the query's
+  submapper makes. Raw queries are large (millions of points each on a dense sensor): limit `max_queries`;
 - "revisits_same" / "revisits_reverse": natural revisits of the drive itself. Each database submap is a
   query against the submaps of its past (more than `revisit_exclude_m` metres of travel and
   `revisit_exclude_s` seconds before it); it is a revisit when one of them lies within the success radius,
@@ -24,6 +30,7 @@ Where perturbed queries come from (`query_source`):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -42,6 +49,7 @@ from spherevlad_ros.submaps import (
     accumulate,
     build_submaps,
     crop_radius,
+    iter_submaps,
     transform_points,
     voxel_downsample,
     yaw_matrix,
@@ -50,7 +58,9 @@ from spherevlad_ros.submaps import (
 LOG = logging.getLogger(__name__)
 
 QUERY_SOURCES = ("map", "render")
-QUERY_SETS = ("perturbed", "sweep", "revisits")
+QUERY_SETS = ("perturbed", "sweep", "revisits", "offset", "density")
+DEFAULT_SETS = ("perturbed", "sweep", "revisits", "offset")
+_PERTURBED_SETS = {"perturbed", "sweep", "offset", "density"}
 
 
 @dataclass
@@ -66,7 +76,7 @@ class ProtocolConfig:
     """A retrieved submap is correct within this horizontal distance (m); the paper uses 3 m on its Campus set."""
     perturb_translation: float = 3.0
     perturb_yaw_deg: float = 30.0
-    sweep_yaws_deg: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0, 120.0, 150.0, 180.0)
+    sweep_yaws_deg: tuple[float, ...] = tuple(float(y) for y in range(0, 181, 15))
     sweep_translation: float = 1.0
     max_queries: int | None = None
     """At most this many queries per perturbed / sweep set (evenly spaced source submaps); None = all."""
@@ -77,11 +87,14 @@ class ProtocolConfig:
     same_direction_deg: float = 45.0
     reverse_direction_deg: float = 135.0
     max_n: int = MAX_N
-    sets: tuple[str, ...] = QUERY_SETS
+    sets: tuple[str, ...] = DEFAULT_SETS
     seed: int = 0
     batch_size: int = 16
     snr_submaps: int = 64
     """Submaps used for the SNR diagnostic of SphereVLAD models (0 disables it)."""
+    offset_sweep_m: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0)
+    density_voxels: tuple[float, ...] = (0.1, 0.25, 0.4, 0.8, 0.0)
+    """Query voxel sizes of the density sweep (0 = raw)."""
 
     def __post_init__(self) -> None:
         if self.query_source not in QUERY_SOURCES:
@@ -106,8 +119,8 @@ class ProtocolConfig:
     @property
     def map_margin(self) -> float:
         """Extra radius of the source maps: the largest horizontal offset of a query, plus a voxel."""
-        t = max(self.perturb_translation, self.sweep_translation)
-        return float(np.sqrt(2.0) * t + self.voxel_size)
+        t = max([np.sqrt(2.0) * max(self.perturb_translation, self.sweep_translation), *self.offset_sweep_m])
+        return float(t + self.voxel_size)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -208,13 +221,29 @@ def perturbed_set(
     """Queries made from database submaps at random perturbed poses (see the module docstring)."""
     index = _pick(len(database), config.max_queries)
     T_pert = _draw_perturbations(len(index), translation, yaw_deg, fixed_yaw_deg, rng)
-    cfg = config.submap_config()
+    return queries_at(name, database, sources, config, index, T_pert, renderer)
+
+
+def queries_at(
+    name: str,
+    database: Sequence[Submap],
+    sources: Sequence[Submap] | Mapping[int, Submap],
+    config: ProtocolConfig,
+    index: np.ndarray,
+    T_pert: np.ndarray,
+    renderer: Renderer | None = None,
+    voxel: float | None = None,
+) -> QuerySet:
+    """Queries from database submaps `index` at the perturbed poses T_pert (T_submap_query, (Q, 4, 4)),
+    voxelised at `voxel` (None: the configured voxel size; 0: not at all)."""
+    voxel = config.voxel_size if voxel is None else float(voxel)
+    cfg = dataclasses.replace(config.submap_config(), voxel_size=voxel)
     points, poses = [], []
     for i, T in zip(index, T_pert, strict=True):
         if renderer is not None:
             points.append(renderer.query(database[i], T, cfg))
         else:
-            points.append(requery_from_map(sources[i].points, T, config.radius, config.voxel_size))
+            points.append(requery_from_map(sources[i].points, T, config.radius, voxel))
         poses.append(database[i].pose @ T)
     return QuerySet(
         name,
@@ -223,6 +252,56 @@ def perturbed_set(
         index,
         yaw=np.arctan2(T_pert[:, 1, 0], T_pert[:, 0, 0]),
     )
+
+
+def offset_sets(
+    database: Sequence[Submap],
+    sources: Sequence[Submap],
+    config: ProtocolConfig,
+    rng: np.random.Generator,
+    renderer: Renderer | None = None,
+) -> list[QuerySet]:
+    """The offset sweep: one set per `offset_sweep_m`, each query moved by exactly that distance in a random
+    direction at a random yaw (the same directions and yaws in every set)."""
+    index = _pick(len(database), config.max_queries)
+    direction, yaw = rng.uniform(-np.pi, np.pi, (2, len(index)))
+    sets = []
+    for offset in config.offset_sweep_m:
+        T = [perturbation(offset * np.cos(a), offset * np.sin(a), y) for a, y in zip(direction, yaw, strict=True)]
+        T_pert = np.array(T).reshape(-1, 4, 4)
+        sets.append(queries_at(f"offset_{offset:g}", database, sources, config, index, T_pert, renderer))
+    return sets
+
+
+def density_sets(
+    database: Sequence[Submap],
+    frames: Iterable[Any] | None,
+    config: ProtocolConfig,
+    rng: np.random.Generator,
+    renderer: Renderer | None = None,
+) -> list[QuerySet]:
+    """The density sweep: perturbed queries (as "perturbed") voxelised at each of `density_voxels`.
+
+    Re-cropped from the raw map around each source submap (`frames` merged again without voxels, only the
+    submaps queried are kept), or re-rendered by `renderer` and merged at that voxel size.
+    """
+    index = _pick(len(database), config.max_queries)
+    T_pert = _draw_perturbations(len(index), config.perturb_translation, config.perturb_yaw_deg, None, rng)
+    raw: dict[int, Submap] = {}
+    if renderer is None:
+        if frames is None:
+            raise ValueError("the density sweep needs the drive's frames")
+        wanted = set(index.tolist())
+        raw_cfg = dataclasses.replace(config.submap_config(config.map_margin), voxel_size=0.0)
+        for k, submap in enumerate(iter_submaps(frames, raw_cfg)):
+            if k in wanted:
+                if submap.stamp != database[k].stamp:
+                    raise RuntimeError("raw maps and database submaps have different key poses")
+                raw[k] = submap
+    return [
+        queries_at(f"density_{'raw' if v <= 0 else f'{v:g}'}", database, raw, config, index, T_pert, renderer, v)
+        for v in config.density_voxels
+    ]
 
 
 def heading_difference(yaw_a: np.ndarray, yaw_b: np.ndarray) -> np.ndarray:
@@ -351,10 +430,10 @@ def prepare(
     With `cache_dir` the submaps are cached (see `SubmapCache`); `frames` may then be a callable so a cache
     hit reads no scan. `renderer_factory` is required for query_source "render".
     """
-    if config.query_source == "render" and renderer_factory is None and ({"perturbed", "sweep"} & set(config.sets)):
+    if config.query_source == "render" and renderer_factory is None and (_PERTURBED_SETS & set(config.sets)):
         raise ValueError('query_source "render" needs a simulated drive (its world and sensor)')
     t0 = time.perf_counter()
-    need_sources = config.query_source == "map" and ({"perturbed", "sweep"} & set(config.sets))
+    need_sources = config.query_source == "map" and (_PERTURBED_SETS - {"density"}) & set(config.sets)
     cfg_db, cfg_src = config.submap_config(), config.submap_config(config.map_margin)
     if cache_dir is not None:
         cache = SubmapCache(Path(cache_dir))
@@ -372,7 +451,7 @@ def prepare(
     if not database:
         raise ValueError("the drive produced no submap")
     renderer = None
-    if config.query_source == "render" and ({"perturbed", "sweep"} & set(config.sets)):
+    if config.query_source == "render" and (_PERTURBED_SETS & set(config.sets)):
         renderer = renderer_factory()  # type: ignore[misc]
     rng = np.random.default_rng(config.seed)
     sets: list[QuerySet] = []
@@ -403,6 +482,13 @@ def prepare(
                     renderer=renderer,
                 )
             )
+    if "offset" in config.sets:
+        sets.extend(offset_sets(database, sources, config, rng, renderer))
+    if "density" in config.sets:
+        again = None
+        if renderer is None:
+            again = frame_list if cache_dir is None else (frames() if callable(frames) else frames)
+        sets.extend(density_sets(database, again, config, rng, renderer))
     revisits = None
     if "revisits" in config.sets:
         rev_sets, revisits = revisit_sets(database, config)
@@ -465,6 +551,10 @@ def evaluate_descriptor(descriptor: Descriptor, data: ProtocolData, config: Prot
     sweep = {name[len("sweep_") :]: r["recall_at_1"] for name, r in results.items() if name.startswith("sweep_")}
     if sweep:
         out["recall_at_1_vs_yaw"] = sweep
+    for kind in ("offset", "density"):
+        cells = {name[len(kind) + 1 :]: r["recall_at_1"] for name, r in results.items() if name.startswith(kind + "_")}
+        if cells:
+            out[f"recall_at_1_vs_{kind}"] = cells
     report = snr_report(descriptor, data.database, config)
     if report is not None:
         out["snr"] = report.summary()

@@ -28,6 +28,10 @@ def make_descriptor(config: DescriptorConfig, logger: logging.Logger | None = No
         from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
 
         return ScanContextDescriptor(), True
+    if config.backend == "histogram":
+        from spherevlad_ros.descriptors.histogram import HistogramDescriptor
+
+        return HistogramDescriptor(), True
     from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
     from spherevlad_ros.model.model_file import default_model_path, export_untrained_model, load_model
 

@@ -10,7 +10,7 @@ from typing import Any
 
 from spherevlad_ros.submaps import SubmapConfig
 
-BACKENDS = ("spherevlad++", "spherevlad", "scancontext")
+BACKENDS = ("spherevlad++", "spherevlad", "scancontext", "histogram")
 
 
 @dataclass
