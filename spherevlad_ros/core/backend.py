@@ -8,6 +8,7 @@ from pathlib import Path
 
 from spherevlad_ros.core.config import DescriptorConfig
 from spherevlad_ros.descriptors.base import Descriptor
+from spherevlad_ros.descriptors.histogram import HistogramDescriptor
 from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
 from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
 from spherevlad_ros.errors import ModelFileError
@@ -32,6 +33,8 @@ def make_descriptor(config: DescriptorConfig, logger: logging.Logger | None = No
     log = logger or logging.getLogger(__name__)
     if config.backend == "scancontext":
         return ScanContextDescriptor(), True
+    if config.backend == "histogram":
+        return HistogramDescriptor(), True
     if config.model_path:
         return SphereVladDescriptor(load_model(config.model_path, device=config.device)), True
     path = default_model_path(config.backend)

@@ -20,7 +20,7 @@ from spherevlad_ros.core.schema import ParamSpec, check_fields, field_specs, par
 from spherevlad_ros.core.submaps import SubmapConfig
 from spherevlad_ros.errors import ConfigError
 
-BACKENDS = ("spherevlad++", "spherevlad", "scancontext")
+BACKENDS = ("spherevlad++", "spherevlad", "scancontext", "histogram")
 
 
 @dataclass
