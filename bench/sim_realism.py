@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spherevlad_ros.io.scan_io import read_kitti_bin
+from spherevlad_ros.scan_io import read_kitti_bin
 from spherevlad_ros.sim import simulate_drive
 
 REPO = Path(__file__).resolve().parent.parent

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..io.pointcloud import make_cloud, sec_to_stamp
-from ..io.scan_io import write_kitti_bin
+from ..pointcloud import make_cloud, sec_to_stamp
+from ..scan_io import write_kitti_bin
 from .simulation import SimDrive
 
 STORAGES = ("mcap", "sqlite3")
