@@ -57,12 +57,18 @@ def test_bag_plays_back_and_equals_kitti(drive, kitti_dir, tmp_path, storage):
     bag = write_rosbag(drive, tmp_path / f"bag_{storage}", storage=storage)
     with AnyReader([bag]) as reader:
         topics = {c.topic: c.msgtype for c in reader.connections}
-        assert topics == {"/points": "sensor_msgs/msg/PointCloud2", "/ground_truth/odom": "nav_msgs/msg/Odometry"}
+        assert topics == {
+            "/points": "sensor_msgs/msg/PointCloud2",
+            "/ground_truth/odom": "nav_msgs/msg/Odometry",
+            "/imu": "sensor_msgs/msg/Imu",
+        }
         clouds = [c for c in reader.connections if c.topic == "/points"]
         k = 0
         for conn, _t, raw in reader.messages(connections=clouds):
             msg = reader.deserialize(raw, conn.msgtype)
-            assert {f.name for f in msg.fields} >= {"x", "y", "z", "intensity", "time"}
+            assert {f.name for f in msg.fields} >= {"x", "y", "z", "intensity", "ring", "time"}
+            ring = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(-1, msg.point_step)[:, 16:18]
+            assert np.array_equal(ring.copy().view("<u2").ravel(), drive.frames[k].rings)
             cloud = read_cloud(msg)
             scan = read_kitti_bin(kitti_dir / "velodyne" / f"{k:06d}.bin")
             assert np.array_equal(cloud.xyz, scan[:, :3])
@@ -77,6 +83,18 @@ def test_bag_plays_back_and_equals_kitti(drive, kitti_dir, tmp_path, storage):
             positions.append([m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z])
             assert m.twist.twist.linear.x > 0.5  # driving forward
         assert np.allclose(positions, drive.positions, atol=1e-9)
+        imus = [c for c in reader.connections if c.topic == "/imu"]
+        stamps, gyro_z, acc_z = [], [], []
+        for conn, _t, raw in reader.messages(connections=imus):
+            m = reader.deserialize(raw, conn.msgtype)
+            stamps.append(m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec)
+            gyro_z.append(m.angular_velocity.z)
+            acc_z.append(m.linear_acceleration.z)
+        assert np.allclose(np.diff(stamps), 0.01, atol=1e-6)  # 100 Hz
+        assert abs(np.median(acc_z) - 9.81) < 0.3  # gravity, seen by an IMU at rest or cruising
+        # The yaw rate integrates to the ground-truth heading change.
+        yaw = np.unwrap(np.arctan2(drive.poses[:, 1, 0], drive.poses[:, 0, 0]))
+        assert abs(np.sum(gyro_z) * 0.01 - (yaw[-1] - yaw[0])) < 0.05 + 0.1 * abs(yaw[-1] - yaw[0])
 
 
 def test_bag_refuses_to_overwrite(drive, tmp_path):
@@ -85,6 +103,42 @@ def test_bag_refuses_to_overwrite(drive, tmp_path):
         write_rosbag(drive, tmp_path / "exists")
     with pytest.raises(ValueError, match="storage"):
         write_rosbag(drive, tmp_path / "x", storage="bag")
+
+
+def test_frames_are_streamed_not_kept(tmp_path):
+    from spherevlad_ros.sim.writers import write_drive
+
+    d = simulate_drive("suburban", "vlp16", **KW)
+    written = write_drive(d, kitti=tmp_path / "k", bags={"mcap": tmp_path / "b"})
+    assert [p.name for p in written] == ["k", "b"]
+    assert d._frames is None  # rendered one at a time, none kept
+    assert len(list((tmp_path / "k" / "velodyne").iterdir())) == len(d)
+
+
+def test_cli_refuses_absurd_lengths_and_unwritable_output_before_simulating(tmp_path, capsys):
+    rc = cli_main(["simulate", "--length", "1e9", "--out", str(tmp_path / "x"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "at most" in err and len(err.strip().splitlines()) == 1
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    rc = cli_main(["simulate", "--sensor", "vlp16", "--length", "5", "--world-size", "150", "--revisit", "none",
+                   "--out", str(blocker / "sub"), "--no-progress"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and "not writable" in err and "Traceback" not in err
+    assert "simulating" not in err
+
+
+def test_cli_default_is_one_bag_with_a_realistic_start(tmp_path, capsys):
+    out = tmp_path / "one"
+    rc = cli_main(["simulate", "--preset", "village", "--sensor", "vlp16", "--length", "5", "--revisit", "none",
+                   "--world-size", "150", "--out", str(out), "--no-progress"])  # fmt: skip
+    assert rc == 0
+    captured = capsys.readouterr()
+    assert "GB" in captured.err  # the size, said before writing
+    assert sorted(p.name for p in out.iterdir()) == ["bag_mcap"]
+    with AnyReader([out / "bag_mcap"]) as reader:
+        first = min(t for _c, t, _r in reader.messages())
+    assert first > 1.6e18  # nanoseconds: 2024, not 1970
 
 
 def test_cli_simulate_writes_all_formats(tmp_path, capsys):

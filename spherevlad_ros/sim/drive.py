@@ -15,6 +15,8 @@ from scipy.ndimage import gaussian_filter1d
 from .world import RoadGraph, World
 
 REVISIT_MODES = ("none", "same", "reverse", "both")
+MAX_ROUTE_M = 200_000.0
+"""Longest route the planner builds (a drive of 100 km plus its detours)."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,8 @@ def _random_walk(
     legs: list[Leg] = []
     used = set(avoid)
     total = 0.0
+    if not np.isfinite(target) or target > MAX_ROUTE_M:
+        raise ValueError(f"route of {target:.0f} m is longer than the {MAX_ROUTE_M:.0f} m a drive may plan")
     while total < target:
         options = [(e, nb) for e, nb in roads.neighbours(node) if e != prev_edge]
         if not options:
@@ -172,6 +176,11 @@ class DriveStyle:
     """Gaussian smoothing of the path (m): rounds corners into turns."""
     start_moving: bool = True
     """Start at cruising speed (as KITTI sequences do) rather than from rest."""
+    body_pitch_deg: float = 0.25
+    """Suspension: pitch of the body while braking/accelerating and on road unevenness (amplitude, degrees)."""
+    body_roll_deg: float = 0.15
+    mount_tilt_deg: float = 0.3
+    """Fixed tilt of the sensor on its mount, drawn per drive (standard deviation, degrees)."""
 
 
 class Trajectory:
@@ -260,6 +269,11 @@ class Trajectory:
         self.stops = len(stop_idx)
         self._world = world
         self._mount = mount_height
+        # Body motion on the suspension (a few slow sinusoids) and the sensor's fixed tilt on its mount.
+        self._wobble_f = rng.uniform(0.3, 1.5, (2, 3))
+        self._wobble_phase = rng.uniform(0.0, 2 * np.pi, (2, 3))
+        self._wobble_amp = np.deg2rad([style.body_pitch_deg, style.body_roll_deg]) / np.sqrt(3.0)
+        self._tilt = np.deg2rad(rng.normal(0.0, style.mount_tilt_deg, 2))
 
     def distance_at(self, t: np.ndarray) -> np.ndarray:
         """Travelled distance at times t (seconds from the start)."""
@@ -276,8 +290,10 @@ class Trajectory:
         grad = terrain.gradient(x, y)
         fwd = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
         left = np.stack([-np.sin(yaw), np.cos(yaw)], axis=1)
-        pitch = -np.arctan((grad * fwd).sum(1))
-        roll = np.arctan((grad * left).sum(1))
+        wob = np.sin(2 * np.pi * self._wobble_f[:, None, :] * t[None, :, None] + self._wobble_phase[:, None, :])
+        wob = wob.sum(-1) * self._wobble_amp[:, None]
+        pitch = -np.arctan((grad * fwd).sum(1)) + wob[0] + self._tilt[0]
+        roll = np.arctan((grad * left).sum(1)) + wob[1] + self._tilt[1]
         cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
         T = np.zeros((t.size, 4, 4))
         T[:, 0, 0], T[:, 0, 1], T[:, 0, 2] = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr

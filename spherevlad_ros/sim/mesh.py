@@ -44,6 +44,11 @@ class MeshBuilder:
         self._refl: list[np.ndarray] = []
         self._count = 0
 
+    @property
+    def n_faces(self) -> int:
+        """Faces added so far."""
+        return int(sum(len(f) for f in self._faces))
+
     def _add(
         self, template_v: np.ndarray, template_f: np.ndarray, verts: np.ndarray, material: int, refl: np.ndarray
     ) -> None:

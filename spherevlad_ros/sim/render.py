@@ -2,6 +2,10 @@
 
 A sweep is cast in one batch. With `pose_at` the sensor moves during the sweep: each column is fired from the
 pose at its own time and reported in that moving frame, which is the motion distortion deskewing undoes.
+A `FrameLayer` (sim.dynamic) adds what changes between visits and moves during the sweep. Sensor artefacts:
+range-, incidence- and reflectivity-dependent dropout (dark, wet, glass), mixed pixels at depth edges, per-beam
+range and angle calibration offsets, intensity noise, rain-like returns just past the minimum range, and the
+carrying vehicle's body hiding part of the view.
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .sensors import SensorModel, get_sensor
+from .sensors import SensorModel, beam_range_offsets, get_sensor
 from .world import N_MATERIALS, PASS_THROUGH, POROSITY, Material, World
 
 # Extra range noise of surfaces that are not clean planes (vegetation), metres.
@@ -55,6 +59,25 @@ def _ego(sensor: SensorModel) -> np.ndarray:
     return sensor.ego_mask(sensor.ray_table()[0])
 
 
+@lru_cache(maxsize=16)
+def _elevations(sensor: SensorModel) -> np.ndarray:
+    return np.deg2rad(np.asarray(sensor.elevations_deg, dtype=np.float64))
+
+
+@lru_cache(maxsize=16)
+def _ring_offsets(sensor: SensorModel) -> tuple[np.ndarray, np.ndarray]:
+    ring = sensor.ray_table()[1]
+    return ring.astype(np.uint16), beam_range_offsets(sensor)[ring]
+
+
+def _wet_patch(xy: np.ndarray, seed: int) -> np.ndarray:
+    """True where the ground at xy is in a wet patch (3 m cells, a third of them, fixed in the world)."""
+    from .dynamic import hash_uniform
+
+    cell = np.floor(xy / 3.0).astype(np.int64)
+    return hash_uniform(seed, cell[:, 0] * 1_000_003 + cell[:, 1], np.zeros(len(cell), np.int64), 11) < 0.33
+
+
 def render_scan(
     world: World,
     sensor: str | SensorModel,
@@ -63,18 +86,28 @@ def render_scan(
     rng: np.random.Generator | int | None = None,
     pose_at: Callable[[np.ndarray], np.ndarray] | None = None,
     return_times: bool = False,
-) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-    """Points (N, 4) float32 x, y, z, intensity in the sensor frame of one sweep (and per-point times if asked).
+    layer=None,
+    wetness: float = 0.0,
+    return_rings: bool = False,
+) -> np.ndarray | tuple[np.ndarray, ...]:
+    """Points (N, 4) float32 x, y, z, intensity in the sensor frame of one sweep (and per-point times, rings).
 
     T_world_lidar is the sensor pose at the start of the sweep. pose_at, if given, maps sweep times (C,) seconds
     (relative to the start) to poses (C, 4, 4) and turns on motion distortion. rng (a Generator or a seed) draws
-    the noise; the same rng state gives the same scan.
+    the noise; the same rng state gives the same scan. layer (a `sim.dynamic.FrameLayer`) holds the objects that
+    change between visits; by default every one in its first-visit state. wetness (0..1) darkens wet patches of
+    road. Returns points, then times (float64 s after the stamp) if return_times, then rings (uint16) if
+    return_rings.
     """
+    from .dynamic import default_layer
+
     model = get_sensor(sensor)
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(0 if rng is None else rng)
     T = np.asarray(T_world_lidar, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"T_world_lidar must be a finite 4x4 matrix, got shape {T.shape}")
+    if layer is None:
+        layer = default_layer(world)
     dirs, _ring, times = model.ray_table()
     n_beams = model.beams
     # Spinning sensors are not phase locked to the sweep boundary: each sweep fires at azimuths shifted by a
@@ -95,16 +128,25 @@ def render_scan(
         origins = np.repeat(poses[:, :3, 3], n_beams, axis=0)
     caster = world.raycaster
     dist, face = caster.cast(origins, world_dirs)
+    n_rays = len(dist)
     hit = face >= 0
-    mat = np.full(dist.shape, -1, dtype=np.int64)
+    mat = np.full(n_rays, -1, dtype=np.int64)
     mat[hit] = world.face_material[face[hit]]
 
-    # Porous surfaces: a ray either passes through a gap, or scatters somewhere inside the volume.
+    # Porous surfaces: a ray either passes through a gap, or scatters somewhere inside the volume. Tree crowns
+    # are denser or sparser on each visit (layer.crown_density).
     porous_idx = np.flatnonzero(hit & ((PASS_THROUGH[np.maximum(mat, 0)] > 0) | (POROSITY[np.maximum(mat, 0)] > 0)))
     if porous_idx.size:
         m = mat[porous_idx]
         u = gen.random(porous_idx.size)
-        passing = u < PASS_THROUGH[m]
+        p_pass = PASS_THROUGH[m]
+        crowns = world.crowns
+        if layer is not None and layer.crown_density is not None and crowns is not None:
+            fol = np.flatnonzero(m == Material.FOLIAGE)
+            cid = np.clip((face[porous_idx[fol]] - crowns[0]) // crowns[1], 0, len(layer.crown_density) - 1)
+            p_pass = p_pass.copy()
+            p_pass[fol] = np.clip(1.0 - (1.0 - p_pass[fol]) * layer.crown_density[cid], 0.0, 0.95)
+        passing = u < p_pass
         vol = ~passing & (POROSITY[m] > 0)
         restart = np.zeros(porous_idx.size)
         if vol.any():
@@ -127,33 +169,90 @@ def render_scan(
             hit[pi] = f2 >= 0
             mat[pi] = np.where(f2 >= 0, world.face_material[np.maximum(f2, 0)], -1)
 
+    # Changing objects (parked cars, items, gates, road users): nearer hits replace the static ones.
+    dyn_refl = dyn_nrm = None
+    if layer is not None:
+        tilt = float(np.arccos(np.clip(T[2, 2], -1.0, 1.0)))
+        di, dm, dr, dn = layer.cast(origins, world_dirs, _elevations(model), tilt, dist)
+        if len(di):
+            hit[di] = True
+            mat[di] = dm
+            face[di] = -2
+            dyn_refl = np.zeros(n_rays)
+            dyn_refl[di] = dr
+            dyn_nrm = np.zeros((n_rays, 3), np.float32)
+            dyn_nrm[di] = dn
+    # Rain drops and dust: a few rays return just past the minimum range.
+    rain = np.unique(gen.integers(0, n_rays, gen.binomial(n_rays, model.spurious_rate)))
+    if rain.size:
+        dist[rain] = model.min_range + 0.05 + np.minimum(gen.exponential(1.0, rain.size), 4.0)
+        hit[rain] = True
+        mat[rain] = -1
+        face[rain] = -3
+    # Mixed pixels: at a depth edge between two columns the footprint straddles both surfaces.
+    if model.mixed_pixel_prob > 0:
+        prev = dist[:-n_beams]
+        cur = dist[n_beams:]
+        both = hit[n_beams:] & hit[:-n_beams]
+        jump = np.zeros(both.shape)
+        np.subtract(cur, prev, out=jump, where=both)
+        edge = both & (np.abs(jump) > 0.3)
+        e = np.flatnonzero(edge)
+        e = e[gen.random(e.size) < model.mixed_pixel_prob]
+        if e.size:
+            a, b = prev[e], cur[e]
+            dist[e + n_beams] = np.minimum(a, b) + gen.random(e.size) * np.abs(a - b)
+
     if model.ego_boxes:
         hit &= ~_ego(model)
     sel = np.flatnonzero(hit)
     r = dist[sel]
     f = face[sel]
     m = mat[sel]
-    refl = world.face_reflectivity[f].astype(np.float64)
+    static = f >= 0
     wd = world_dirs[sel]
-    nrm = caster.face_normals[f]
+    refl = np.full(sel.size, 0.05)
+    refl[static] = world.face_reflectivity[f[static]]
+    nrm = np.empty((sel.size, 3), np.float32)
+    nrm[static] = caster.face_normals[f[static]]
+    nrm[~static] = -wd[~static]
+    if dyn_refl is not None:
+        dyn = f == -2
+        refl[dyn] = dyn_refl[sel[dyn]]
+        nrm[dyn] = dyn_nrm[sel[dyn]]
     cos_inc = np.abs(nrm[:, 0] * wd[:, 0] + nrm[:, 1] * wd[:, 1] + nrm[:, 2] * wd[:, 2])
-    # Detection: weak (dark, grazing, far) returns fall below the receiver threshold.
-    r50 = model.detection_range * np.sqrt(refl / 0.1) * np.maximum(cos_inc, 0.02) ** 0.3
-    p_detect = (1.0 - model.dropout) / (1.0 + (r / r50) ** 4)
+    if wetness > 0:
+        road = np.flatnonzero(m == Material.ROAD)
+        if road.size:
+            o = origins[:1] if pose_at is None else origins[sel[road]]
+            xy = (o + wd[road] * r[road, None])[:, :2]
+            refl[road] *= np.where(_wet_patch(xy, world.seed), 1.0 - 0.8 * wetness, 1.0)
+    # Detection: weak (dark, wet, grazing, far) returns fall below the receiver threshold.
+    r50 = model.detection_range * np.sqrt(refl / 0.1) * np.maximum(cos_inc, 0.02) ** 0.2
+    p_detect = (1.0 - model.dropout) / (1.0 + (r / r50) ** 4) / (1.0 + (r / model.range_cutoff) ** 12)
+    p_detect[f == -3] = 1.0
     hit_origins = origins[:1] if pose_at is None else origins[sel]
-    r, glass = _windows(r, m, f, hit_origins, wd, nrm, cos_inc)
+    r, glass = _windows(r, np.where(static, m, -1), f, hit_origins, wd, nrm, cos_inc)
     p_detect[glass] *= 0.6
     keep = gen.random(sel.size) < p_detect
-    r = r + gen.normal(0.0, 1.0, sel.size) * (model.range_noise + _EXTRA_NOISE[m])
+    ring, offsets = _ring_offsets(model)
+    m = np.maximum(m, 0)
+    r = r + gen.normal(0.0, 1.0, sel.size) * (model.range_noise + _EXTRA_NOISE[m]) + offsets[sel]
     keep &= (r >= model.min_range) & (r <= model.max_range)
     sel, r, refl, cos_inc = sel[keep], r[keep], refl[keep], cos_inc[keep]
-    intensity = refl * (0.75 + 0.25 * cos_inc) * np.exp(-r / 200.0) + gen.normal(0.0, 0.02, sel.size)
+    intensity = refl * (0.75 + 0.25 * cos_inc) * np.exp(-r / 200.0)
+    if model.intensity_noise > 0:
+        intensity = intensity * np.exp(gen.normal(0.0, model.intensity_noise, sel.size))
+    intensity = intensity + gen.normal(0.0, 0.02, sel.size)
     points = np.empty((sel.size, 4), dtype=np.float32)
     d_sel = dirs[sel]
     points[:, 0] = (Rz[0, 0] * d_sel[:, 0] + Rz[0, 1] * d_sel[:, 1]) * r
     points[:, 1] = (Rz[1, 0] * d_sel[:, 0] + Rz[1, 1] * d_sel[:, 1]) * r
     points[:, 2] = d_sel[:, 2] * r
     points[:, 3] = np.clip(intensity, 0.0, 1.0)
+    out: tuple[np.ndarray, ...] = (points,)
     if return_times:
-        return points, times[sel].astype(np.float64)
-    return points
+        out += (times[sel].astype(np.float64),)
+    if return_rings:
+        out += (ring[sel],)
+    return out[0] if len(out) == 1 else out

@@ -7,7 +7,7 @@ sweep; the renderer casts all of them in one call.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -42,6 +42,19 @@ class SensorModel:
     ego_boxes: tuple[tuple[float, float, float, float, float], ...] = ()
     """The carrying vehicle, as boxes (x_min, x_max, y_min, y_max, z_top) in the sensor frame below the sensor:
     rays that hit them return nothing (KITTI's car hides the lowest beams ahead and behind)."""
+    azimuth_jitter_deg: float = 0.0
+    """Fixed per-beam azimuth calibration error, standard deviation (drawn once from the sensor name)."""
+    range_offset_sd: float = 0.0
+    """Fixed per-beam range calibration offset, standard deviation, metres."""
+    mixed_pixel_prob: float = 0.0
+    """Probability that a return at a depth edge (> 0.3 m jump from the previous column) lands between the two
+    surfaces (the beam footprint straddles the edge)."""
+    spurious_rate: float = 0.0
+    """Share of rays that return from a rain drop or dust just past the minimum range (0-4 m further)."""
+    intensity_noise: float = 0.0
+    """Relative (log-normal) intensity noise, on top of the additive 0.02."""
+    range_cutoff: float = 1000.0
+    """Range beyond which returns fade out quickly, whatever the surface (the receiver's practical limit)."""
 
     @property
     def beams(self) -> int:
@@ -68,6 +81,10 @@ class SensorModel:
             hit |= down & (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
         return hit
 
+    def without_ego(self) -> SensorModel:
+        """The same sensor with nothing of the carrying vehicle in view."""
+        return replace(self, ego_boxes=())
+
     def ray_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cached `compute_ray_table()` (read-only arrays)."""
         return _ray_table(self)
@@ -78,15 +95,16 @@ class SensorModel:
         Rays are ordered column by column (firing order); within a column every beam fires at the same time.
         """
         elev = np.deg2rad(np.asarray(self.elevations_deg, dtype=np.float64))
-        if self.beam_jitter_deg > 0:
-            # A fixed calibration error per beam, the same for every scan of this sensor.
-            seed = int.from_bytes(self.name.encode(), "little") % (2**32)
-            elev = elev + np.deg2rad(np.random.default_rng(seed).normal(0.0, self.beam_jitter_deg, elev.shape))
+        # Fixed calibration errors per beam, the same for every scan of this sensor.
+        cal = np.random.default_rng(int.from_bytes(self.name.encode(), "little") % (2**32))
+        elev = elev + np.deg2rad(cal.normal(0.0, 1.0, elev.shape) * self.beam_jitter_deg)
+        az_off = np.deg2rad(cal.normal(0.0, 1.0, elev.shape) * self.azimuth_jitter_deg)
         col = np.arange(self.columns, dtype=np.float64)
         step = 2.0 * np.pi / self.columns
         sign = -1.0 if self.clockwise else 1.0
         azim = np.deg2rad(self.start_azimuth_deg) + sign * step * col
         az, el = np.meshgrid(azim, elev, indexing="ij")  # (C, B)
+        az = az + az_off[None, :]
         dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(-1, 3)
         ring = np.tile(np.arange(self.beams, dtype=np.int32), self.columns)
         times = np.repeat(col * (self.period / self.columns), self.beams)
@@ -99,6 +117,12 @@ def _ray_table(sensor: SensorModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     for a in arrays:
         a.setflags(write=False)
     return arrays
+
+
+def beam_range_offsets(sensor: SensorModel) -> np.ndarray:
+    """(B,) fixed per-beam range calibration offsets, metres (drawn once from the sensor name)."""
+    rng = np.random.default_rng([int.from_bytes(sensor.name.encode(), "little") % (2**32), 7])
+    return rng.normal(0.0, 1.0, sensor.beams) * sensor.range_offset_sd
 
 
 def _uniform(top: float, bottom: float, n: int) -> tuple[float, ...]:
@@ -121,6 +145,11 @@ SENSORS: dict[str, SensorModel] = {
         detection_range=50.0,
         mount_height=1.8,
         beam_jitter_deg=0.02,
+        azimuth_jitter_deg=0.02,
+        range_offset_sd=0.015,
+        mixed_pixel_prob=0.5,
+        spurious_rate=2e-4,
+        intensity_noise=0.15,
     ),
     "hdl64": SensorModel(
         name="hdl64",
@@ -130,12 +159,18 @@ SENSORS: dict[str, SensorModel] = {
         max_range=120.0,
         range_noise=0.02,
         dropout=0.01,
-        detection_range=55.0,
-        mount_height=1.73,
+        detection_range=65.0,
+        mount_height=1.76,
         beam_jitter_deg=0.03,
-        # KITTI's car as the real scans show it: returns below -17 deg missing behind, below -22 deg ahead, none
-        # missing sideways (measured on ../shared/data/kitti_mini).
-        ego_boxes=((-1.64, 1.24, -0.6, 0.6, -0.5),),
+        azimuth_jitter_deg=0.03,
+        range_offset_sd=0.02,
+        mixed_pixel_prob=0.5,
+        spurious_rate=2e-4,
+        intensity_noise=0.2,
+        range_cutoff=85.0,
+        # KITTI's car as the real scans show it: returns below -17 deg missing behind, below -22 deg ahead, the
+        # lowest beams missing to the front right (measured on ../shared/data/kitti_mini).
+        ego_boxes=((-1.64, 1.24, -0.6, 0.6, -0.5), (-0.5, 0.9, -1.05, -0.6, -0.5)),
     ),
     "os1_64": SensorModel(
         name="os1_64",
@@ -149,6 +184,11 @@ SENSORS: dict[str, SensorModel] = {
         mount_height=1.8,
         start_azimuth_deg=180.0,
         beam_jitter_deg=0.01,
+        azimuth_jitter_deg=0.01,
+        range_offset_sd=0.01,
+        mixed_pixel_prob=0.4,
+        spurious_rate=2e-4,
+        intensity_noise=0.15,
     ),
     "os1_128": SensorModel(
         name="os1_128",
@@ -161,6 +201,11 @@ SENSORS: dict[str, SensorModel] = {
         detection_range=45.0,
         mount_height=1.8,
         beam_jitter_deg=0.01,
+        azimuth_jitter_deg=0.01,
+        range_offset_sd=0.01,
+        mixed_pixel_prob=0.4,
+        spurious_rate=2e-4,
+        intensity_noise=0.15,
     ),
 }
 

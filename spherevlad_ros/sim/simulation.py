@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
-from .drive import DriveStyle, Trajectory, plan_route
+from .drive import MAX_ROUTE_M, DriveStyle, Trajectory, plan_route
+from .dynamic import Dynamics, Traffic, VisitTable
 from .render import render_scan
 from .sensors import SensorModel, get_sensor
 from .world import World, generate_world
@@ -28,24 +29,68 @@ class SimFrame:
     index: int = 0
     distance: float = 0.0
     """Distance travelled since the start of the drive at the stamp, metres."""
+    rings: np.ndarray | None = None
+    """(N,) uint16 beam index of each point (0 = top beam), or None."""
 
 
 @dataclass
 class SimDrive:
-    """A simulated drive: its frames, the world it ran in and how it was made."""
+    """A simulated drive: the world it runs in, the poses of its sweeps and how it was made.
 
-    frames: list[SimFrame]
+    Sweeps are rendered when asked for: `scan(k)` renders one, `iter_frames()` renders them in order without
+    keeping them (memory stays flat with the length of the drive), `frames` renders all once and keeps them.
+    """
+
     world: World
     sensor: SensorModel
     trajectory: Trajectory
+    frame_stamps: np.ndarray
+    """(n,) sweep start stamps, seconds."""
+    frame_poses: np.ndarray
+    """(n, 4, 4) T_world_lidar at each sweep start."""
+    frame_distances: np.ndarray
     metadata: dict[str, Any] = field(default_factory=dict)
     start_stamp: float = 0.0
     """Stamp of trajectory time 0: frame stamp = start_stamp + trajectory time."""
+    render_fn: Callable[[int], SimFrame] | None = field(default=None, repr=False)
+    _frames: list[SimFrame] | None = field(default=None, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.frame_stamps)
+
+    def scan(self, k: int) -> SimFrame:
+        """Sweep k, rendered now (the same bytes whatever else was rendered before)."""
+        if self._frames is not None:
+            return self._frames[k]
+        if self.render_fn is None:
+            T = self.frame_poses[k]
+            return SimFrame(
+                float(self.frame_stamps[k]),
+                np.zeros((0, 4), np.float32),
+                T,
+                np.zeros(0),
+                k,
+                float(self.frame_distances[k]),
+                np.zeros(0, np.uint16),
+            )
+        return self.render_fn(k)
+
+    def iter_frames(self) -> Iterator[SimFrame]:
+        """Every sweep in order, rendered one at a time and not kept."""
+        for k in range(len(self)):
+            yield self.scan(k)
+
+    @property
+    def frames(self) -> list[SimFrame]:
+        """Every sweep, rendered on first use and kept (use iter_frames for long drives)."""
+        if self._frames is None:
+            self._frames = [self.scan(k) for k in range(len(self))]
+        return self._frames
 
     @property
     def poses(self) -> np.ndarray:
         """(n, 4, 4) ground-truth T_world_lidar of every frame."""
-        return np.stack([f.pose for f in self.frames]) if self.frames else np.zeros((0, 4, 4))
+        return self.frame_poses if len(self) else np.zeros((0, 4, 4))
 
     @property
     def positions(self) -> np.ndarray:
@@ -54,16 +99,16 @@ class SimDrive:
 
     @property
     def stamps(self) -> np.ndarray:
-        return np.array([f.stamp for f in self.frames], dtype=np.float64)
+        return np.asarray(self.frame_stamps, dtype=np.float64)
 
     def revisits(self, radius: float = 5.0, min_separation: float = 60.0) -> list[tuple[int, int, bool]]:
         """(earlier frame, later frame, same direction) pairs closer than radius metres whose travelled distance
         differs by more than min_separation metres; for each later frame only its nearest earlier frame."""
         pos = self.positions[:, :2]
-        dist = np.array([f.distance for f in self.frames])
-        heading = np.array([np.arctan2(f.pose[1, 0], f.pose[0, 0]) for f in self.frames])
+        dist = self.frame_distances
+        heading = np.arctan2(self.frame_poses[:, 1, 0], self.frame_poses[:, 0, 0])
         out = []
-        for j in range(len(self.frames)):
+        for j in range(len(self)):
             cand = np.flatnonzero(dist < dist[j] - min_separation)
             if cand.size == 0:
                 continue
@@ -82,6 +127,12 @@ def _world(preset: str, seed: int, size: float) -> World:
     return generate_world(preset, seed, size)
 
 
+MAX_LENGTH_M = 100_000.0
+"""Longest drive simulate_drive accepts (100 km: about 3.5 hours at town speeds)."""
+DEFAULT_START_STAMP = 1_717_243_200.0
+"""2024-06-01T12:00:00Z: a realistic wall-clock start for bags (the CLI's default --start-stamp)."""
+
+
 def world_size_for(length: float) -> float:
     """A town big enough that a drive of this length explores rather than circles (300 m .. 1.2 km)."""
     return float(np.clip(18.0 * np.sqrt(max(length, 1.0)), 300.0, 1200.0))
@@ -96,24 +147,36 @@ def simulate_drive(
     *,
     frame_rate: float | None = None,
     scan_spacing: float | None = None,
-    motion_distortion: bool = False,
+    motion_distortion: bool = True,
     world: World | None = None,
     world_size: float | None = None,
     style: DriveStyle | None = None,
     start_stamp: float = 0.0,
     render: bool = True,
     progress: Callable[[int, int], None] | None = None,
+    changes: bool = True,
+    ego_occlusion: bool = True,
 ) -> SimDrive:
     """Simulate a drive of about `length` metres through a procedural town.
 
     frame_rate (Hz) sets the sweep rate (default: the sensor's, 10 Hz); scan_spacing (m), if given, keeps only
-    sweeps at least that far apart (a sparser drive, same timing per sweep). motion_distortion fires each column
-    from the pose at its own time. render=False plans the drive only (frames with no points: fast, for poses).
-    progress(done, total) is called after each frame.
+    sweeps at least that far apart (a sparser drive, same timing per sweep). motion_distortion (default on) fires
+    each column from the pose at its own time. changes (default on): parked cars, items, gates, garage doors and
+    vegetation differ between visits, and cars, cyclists and pedestrians move; off gives a static world.
+    ego_occlusion: the carrying vehicle hides what the sensor model says it does (HDL-64: KITTI's car).
+    render=False plans the drive only (frames with no points: fast, for poses). Sweeps are rendered when asked
+    for (`SimDrive.scan`, `iter_frames`, `frames`); progress(done, total) is called after each frame rendered
+    by iter_frames or frames.
     """
     if not np.isfinite(length) or length <= 0:
         raise ValueError(f"length must be a positive number of metres, got {length}")
+    if length > MAX_LENGTH_M:
+        raise ValueError(f"length must be at most {MAX_LENGTH_M:.0f} m, got {length:g}")
+    if not np.isfinite(start_stamp) or not 0.0 <= start_stamp < 4.0e9:
+        raise ValueError(f"start_stamp must be within 0..4e9 s, got {start_stamp}")
     model = get_sensor(sensor)
+    if not ego_occlusion:
+        model = model.without_ego()
     if frame_rate is not None:
         if not np.isfinite(frame_rate) or not 1.0 <= frame_rate <= 40.0:
             raise ValueError(f"frame_rate must be within 1..40 Hz, got {frame_rate}")
@@ -124,7 +187,7 @@ def simulate_drive(
         world = _world(preset, int(seed), float(world_size or world_size_for(length)))
     style = style or DriveStyle()
     rng = np.random.default_rng([int(seed), 2])
-    legs, plan = plan_route(world.roads, length, revisit, rng)
+    legs, plan = plan_route(world.roads, min(length, MAX_ROUTE_M), revisit, rng)
     traj = Trajectory(world, legs, rng, style, model.mount_height)
     # Sweeps every 1/rate seconds until the planned length is driven.
     end_t = float(np.interp(min(length, traj.length), traj.s_knots, traj.t_knots))
@@ -138,17 +201,37 @@ def simulate_drive(
                 last = d
         stamps, dist = stamps[kept], dist[kept]
     poses = traj.pose_at(stamps)
-    frames = []
-    for k, (t, d, T) in enumerate(zip(stamps, dist, poses, strict=True)):
+    dynamics = None
+    wetness = 0.0
+    if changes and render:
+        from .world import PRESETS
+
+        dyn_rng = np.random.default_rng([int(seed), 3])
+        wetness = float(dyn_rng.uniform(0.0, 1.0) ** 2)
+        traffic = Traffic.generate(world, int(seed), PRESETS[world.preset].traffic)
+        dynamics = Dynamics(world, int(seed), None, traffic)
+        path_t = np.arange(0.0, end_t + 1.0, 0.5)
+        dynamics.visits = VisitTable(dynamics.object_xy(), path_t, traj.pose_at(path_t)[:, :2, 3])
+
+    def render_frame(k: int) -> SimFrame:
+        t, T = float(stamps[k]), poses[k]
         frame_rng = np.random.default_rng([int(seed), 1, k])
         pose_at = (lambda tt, t0=t: traj.pose_at(t0 + tt)) if motion_distortion else None
-        if render:
-            pts, times = render_scan(world, model, T, rng=frame_rng, pose_at=pose_at, return_times=True)
-        else:
-            pts, times = np.zeros((0, 4), np.float32), np.zeros(0)
-        frames.append(SimFrame(stamp=float(start_stamp + t), points=pts, pose=T, times=times, index=k, distance=d))
-        if progress is not None:
-            progress(k + 1, len(stamps))
+        layer = dynamics.layer(t, T, model.period) if dynamics is not None else None
+        pts, times, rings = render_scan(
+            world,
+            model,
+            T,
+            rng=frame_rng,
+            pose_at=pose_at,
+            return_times=True,
+            layer=layer,
+            wetness=wetness,
+            return_rings=True,
+        )
+        return SimFrame(float(start_stamp + t), pts, T, times, k, float(dist[k]), rings)
+
+    n = len(stamps)
     metadata = {
         "preset": world.preset,
         "sensor": model.name,
@@ -158,13 +241,34 @@ def simulate_drive(
         "frame_rate_hz": model.rate_hz,
         "scan_spacing_m": scan_spacing,
         "motion_distortion": bool(motion_distortion),
-        "frames": len(frames),
+        "changes_between_visits": bool(changes),
+        "ego_occlusion": bool(ego_occlusion and model.ego_boxes),
+        "wetness": wetness,
+        "frames": n,
         "stops": traj.stops,
         "route": plan,
         "world": world.metadata(),
         "pose_frame": "world (z up); T_world_lidar at the start of each sweep",
         "point_time": "seconds after the frame stamp (sweep start)",
     }
-    return SimDrive(
-        frames=frames, world=world, sensor=model, trajectory=traj, metadata=metadata, start_stamp=float(start_stamp)
+    drive = SimDrive(
+        world=world,
+        sensor=model,
+        trajectory=traj,
+        frame_stamps=start_stamp + stamps,
+        frame_poses=poses,
+        frame_distances=np.asarray(dist, np.float64),
+        metadata=metadata,
+        start_stamp=float(start_stamp),
+        render_fn=render_frame if render else None,
     )
+    if progress is not None:
+        inner = drive.render_fn or drive.scan
+
+        def counted(k: int) -> SimFrame:
+            frame = inner(k)
+            progress(k + 1, n)
+            return frame
+
+        drive.render_fn = counted if render else None
+    return drive

@@ -15,7 +15,24 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .mesh import _BLOB_F as _BLOB_F_COUNT
 from .mesh import MeshBuilder
+
+# Street objects along sidewalks (length, width, height): bin, bollard, bench, crate, hydrant, planter, low wall,
+# bike stand; bins, crates and planters are moved or taken away between visits.
+_CLUTTER = np.array(
+    [
+        [0.6, 0.6, 1.1],
+        [0.25, 0.25, 0.9],
+        [1.8, 0.6, 0.5],
+        [1.2, 1.0, 1.4],
+        [0.3, 0.3, 0.75],
+        [1.0, 1.0, 0.8],
+        [3.0, 0.3, 0.7],
+        [2.0, 0.1, 0.9],
+    ]
+)
+_MOVABLE = (0, 3, 5)
 
 
 class Material(IntEnum):
@@ -41,7 +58,7 @@ class Material(IntEnum):
 N_MATERIALS = len(Material)
 # Mean penetration depth (m) of a ray into porous surfaces (0 = solid): tree crowns scatter returns in depth.
 POROSITY = np.zeros(N_MATERIALS, np.float64)
-POROSITY[[Material.FOLIAGE, Material.HEDGE]] = [0.9, 0.25]
+POROSITY[[Material.FOLIAGE, Material.HEDGE]] = [0.5, 0.2]
 # Probability that a ray passes straight through (gaps between leaves, fence lattice, glass).
 PASS_THROUGH = np.zeros(N_MATERIALS, np.float64)
 PASS_THROUGH[[Material.FOLIAGE, Material.HEDGE, Material.FENCE, Material.GLASS]] = [0.25, 0.05, 0.45, 0.5]
@@ -84,6 +101,22 @@ class TownPreset:
     """Mean spacing of small street objects (bins, bollards, benches, boxes) along each sidewalk, metres."""
     garden_bushes: float = 0.0
     """Mean number of bushes in front of each building."""
+    hills: float = 0.5
+    """Amplitude of the shorter (60-140 m) terrain undulations, metres: streets rise and fall."""
+    guard_rail: bool = False
+    """Guard rails (posts and a rail) along every street edge."""
+    noise_wall_prob: float = 0.0
+    """Probability that a street side has a noise wall of repeated panels instead of buildings."""
+    garage_prob: float = 0.0
+    """Probability that a house has an open-fronted garage with a door (open or shut per visit)."""
+    traffic: float = 1.0
+    """Moving road users (cars, cyclists, pedestrians) per 100 m of street."""
+    item_prob: float = 0.5
+    """Probability that a movable street item (bin, crate, temporary sign, barrier) is there on a visit."""
+    shrubs: float = 0.0
+    """Low shrubs and tufts per 100 m2 of free ground (verges, lawns, back yards)."""
+    infill: float = 0.0
+    """Buildings tried per 10,000 m2 inside the blocks, behind the street fronts (a town is not one row deep)."""
 
 
 PRESETS: dict[str, TownPreset] = {
@@ -91,8 +124,8 @@ PRESETS: dict[str, TownPreset] = {
         name="urban",
         block=(55.0, 85.0),
         road_width=(10.0, 14.0),
-        node_jitter=0.03,
-        curve_prob=0.1,
+        node_jitter=0.08,
+        curve_prob=0.25,
         curve_bulge=0.08,
         edge_removal=0.08,
         open_fraction=0.06,
@@ -106,7 +139,7 @@ PRESETS: dict[str, TownPreset] = {
         relief_prob=0.6,
         wing_prob=0.35,
         street_tree_spacing=12.0,
-        street_tree_prob=0.45,
+        street_tree_prob=0.65,
         pole_spacing=25.0,
         parked_car_prob=0.75,
         curb_parking=True,
@@ -116,12 +149,17 @@ PRESETS: dict[str, TownPreset] = {
         park_tree_density=0.004,
         terrain_amplitude=0.8,
         ground=Material.SIDEWALK,
+        clutter_spacing=7.0,
+        hills=0.6,
+        traffic=1.6,
+        shrubs=0.15,
+        infill=6.0,
     ),
     "suburban": TownPreset(
         name="suburban",
         block=(75.0, 120.0),
         road_width=(7.0, 9.0),
-        node_jitter=0.08,
+        node_jitter=0.12,
         curve_prob=0.35,
         curve_bulge=0.12,
         edge_removal=0.15,
@@ -136,7 +174,7 @@ PRESETS: dict[str, TownPreset] = {
         relief_prob=0.1,
         wing_prob=0.4,
         street_tree_spacing=15.0,
-        street_tree_prob=0.5,
+        street_tree_prob=0.7,
         pole_spacing=35.0,
         parked_car_prob=0.35,
         curb_parking=False,
@@ -146,14 +184,19 @@ PRESETS: dict[str, TownPreset] = {
         park_tree_density=0.006,
         terrain_amplitude=1.5,
         ground=Material.GROUND,
-        clutter_spacing=14.0,
-        garden_bushes=2.0,
+        clutter_spacing=11.0,
+        garden_bushes=2.5,
+        hills=1.0,
+        garage_prob=0.35,
+        traffic=0.8,
+        shrubs=0.4,
+        infill=5.0,
     ),
     "campus": TownPreset(
         name="campus",
         block=(110.0, 170.0),
         road_width=(7.0, 10.0),
-        node_jitter=0.1,
+        node_jitter=0.12,
         curve_prob=0.5,
         curve_bulge=0.15,
         edge_removal=0.12,
@@ -168,7 +211,7 @@ PRESETS: dict[str, TownPreset] = {
         relief_prob=0.4,
         wing_prob=0.5,
         street_tree_spacing=10.0,
-        street_tree_prob=0.6,
+        street_tree_prob=0.75,
         pole_spacing=30.0,
         parked_car_prob=0.15,
         curb_parking=False,
@@ -178,10 +221,115 @@ PRESETS: dict[str, TownPreset] = {
         park_tree_density=0.008,
         terrain_amplitude=1.0,
         ground=Material.GROUND,
+        clutter_spacing=14.0,
+        garden_bushes=1.5,
+        hills=0.6,
+        traffic=1.0,
+        shrubs=0.4,
+        infill=2.0,
+    ),
+    "highway": TownPreset(
+        name="highway",
+        block=(260.0, 420.0),
+        road_width=(16.0, 22.0),
+        node_jitter=0.02,
+        curve_prob=0.3,
+        curve_bulge=0.04,
+        edge_removal=0.25,
+        open_fraction=0.05,
+        frontage=(30.0, 70.0),
+        depth=(20.0, 40.0),
+        height=(6.0, 14.0),
+        setback=(18.0, 35.0),
+        gap=(60.0, 160.0),
+        sidewalk=2.5,
+        gable_prob=0.0,
+        relief_prob=0.0,
+        wing_prob=0.2,
+        street_tree_spacing=30.0,
+        street_tree_prob=0.15,
+        pole_spacing=40.0,
+        parked_car_prob=0.0,
+        curb_parking=False,
+        hedge_prob=0.0,
+        fence_prob=0.1,
+        wall_prob=0.0,
+        park_tree_density=0.0015,
+        terrain_amplitude=2.0,
+        ground=Material.GROUND,
+        clutter_spacing=80.0,
+        garden_bushes=0.5,
+        hills=1.2,
+        guard_rail=True,
+        noise_wall_prob=0.35,
+        traffic=1.2,
+        item_prob=0.3,
+        shrubs=0.3,
+        infill=0.6,
+    ),
+    "village": TownPreset(
+        name="village",
+        block=(80.0, 140.0),
+        road_width=(5.5, 7.5),
+        node_jitter=0.12,
+        curve_prob=0.6,
+        curve_bulge=0.15,
+        edge_removal=0.25,
+        open_fraction=0.25,
+        frontage=(8.0, 14.0),
+        depth=(7.0, 12.0),
+        height=(3.0, 8.0),
+        setback=(2.0, 12.0),
+        gap=(8.0, 40.0),
+        sidewalk=1.0,
+        gable_prob=0.9,
+        relief_prob=0.05,
+        wing_prob=0.3,
+        street_tree_spacing=11.0,
+        street_tree_prob=0.6,
+        pole_spacing=45.0,
+        parked_car_prob=0.3,
+        curb_parking=False,
+        hedge_prob=0.5,
+        fence_prob=0.3,
+        wall_prob=0.1,
+        park_tree_density=0.02,
+        terrain_amplitude=2.5,
+        ground=Material.GROUND,
         clutter_spacing=18.0,
-        garden_bushes=1.0,
+        garden_bushes=3.0,
+        hills=1.5,
+        garage_prob=0.4,
+        traffic=0.4,
+        shrubs=0.6,
+        infill=1.5,
     ),
 }
+PRESETS["rural"] = PRESETS["village"]
+
+# Kinds of objects that change between visits (`Slots.kind`).
+SLOT_CAR, SLOT_ITEM, SLOT_GATE, SLOT_DOOR = 0, 1, 2, 3
+
+
+@dataclass
+class Slots:
+    """Places of objects that change between visits (parked cars, movable items, gates, garage doors).
+
+    Each slot is drawn in a state per visit (`sim.dynamic`): present or not, moved along its yaw axis by up to
+    `slide` metres, open or shut. Boxes: base = centre of the bottom face, size = length, width, height.
+    """
+
+    kind: np.ndarray
+    base: np.ndarray
+    size: np.ndarray
+    yaw: np.ndarray
+    refl: np.ndarray
+    presence: np.ndarray
+    slide: np.ndarray
+    material: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.kind)
 
 
 @dataclass
@@ -248,6 +396,11 @@ class World:
     roads: RoadGraph
     terrain: Terrain
     counts: dict[str, int] = field(default_factory=dict)
+    slots: Slots | None = None
+    """Objects that change between visits (not in the static mesh)."""
+    crowns: tuple[int, int, np.ndarray] | None = None
+    """(first face, faces per crown, (K, 2) crown centres) of the tree crowns and bushes, whose density varies
+    between visits."""
     _raycaster: Any = field(default=None, repr=False, compare=False)
 
     @property
@@ -390,7 +543,7 @@ def _rect_corners(centre: np.ndarray, length: float, width: float, yaw: float) -
 
 
 def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) -> World:
-    """A town of about size x size metres of the given preset ("urban", "suburban", "campus")."""
+    """A town of about size x size metres of the given preset (see `PRESETS`)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: choose one of {', '.join(PRESETS)}")
     if not np.isfinite(size) or size < 100.0 or size > 5000.0:
@@ -398,14 +551,14 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
     p = PRESETS[preset]
     rng = np.random.default_rng([int(seed), 0x5EED])
     roads = _make_roads(p, rng, size)
-    wavelengths = rng.uniform(180.0, 420.0, 3)
-    angles = rng.uniform(0, 2 * np.pi, 3)
+    # Long hills and shorter undulations: the ground is never one plane, streets rise and fall.
+    wavelengths = np.concatenate([rng.uniform(180.0, 420.0, 3), rng.uniform(60.0, 140.0, 3)])
+    angles = rng.uniform(0, 2 * np.pi, 6)
     k = (2 * np.pi / wavelengths)[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    terrain = Terrain(
-        amplitudes=p.terrain_amplitude * rng.uniform(0.5, 1.0, 3) / 1.5,
-        wavevectors=k,
-        phases=rng.uniform(0, 2 * np.pi, 3),
+    amps = np.concatenate(
+        [p.terrain_amplitude * rng.uniform(0.5, 1.0, 3) / 1.5, p.hills * rng.uniform(0.4, 1.0, 3) / 1.5]
     )
+    terrain = Terrain(amplitudes=amps, wavevectors=k, phases=rng.uniform(0, 2 * np.pi, 6))
     mb = MeshBuilder()
     counts: dict[str, int] = {}
 
@@ -437,10 +590,11 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
     d_road, idx = road_tree.query(np.stack([gx.ravel(), gy.ravel()], 1), k=1)
     excess = (d_road - sample_hw[idx]).reshape(gx.shape)
     gz = gz + np.where(excess > 0.0, 0.14, 0.0)  # sidewalks and verges sit at curb height
-    # Road camber (the crown drains to the curbs) and surface roughness fixed in the world: a perfectly smooth
-    # plane is not what real ground looks like, and it lets scan matching drift in height.
+    # Road camber (the crown drains to the curbs; level with the terrain halfway to the curb, where cars drive)
+    # and surface roughness fixed in the world: a perfectly smooth plane is not what real ground looks like, and
+    # it lets scan matching drift in height.
     hw_grid = sample_hw[idx].reshape(gx.shape)
-    gz = gz + np.where(excess < 0.0, 0.015 * (hw_grid + excess), 0.0)
+    gz = gz + np.where(excess < 0.0, -0.015 * (excess + 0.5 * hw_grid), 0.0)
     gz = gz + rng.normal(0.0, p.ground_roughness, gz.shape)
     ex = 0.25 * (excess[:-1, :-1] + excess[1:, :-1] + excess[:-1, 1:] + excess[1:, 1:])
     mat = np.where(ex < 0.0, int(Material.ROAD), np.where(ex < p.sidewalk, int(Material.SIDEWALK), int(p.ground)))
@@ -462,6 +616,35 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
     hedges: dict[str, list] = {k: [] for k in ("b", "s", "y")}
     clutter: dict[str, list] = {k: [] for k in ("b", "s", "y", "r")}
     fences: dict[str, list] = {k: [] for k in ("b", "s", "y", "m")}
+    slot: dict[str, list] = {k: [] for k in ("k", "b", "s", "y", "r", "p", "l", "m")}
+
+    def front_line(dst: dict, c: np.ndarray, tg: np.ndarray, yaw: float, dims: list, z: float, mat) -> None:
+        """A hedge, fence or wall along a plot front; long ones get a 3 m gate in the middle (open or shut)."""
+        length = dims[0]
+        parts = [(c, length)]
+        if length > 9.0 and rng.random() < 0.6:
+            half_len = (length - 3.0) / 2.0
+            parts = [(c + tg * sgn * (1.5 + half_len / 2), half_len) for sgn in (-1.0, 1.0)]
+            add_slot(
+                SLOT_GATE,
+                [c[0], c[1], z + 0.1],
+                [3.0, 0.06, min(dims[2], 1.6)],
+                yaw,
+                rng.uniform(0.2, 0.6),
+                0.6,
+                0.0,
+                int(Material.FENCE if mat == int(Material.FENCE) else Material.WALL),
+            )
+        for q, part_len in parts:
+            dst["b"].append([q[0], q[1], z])
+            dst["s"].append([part_len, dims[1], dims[2]])
+            dst["y"].append(yaw)
+            if mat is not None:
+                dst["m"].append(mat)
+
+    def add_slot(kind: int, b, sz, yaw: float, refl: float, presence: float, slide: float, mat: int) -> None:
+        for key, v in zip("kbsyrplm", (kind, b, sz, yaw, refl, presence, slide, mat), strict=True):
+            slot[key].append(v)
 
     def ground_z(pt: np.ndarray) -> float:
         return float(terrain.height(pt[0], pt[1]))
@@ -491,9 +674,35 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                 curbs_b.append([c[0], c[1], ground_z(c) - 0.1])
                 curbs_s.append([4.0, 0.25, 0.26])
                 curbs_y.append(np.arctan2(tg[1], tg[0]))
+            # Highways: a guard rail along the edge, and on some sides a noise wall of identical panels.
+            noise_wall = rng.random() < p.noise_wall_prob
+            if p.guard_rail or noise_wall:
+                for s0 in np.arange(hw + 2.0, total - hw - 2.0, 4.0):
+                    pt, tg = at(s0 + 2.0)
+                    nrm = np.array([-tg[1], tg[0]]) * side
+                    yaw0 = float(np.arctan2(tg[1], tg[0]))
+                    if p.guard_rail:
+                        c = pt + nrm * (hw + 0.6)
+                        fences["b"] += [[c[0], c[1], ground_z(c) + 0.45]]
+                        fences["s"] += [[4.0, 0.08, 0.32]]
+                        fences["y"] += [yaw0]
+                        fences["m"] += [int(Material.POLE)]
+                        poles["b"].append([c[0] + nrm[0] * 0.08, c[1] + nrm[1] * 0.08, ground_z(c) - 0.1])
+                        poles["s"].append([0.1, 0.1, 0.8])
+                        poles["y"].append(yaw0)
+                    if noise_wall:
+                        c = pt + nrm * (hw + p.sidewalk + 1.5)
+                        if occ.claim(c, 4.0, 0.5, yaw0):
+                            fences["b"] += [[c[0], c[1], ground_z(c) - 0.3]]
+                            fences["s"] += [[3.9, 0.15, 4.0]]
+                            fences["y"] += [yaw0]
+                            fences["m"] += [int(Material.WALL)]
+                            poles["b"].append([c[0] + tg[0] * 1.98, c[1] + tg[1] * 1.98, ground_z(c) - 0.3])
+                            poles["s"].append([0.2, 0.3, 4.2])
+                            poles["y"].append(yaw0)
             # buildings
             s = hw + 6.0 + rng.uniform(0.0, 4.0)
-            while s < total - hw - 6.0:
+            while s < total - hw - 6.0 and not noise_wall:
                 w, d, h = _u(rng, p.frontage), _u(rng, p.depth), _u(rng, p.height)
                 sb = _u(rng, p.setback)
                 if s + w > total - hw - 4.0:
@@ -552,9 +761,45 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                         cc = pt + nrm * (hw + p.sidewalk + min(sb, 5.0) / 2 + 0.3) + tg * rng.uniform(-w / 3, w / 3)
                         if occ.claim(cc, 2.0, 4.6, yaw):
                             cars["b"].append([cc[0], cc[1], ground_z(cc)])
-                            cars["s"].append([1.9, 4.5, 1.5])
-                            cars["y"].append(yaw + np.pi / 2)
-                            cars["r"].append(rng.uniform(0.1, 0.8))
+                            add_slot(
+                                SLOT_CAR,
+                                [cc[0], cc[1], ground_z(cc)],
+                                [4.5, 1.9, 1.5],
+                                yaw + np.pi / 2,
+                                rng.uniform(0.1, 0.8),
+                                0.75,
+                                0.5,
+                                int(Material.CAR),
+                            )
+                    # A garage beside the house, open to the street; its door is open or shut per visit.
+                    if rng.random() < p.garage_prob and sb > 3.0:
+                        gw, gd, gh = 3.2, 6.0, 2.6
+                        gc = centre + tg * (w / 2 + gw / 2 + 0.3)
+                        if road_clear(_rect_corners(gc, gw, gd, yaw), 1.0) and occ.claim(gc, gw + 0.4, gd, yaw):
+                            gz = ground_z(gc) - 0.2
+                            back = gc + nrm * (gd / 2 - 0.1)
+                            relief["b"] += [[back[0], back[1], gz]]
+                            relief["s"] += [[gw, 0.2, gh]]
+                            relief["y"] += [yaw]
+                            for sgn in (-1.0, 1.0):
+                                sc = gc + tg * sgn * (gw / 2 - 0.1)
+                                relief["b"].append([sc[0], sc[1], gz])
+                                relief["s"].append([0.2, gd, gh])
+                                relief["y"].append(yaw)
+                            relief["b"].append([gc[0], gc[1], gz + gh])
+                            relief["s"].append([gw, gd, 0.2])
+                            relief["y"].append(yaw)
+                            door = gc - nrm * (gd / 2 - 0.15)
+                            add_slot(
+                                SLOT_DOOR,
+                                [door[0], door[1], gz],
+                                [gw - 0.4, 0.08, gh - 0.1],
+                                yaw,
+                                rng.uniform(0.3, 0.8),
+                                0.5,
+                                0.0,
+                                int(Material.WALL),
+                            )
                     for _ in range(int(rng.poisson(p.garden_bushes)) if sb > 2.5 else 0):
                         br = rng.uniform(0.5, 1.4)
                         bc = pt + nrm * (hw + p.sidewalk + rng.uniform(1.0, sb - 0.5)) + tg * rng.uniform(-w / 2, w / 2)
@@ -567,20 +812,17 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                         hc = pt + nrm * (hw + p.sidewalk + 0.6)
                         kind = hedges if r_front < p.hedge_prob else fences
                         if occ.claim(hc, w * 0.8, 0.8, yaw):
-                            kind["b"].append([hc[0], hc[1], ground_z(hc) - 0.2])
                             if kind is hedges:
-                                kind["s"].append([w * 0.8, rng.uniform(0.6, 1.2), rng.uniform(0.9, 1.9)])
+                                dims = [w * 0.8, rng.uniform(0.6, 1.2), rng.uniform(0.9, 1.9)]
+                                front_line(hedges, hc, tg, yaw, dims, ground_z(hc) - 0.2, None)
                             else:
-                                kind["s"].append([w * 0.8, 0.08, rng.uniform(1.0, 1.9)])
-                                kind["m"].append(int(Material.FENCE))
-                            kind["y"].append(yaw)
+                                dims = [w * 0.8, 0.08, rng.uniform(1.0, 1.9)]
+                                front_line(fences, hc, tg, yaw, dims, ground_z(hc) - 0.2, int(Material.FENCE))
                     elif rng.random() < p.wall_prob:
                         hc = pt + nrm * (hw + p.sidewalk + 0.4)
                         if occ.claim(hc, w, 0.4, yaw):
-                            fences["b"].append([hc[0], hc[1], ground_z(hc) - 0.3])
-                            fences["s"].append([w, 0.35, rng.uniform(1.0, 2.5)])
-                            fences["y"].append(yaw)
-                            fences["m"].append(int(Material.WALL))
+                            dims = [w, 0.35, rng.uniform(0.6, 2.5)]
+                            front_line(fences, hc, tg, yaw, dims, ground_z(hc) - 0.3, int(Material.WALL))
                 s += w + _u(rng, p.gap)
             # Street trees and poles on the sidewalk, parked cars on the curb lane.
             s_tree = hw + 5.0 + rng.uniform(0, p.street_tree_spacing)
@@ -602,15 +844,43 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
                 pt, tg = at(s_cl)
                 nrm = np.array([-tg[1], tg[0]]) * side
                 c = pt + nrm * (hw + rng.uniform(0.5, max(p.sidewalk - 0.4, 0.6)))
-                dims = rng.choice(np.array([[0.6, 0.6, 1.1], [0.25, 0.25, 0.9], [1.8, 0.6, 0.5], [1.2, 1.0, 1.4]]))
-                dims = dims * rng.uniform(0.8, 1.2, 3)
+                kind = int(rng.integers(len(_CLUTTER)))
+                dims = _CLUTTER[kind] * rng.uniform(0.8, 1.2, 3)
                 yaw = float(np.arctan2(tg[1], tg[0]))
                 if road_clear(c[None], 0.3) and occ.claim(c, dims[0], dims[1], yaw):
-                    clutter["b"].append([c[0], c[1], ground_z(c) - 0.1])
-                    clutter["s"].append(dims + np.array([0.0, 0.0, 0.1]))
-                    clutter["y"].append(yaw)
-                    clutter["r"].append(rng.uniform(0.15, 0.7))
+                    base = [c[0], c[1], ground_z(c) - 0.1]
+                    if kind in _MOVABLE:
+                        add_slot(
+                            SLOT_ITEM,
+                            base,
+                            dims + np.array([0.0, 0.0, 0.1]),
+                            yaw + rng.uniform(-0.3, 0.3),
+                            rng.uniform(0.15, 0.7),
+                            p.item_prob,
+                            0.6,
+                            int(Material.WALL),
+                        )
+                    else:
+                        clutter["b"].append(base)
+                        clutter["s"].append(dims + np.array([0.0, 0.0, 0.1]))
+                        clutter["y"].append(yaw)
+                        clutter["r"].append(rng.uniform(0.15, 0.7))
                 s_cl += rng.exponential(p.clutter_spacing) + 1.0
+            # Construction barriers at the road edge: there on some visits only.
+            for _ in range(int(rng.poisson(total / 150.0))):
+                pt, tg = at(rng.uniform(hw + 5.0, max(total - hw - 5.0, hw + 5.1)))
+                nrm = np.array([-tg[1], tg[0]]) * side
+                c = pt + nrm * (hw - 0.4)
+                add_slot(
+                    SLOT_ITEM,
+                    [c[0], c[1], ground_z(c)],
+                    [rng.uniform(2.0, 6.0), 0.4, 1.0],
+                    float(np.arctan2(tg[1], tg[0])),
+                    0.85,
+                    0.25 * p.item_prob,
+                    1.0,
+                    int(Material.SIGN),
+                )
             s_pole = hw + 3.0 + rng.uniform(0, p.pole_spacing)
             while s_pole < total - hw - 3.0:
                 pt, tg = at(s_pole)
@@ -639,15 +909,46 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
             if p.curb_parking:
                 s_car = hw + 8.0 + rng.uniform(0, 6.0)
                 while s_car < total - hw - 8.0:
-                    if rng.random() < p.parked_car_prob:
-                        pt, tg = at(s_car)
-                        nrm = np.array([-tg[1], tg[0]]) * side
-                        c = pt + nrm * (hw - 1.25)
-                        cars["b"].append([c[0], c[1], ground_z(c)])
-                        cars["s"].append([rng.uniform(3.9, 5.0), rng.uniform(1.7, 1.95), rng.uniform(1.4, 1.8)])
-                        cars["y"].append(float(np.arctan2(tg[1], tg[0])))
-                        cars["r"].append(rng.uniform(0.1, 0.8))
-                    s_car += rng.uniform(5.5, 12.0)
+                    pt, tg = at(s_car)
+                    nrm = np.array([-tg[1], tg[0]]) * side
+                    c = pt + nrm * (hw - 1.25)
+                    cars["b"].append([c[0], c[1], ground_z(c)])
+                    add_slot(
+                        SLOT_CAR,
+                        [c[0], c[1], ground_z(c)],
+                        [rng.uniform(3.9, 5.0), rng.uniform(1.7, 1.95), rng.uniform(1.4, 1.8)],
+                        float(np.arctan2(tg[1], tg[0])),
+                        rng.uniform(0.1, 0.8),
+                        p.parked_car_prob,
+                        0.6,
+                        int(Material.CAR),
+                    )
+                    s_car += rng.uniform(5.5, 7.5)
+
+    # Buildings behind the street fronts, inside the blocks.
+    n_inf = int(p.infill * (2 * half) ** 2 / 1e4)
+    for c, w, d, h, yaw in zip(
+        rng.uniform(-half, half, (n_inf, 2)),
+        _u(rng, p.frontage, n_inf),
+        _u(rng, p.depth, n_inf),
+        _u(rng, p.height, n_inf),
+        rng.uniform(0, np.pi, n_inf),
+        strict=True,
+    ):
+        corners = _rect_corners(c, w, d, yaw)
+        if in_open(c) or not road_clear(corners, p.sidewalk + 6.0) or not occ.claim(c, w + 2.0, d + 2.0, yaw):
+            continue
+        z0 = min(ground_z(q) for q in corners) - 0.5
+        height = h * rng.uniform(0.8, 1.2) + max(ground_z(q) for q in corners) - z0
+        bld["b"].append([c[0], c[1], z0])
+        bld["s"].append([w, d, height])
+        bld["y"].append(yaw)
+        bld["r"].append(rng.uniform(0.2, 0.6))
+        if rng.random() < p.gable_prob:
+            roofs["b"].append([c[0], c[1], z0 + height])
+            roofs["s"].append([w + 0.6, d + 0.6, rng.uniform(1.5, 4.0)])
+            roofs["y"].append(yaw)
+            roofs["r"].append(rng.uniform(0.15, 0.45))
 
     # Trees and bushes in open areas and back yards, where the ground is still free.
     n_park = int(p.park_tree_density * (2 * half) ** 2)
@@ -670,6 +971,15 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
             crowns["c"].append([c[0], c[1], gz0 + th + cr * 0.8])
             crowns["r"].append([cr, cr * s1, cr * s2])
 
+    # Shrubs and tufts on free ground: low, porous clutter that breaks up the ground plane.
+    n_shrub = int(p.shrubs * (2 * half) ** 2 / 100.0)
+    shrub_c, shrub_r = [], []
+    for c, sr in zip(rng.uniform(-half, half, (n_shrub, 2)), rng.uniform(0.3, 0.9, n_shrub), strict=True):
+        if road_clear(c[None], 0.8 + sr) and occ.claim(c, 2 * sr, 2 * sr, 0.0):
+            shrub_c.append([c[0], c[1], ground_z(c) + 0.3 * sr])
+            shrub_r.append([sr, sr * rng.uniform(0.7, 1.3), sr * rng.uniform(0.5, 0.9)])
+    counts["shrubs"] = len(shrub_c)
+
     def arr(v: list, width: int | None = None) -> np.ndarray:
         return np.asarray(v, np.float64).reshape(-1, width) if width else np.asarray(v, np.float64)
 
@@ -678,27 +988,17 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
     mb.add_prisms(arr(roofs["b"], 3), arr(roofs["s"], 3), arr(roofs["y"]), Material.ROOF, arr(roofs["r"]))
     mb.add_boxes(arr(relief["b"], 3), arr(relief["s"], 3), arr(relief["y"]), Material.FACADE, 0.35)
     mb.add_boxes(arr(trunks["b"], 3), arr(trunks["s"], 3), np.zeros(len(trunks["b"])), Material.TRUNK, 0.3)
+    crown_first = mb.n_faces
     mb.add_blobs(arr(crowns["c"], 3), arr(crowns["r"], 3), rng, Material.FOLIAGE, 0.45)
     mb.add_boxes(arr(poles["b"], 3), arr(poles["s"], 3), arr(poles["y"]), Material.POLE, 0.5)
     mb.add_boxes(arr(signs["b"], 3), arr(signs["s"], 3), arr(signs["y"]), Material.SIGN, 0.95)
     mb.add_boxes(arr(clutter["b"], 3), arr(clutter["s"], 3), arr(clutter["y"]), Material.WALL, arr(clutter["r"]))
     mb.add_boxes(arr(hedges["b"], 3), arr(hedges["s"], 3), arr(hedges["y"]), Material.HEDGE, 0.4)
+    mb.add_blobs(arr(shrub_c, 3), arr(shrub_r, 3), rng, Material.HEDGE, 0.4)
     fm = np.asarray(fences["m"], np.int64)
-    for m in (Material.FENCE, Material.WALL):
+    for m in (Material.FENCE, Material.WALL, Material.POLE):
         sel = fm == int(m)
         mb.add_boxes(arr(fences["b"], 3)[sel], arr(fences["s"], 3)[sel], arr(fences["y"])[sel], m, 0.35)
-    # Cars: a body and a cabin on top.
-    cb, cs, cy = arr(cars["b"], 3), arr(cars["s"], 3), arr(cars["y"])
-    if len(cb):
-        body = cs.copy()
-        body[:, 2] *= 0.55
-        body_b = cb.copy()
-        body_b[:, 2] += 0.25
-        mb.add_boxes(body_b, body, cy, Material.CAR, arr(cars["r"]))
-        cabin = cs * np.array([0.55, 0.95, 0.45])
-        cabin_b = body_b.copy()
-        cabin_b[:, 2] += body[:, 2]
-        mb.add_boxes(cabin_b, cabin, cy, Material.CAR, arr(cars["r"]) * 0.5)
     counts.update(
         buildings=len(bld["b"]),
         trees=len(trunks["b"]),
@@ -709,6 +1009,17 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
         street_objects=len(clutter["b"]),
         fences_walls=len(fences["b"]),
     )
+    slots = Slots(
+        kind=np.asarray(slot["k"], np.int64),
+        base=arr(slot["b"], 3),
+        size=arr(slot["s"], 3),
+        yaw=arr(slot["y"]),
+        refl=arr(slot["r"]),
+        presence=arr(slot["p"]),
+        slide=arr(slot["l"]),
+        material=np.asarray(slot["m"], np.int64),
+    )
+    counts.update(changing_objects=len(slots), gates_doors=int(np.sum(slots.kind >= SLOT_GATE)))
     verts, faces, material, reflectivity = mb.build()
     return World(
         preset=preset,
@@ -721,4 +1032,6 @@ def generate_world(preset: str = "urban", seed: int = 0, size: float = 400.0) ->
         roads=roads,
         terrain=terrain,
         counts=counts,
+        slots=slots,
+        crowns=(crown_first, len(_BLOB_F_COUNT), arr(crowns["c"], 3)[:, :2].copy()),
     )
