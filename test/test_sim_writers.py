@@ -9,9 +9,9 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from spherevlad_ros.cli import main as cli_main
-from spherevlad_ros.datasets import KittiDataset
-from spherevlad_ros.pointcloud import read_cloud
-from spherevlad_ros.scan_io import read_kitti_bin
+from spherevlad_ros.io.datasets import KittiDataset
+from spherevlad_ros.io.pointcloud import read_cloud
+from spherevlad_ros.io.scan_io import read_kitti_bin
 from spherevlad_ros.sim import simulate_drive, write_kitti, write_rosbag
 
 KW = {"seed": 4, "length": 15.0, "revisit": "none", "scan_spacing": 1.0, "world_size": 200.0}

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..pointcloud import make_cloud_structured, sec_to_stamp
-from ..scan_io import write_kitti_bin
+from ..io.pointcloud import make_cloud_structured, sec_to_stamp
+from ..io.scan_io import write_kitti_bin
 from .simulation import SimDrive, SimFrame
 
 STORAGES = ("mcap", "sqlite3")
