@@ -1,18 +1,24 @@
-"""Latency and peak memory of the spherical encoder (SphereVLAD++'s four conv blocks at b = 32) on CPU.
+"""Latency, roofline figures and peak memory of the spherical encoder (SphereVLAD++'s conv blocks at b = 32) on CPU.
 
-Prints, for 1 and 2 threads: per-layer and whole-encoder latency at batch 1 and 22, forward (eval, no_grad) and
-forward + backward (train mode), as median and minimum over repeats (min is the best estimate of uncontended time
-on a shared machine), and the peak resident-memory increase of each whole-encoder run (measured in a fresh process).
-Run: .venv/bin/python bench/sphere.py [--repeats N] [--threads 1 2] [--batches 1 22]
+Prints, per thread count and batch: per-layer and whole-encoder latency, forward (eval, no_grad) and forward +
+backward (train mode), as median and minimum over repeats (min is the best estimate of uncontended time on a
+shared machine); per layer the forward's GEMM FLOPs (torch.profiler), the achieved GFLOP/s and the share of its
+time spent outside GEMMs; the invariant network's encoder (8 rolled copies, see model/network.py) and both
+networks end to end at batch 1; and the peak resident-memory increase of each whole-encoder run (fresh process).
+With --baseline REV the same encoder figures of spherevlad_ros/sphere at git revision REV are measured in the same
+run, with the ratios.
+Run: .venv/bin/python bench/sphere.py [--repeats N] [--threads 1 2] [--batches 1 8 22] [--baseline REV]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -21,11 +27,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import torch
 from torch import nn
+from torch.profiler import ProfilerActivity, profile
 
+from spherevlad_ros.model import build_model
 from spherevlad_ros.sphere import inference_blocks, official_conv_blocks
 
 BANDWIDTH = 32
 CPU_TIME = False
+GEMMS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm", "aten::matmul")
 
 
 def _time(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
@@ -71,6 +80,38 @@ def _forward_backward(module: nn.Module, x: torch.Tensor) -> Callable[[], object
     return run
 
 
+def _roofline(module: nn.Module, x: torch.Tensor) -> tuple[float, float]:
+    """(GEMM GFLOP of one forward, share of its profiled self time outside GEMMs)."""
+    with torch.no_grad():
+        module(x)
+        with profile(activities=[ProfilerActivity.CPU], with_flops=True) as prof:
+            module(x)
+    events = prof.key_averages()
+    flops = sum(e.flops for e in events if e.key in GEMMS)
+    total = sum(e.self_cpu_time_total for e in events)
+    gemm = sum(e.self_cpu_time_total for e in events if e.key in GEMMS)
+    return flops / 1e9, 1.0 - gemm / total if total else float("nan")
+
+
+def _baseline_blocks(rev: str) -> Callable[[int], nn.ModuleList]:
+    """official_conv_blocks of spherevlad_ros/sphere at git revision `rev` (imported from a temporary copy)."""
+    root = Path(__file__).resolve().parent.parent
+    files = subprocess.run(
+        ["git", "-C", str(root), "ls-tree", "--name-only", rev, "spherevlad_ros/sphere/"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    tmp = Path(tempfile.mkdtemp(prefix="sphere-baseline-"))
+    package = tmp / "sphere_baseline"
+    package.mkdir()
+    for name in files:
+        text = subprocess.run(["git", "-C", str(root), "show", f"{rev}:{name}"], capture_output=True, text=True)
+        (package / Path(name).name).write_text(text.stdout)
+    sys.path.insert(0, str(tmp))
+    return importlib.import_module("sphere_baseline").official_conv_blocks
+
+
 def _peak_memory(threads: int, batch: int, backward: bool) -> float:
     """Peak RSS increase (MiB) of one whole-encoder pass, in a fresh process, from Linux's resettable VmHWM."""
     code = f"""
@@ -102,15 +143,28 @@ print(status("VmHWM") - before)
         return float("nan")  # not Linux, or /proc not writable
 
 
+class _Grid(nn.Module):
+    """The encoder part of a network (its encode_grid), as a module for timing."""
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net.encode_grid(x)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--batches", type=int, nargs="+", default=[1, 22])
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 8, 22])
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
     parser.add_argument("--cpu-time", action="store_true", help="time with the thread's CPU clock (1 thread only)")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
+    parser.add_argument("--baseline", help="git revision whose sphere package is timed alongside (e.g. HEAD~3)")
     args = parser.parse_args()
+    baseline = _baseline_blocks(args.baseline) if args.baseline else None
     global CPU_TIME
     CPU_TIME = args.cpu_time
     if CPU_TIME and args.threads != [1]:
@@ -133,10 +187,13 @@ def main() -> None:
             xs = _inputs(encoder.eval(), batch)
             whole = nn.Sequential(*encoder)
             rows = []
+            roof = []
             for i, (block, x) in enumerate(zip(encoder, xs, strict=True)):
                 conv = block[0]
                 block.eval()
                 fwd = _time(_forward(conv, x), repeats)
+                gflop, other = _roofline(conv, x)
+                roof.append((f"conv{i + 1}", gflop, gflop / fwd[1] * 1e3, other))
                 block.train()
                 bwd = _time(_forward_backward(conv, x), repeats)
                 rows.append((f"conv{i + 1} {type(conv).__name__} b {conv.b_in}->{conv.b_out}", fwd, bwd))
@@ -147,6 +204,25 @@ def main() -> None:
             rows.append(("encoder (4 blocks + BN + ReLU)", fwd, bwd))
             fast = nn.Sequential(*inference_blocks(encoder.eval()))
             rows.append(("encoder, inference_blocks (BN folded)", _time(_forward(fast, xs[0]), repeats), (0.0, 0.0)))
+            if baseline is not None:
+                old = nn.Sequential(*baseline(BANDWIDTH))
+                old.load_state_dict(whole.state_dict())
+                old_fwd = _time(_forward(old.eval(), xs[0]), repeats)
+                old_bwd = _time(_forward_backward(old.train(), xs[0]), repeats)
+                rows.append((f"encoder at {args.baseline}", old_fwd, old_bwd))
+                print(
+                    f"\nthreads={threads} batch={batch}: encoder {old_fwd[1] / fwd[1]:.2f}x faster forward, "
+                    f"{old_bwd[1] / bwd[1]:.2f}x forward+backward than at {args.baseline} (min times, same run)"
+                )
+            if batch <= 8:
+                x0 = xs[0][:1]
+                for variant in ("official", "invariant"):
+                    net = build_model("spherevlad++", BANDWIDTH, variant=variant).eval()
+                    if variant == "invariant":
+                        rows.append(("invariant encoder (8 rolled copies)", _time(
+                            _forward(_Grid(net), x0), repeats), (0.0, 0.0)))  # fmt: skip
+                    rows.append((f"SphereVLAD++ {variant}, batch 1, descriptor", _time(
+                        _forward(net, x0), repeats), (0.0, 0.0)))  # fmt: skip
             mem_f = mem_b = float("nan")
             if not args.no_memory:
                 mem_f = _peak_memory(threads, batch, backward=False)
@@ -167,6 +243,11 @@ def main() -> None:
                         "fwd_bwd_min_ms": bmin,
                     }
                 )
+            print(f"  {'layer (forward)':38s} {'GEMM GFLOP':>10s} {'GFLOP/s':>8s} {'time outside GEMMs':>19s}")
+            for name, gflop, rate, other in roof:
+                print(f"  {name:38s} {gflop:10.4f} {rate:8.1f} {other:18.0%}")
+                results.append({"threads": threads, "batch": batch, "layer": name, "gflop": gflop, "gflops": rate,
+                                "outside_gemm": other})  # fmt: skip
             print(f"  peak memory increase: forward {mem_f:.1f} MiB, forward+backward {mem_b:.1f} MiB")
             results.append({"threads": threads, "batch": batch, "peak_mib_fwd": mem_f, "peak_mib_fwd_bwd": mem_b})
     if args.json:

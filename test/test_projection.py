@@ -178,3 +178,18 @@ def test_matches_official_numpy_formula_on_random_clouds():
         ours = project_numpy(points)
         differing += int(np.count_nonzero(np.abs(ours - official_numpy_projection(points)) > 1e-6))
     assert differing <= 5  # float rounding at pixel borders only
+
+
+def test_voxel_snaps_points_to_voxel_centres():
+    rng = np.random.default_rng(3)
+    centres = (np.floor(rng.uniform(-30, 30, (2000, 3)) / 0.4) + 0.5) * 0.4
+    jitter = rng.uniform(-0.19, 0.19, (2000, 3))
+    cfg = ProjectionConfig(voxel=0.4)
+    snapped = project_numpy((centres + jitter).astype(np.float32), cfg)
+    np.testing.assert_allclose(snapped, project_numpy(centres.astype(np.float32), cfg), atol=1e-6)
+    # a denser copy of the same surfaces (several points per voxel) projects to the same panorama
+    dense = np.concatenate([centres + rng.uniform(-0.19, 0.19, (2000, 3)) for _ in range(4)]).astype(np.float32)
+    np.testing.assert_allclose(project_numpy(dense, cfg), snapped, atol=1e-6)
+    assert not np.allclose(project_numpy((centres + jitter).astype(np.float32)), snapped)
+    with pytest.raises(ValueError, match="voxel"):
+        ProjectionConfig(voxel=-1.0)

@@ -371,3 +371,71 @@ def test_recipe_finetune_stage_starts_from_the_main_stage(tmp_path) -> None:
     assert record2["steps"] == 3
     for k, v in net.state_dict().items():
         assert torch.equal(v, net2.state_dict()[k]), k
+
+
+def test_lazy_tuples_augment_only_the_forwarded_members() -> None:
+    ds = _toy_dataset()
+    calls = []
+
+    def counting(pano, rng, points=None):
+        calls.append(1)
+        return pano  # deterministic, so the lazy run must equal the eager one
+
+    ds.augmenter, ds.lazy = counting, True
+    item = ds[0]
+    assert "panoramas" not in item and item["seeds"].shape == (23,)
+    assert torch.equal(ds.member(3, 7), ds.member(3, 7))
+    calls.clear()
+    cfg = TrainConfig(lr=1e-2, batch_tuples=4, epochs=2, mining="cached", checkpoint_every=0)
+    histories = []
+    for lazy in (True, False):
+        torch.manual_seed(0)
+        ds.lazy = lazy
+        trainer = Trainer(TinyNet(), ds, cfg)
+        histories.append([h["loss"] for h in trainer.train()])
+        if lazy:
+            assert len(calls) == 5 * trainer.tuples_seen  # only the 5 forwarded members of each tuple
+    assert histories[0] == pytest.approx(histories[1], abs=1e-6)
+    with pytest.raises(ValueError, match="lazy"):
+        Trainer(TinyNet(), ds, TrainConfig(mining="exact")).loss_of(
+            None, item["indices"][None], seeds=item["seeds"][None]
+        )
+
+
+def test_density_augmentation_draws_a_voxel_and_a_share_of_points() -> None:
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-20, 20, (4000, 3)).astype(np.float32)
+    cfg = AugmentConfig(reproject_probability=1.0, revoxel_choices=(0.0, 2.0), keep_fraction=0.3,
+                        projection=ProjectionConfig(bandwidth=8))  # fmt: skip
+    aug = Augmenter(cfg)
+    panos = [aug(torch.zeros(16, 16), np.random.default_rng(s), lambda: points) for s in range(6)]
+    assert all(p.shape == (16, 16) for p in panos)
+    assert len({p.numpy().tobytes() for p in panos}) == 6
+    for bad in ({"revoxel_choices": (-1.0,)}, {"keep_fraction": 0.0}):
+        with pytest.raises(ValueError):
+            AugmentConfig(**bad)
+
+
+def test_recipe_stages_switch_the_network_variant(tmp_path) -> None:
+    from spherevlad_ros.training.recipe import DEFAULT_RECIPE, TrainingData, merge
+    from spherevlad_ros.training.run import train_model, variant_of
+
+    pos, groups = _two_loops(30)
+    rng = np.random.default_rng(0)
+    points = [rng.uniform(-20, 20, (500, 3)).astype(np.float32) for _ in pos]
+    pano = torch.from_numpy(np.stack([project_numpy(p, ProjectionConfig(bandwidth=8)) for p in points]))
+    data = TrainingData(pano, pos, np.zeros(len(pos)), groups, np.arange(len(pos)) * 3.0,
+                        [p.astype(np.float16) for p in points])  # fmt: skip
+    recipe = merge(DEFAULT_RECIPE, {
+        "projection": {"bandwidth": 8},
+        "train": {"lr": 1e-3, "batch_tuples": 2, "max_steps": 1, "mining": "cached", "checkpoint_every": 0},
+        "augment": {"reproject_probability": 0.0},
+        "finetune": {"spherevlad": [{"train": {"max_steps": 2}},
+                                    {"variant": "invariant", "train": {"max_steps": 3}}]},
+        "output": {"checkpoint_dir": str(tmp_path)},
+    })  # fmt: skip
+    assert variant_of(recipe, "spherevlad") == "invariant" and variant_of(recipe, "spherevlad++") == "official"
+    net, record = train_model("spherevlad", recipe, data)
+    assert net.invariant and record["variant"] == "invariant" and record["steps"] == 3
+    assert [s["steps"] for s in record["stages"]] == [1, 2]
+    assert (tmp_path / "spherevlad-finetune2" / "last.pt").exists()

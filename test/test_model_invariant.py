@@ -1,0 +1,92 @@
+"""The invariant SphereVLAD(++) variant: exact invariance to every column roll, official weights, model files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from spherevlad_ros.model import build_model, export_model, load_model
+from spherevlad_ros.model.projection import ProjectionConfig, project_numpy
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+
+
+def _trained_like(name: str, variant: str, bandwidth: int = 16) -> torch.nn.Module:
+    """A network with random weights, attention switched on and non-trivial BatchNorm statistics."""
+    torch.manual_seed(0)
+    net = build_model(name, bandwidth, variant=variant)
+    with torch.no_grad():
+        net.train()(torch.rand(4, 1, 2 * bandwidth, 2 * bandwidth) * 2 - 1)
+        if net.use_attention:
+            net.attention.gamma.fill_(0.7)
+    return net.eval()
+
+
+@pytest.mark.parametrize("name", ["spherevlad++", "spherevlad"])
+def test_every_column_roll_gives_the_same_descriptor(name: str) -> None:
+    net = _trained_like(name, "invariant")
+    x = torch.rand(2, 1, 32, 32) * 2 - 1
+    with torch.no_grad():
+        base = net(x)
+        for k in range(32):
+            moved = net(torch.roll(x, k, dims=3))
+            assert float(((moved - base).norm(dim=1) / base.norm(dim=1)).max()) < 1e-5, k
+
+
+def test_official_variant_is_not_roll_invariant_but_shares_the_weights() -> None:
+    inv = _trained_like("spherevlad++", "invariant")
+    off = build_model("spherevlad++", 16, variant="official")
+    off.load_state_dict(inv.state_dict())
+    assert list(off.state_dict()) == list(inv.state_dict())
+    x = torch.rand(1, 1, 32, 32) * 2 - 1
+    with torch.no_grad():
+        off.eval()
+        assert float((off(torch.roll(x, 1, dims=3)) - off(x)).norm()) > 1e-3
+        assert torch.allclose(off(torch.roll(x, 8, dims=3)), off(x), atol=1e-5)  # one step of the last grid
+
+
+def test_invariant_equals_pooling_over_the_rolled_copies() -> None:
+    """The shared computation is the official network on the 8 rolled panoramas, pooled by NetVLAD."""
+    inv = _trained_like("spherevlad++", "invariant")
+    off = build_model("spherevlad++", 16, variant="official")
+    off.load_state_dict(inv.state_dict())
+    off.eval()
+    x = torch.rand(1, 1, 32, 32) * 2 - 1
+    with torch.no_grad():
+        copies = torch.cat([torch.roll(x, s, dims=3) for s in range(8)])
+        feats = off.local_features(copies)  # [8, 16, 4, 16]
+        pooled = feats.permute(1, 2, 0, 3).reshape(1, 16, 4, -1)
+        assert torch.allclose(inv(x), off.vlad(pooled), atol=1e-5)
+
+
+def test_training_batch_statistics_match_the_rolled_batch() -> None:
+    torch.manual_seed(1)
+    inv = build_model("spherevlad", 16, variant="invariant").train()
+    off = build_model("spherevlad", 16, variant="official").train()
+    off.load_state_dict(inv.state_dict())
+    x = torch.rand(2, 1, 32, 32) * 2 - 1
+    inv(x)
+    off(torch.cat([torch.roll(x, s, dims=3) for s in range(8)]))
+    for (k, a), b in zip(inv.state_dict().items(), off.state_dict().values(), strict=True):
+        if "running" in k:
+            assert torch.allclose(a, b, atol=1e-5), k
+
+
+def test_model_file_keeps_variant_and_voxel(tmp_path) -> None:
+    net = _trained_like("spherevlad++", "invariant")
+    projection = ProjectionConfig(bandwidth=16, voxel=0.4)
+    export_model(net, tmp_path / "inv.pt", name="spherevlad++", projection=projection)
+    loaded = load_model(tmp_path / "inv.pt", device="cpu")
+    assert loaded.metadata["variant"] == "invariant" and loaded.variant == "invariant"
+    assert loaded.projection.voxel == pytest.approx(0.4)
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-30, 30, (5000, 3)).astype(np.float32)
+    expected = project_numpy(points, projection)
+    np.testing.assert_array_equal(loaded.project(points), expected)
+    with torch.no_grad():
+        direct = net(torch.from_numpy(expected)[None, None])[0].numpy()
+    np.testing.assert_allclose(loaded.encode_points(points), direct, atol=1e-5)
+    plain = tmp_path / "plain.pt"
+    export_model(net, plain, name="spherevlad++", projection=ProjectionConfig(bandwidth=16))
+    assert load_model(plain, device="cpu").identity != loaded.identity
