@@ -31,19 +31,29 @@ class NetVLAD(nn.Module):
             self.conv.weight.copy_((2.0 * self.alpha * self.centroids).unsqueeze(-1).unsqueeze(-1))
             self.conv.bias.copy_(-self.alpha * self.centroids.norm(dim=1))
 
+    def _assign(self, x: torch.Tensor) -> torch.Tensor:
+        """Softmax over clusters of the (normalised) features x, with weights below e^-50 of the largest set to 0.
+
+        With alpha = 100 most weights underflow towards denormal floats, which CPUs multiply up to 100x slower
+        than normal ones; weights that small (< 1e-21 of the largest) change no float32 result.
+        """
+        logits = self.conv(x).view(x.size(0), self.num_clusters, -1)
+        weights = torch.exp(torch.clamp_min(logits - logits.amax(dim=1, keepdim=True), -50.0))
+        weights = F.threshold(weights, 1e-20, 0.0)
+        return weights / weights.sum(dim=1, keepdim=True)
+
     def soft_assignments(self, x: torch.Tensor) -> torch.Tensor:
         """Soft assignment of every local feature to every cluster: [B, K, H*W], sums to 1 over K."""
         if self.normalize_input:
             x = F.normalize(x, p=2.0, dim=1)
-        logits = self.conv(x).view(x.size(0), self.num_clusters, -1)
-        return F.softmax(logits, dim=1)
+        return self._assign(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """[B, D, H, W] local features -> [B, K*D] unit descriptors."""
         if self.normalize_input:
             x = F.normalize(x, p=2.0, dim=1)
         n, c = x.size(0), x.size(1)
-        soft_assign = F.softmax(self.conv(x).view(n, self.num_clusters, -1), dim=1)
+        soft_assign = self._assign(x)
         x_flat = x.view(n, c, -1)
         # sum_i a_ki (x_i - c_k) = (A X^T)_k - (sum_i a_ki) c_k: same value as the official broadcast, less memory
         vlad = torch.bmm(soft_assign, x_flat.transpose(1, 2)) - soft_assign.sum(dim=2).unsqueeze(2) * self.centroids
