@@ -18,7 +18,8 @@ Statistics (per scan, pooled over the scans of a set) and how each is compared w
   consecutive the same between consecutive scans (0.1 s apart)              |sim - real| / real
 The summary is the mean of the eight divergences (0 = indistinguishable on these statistics).
 
-Writes docs/img/sim_vs_kitti_panorama.png, sim_vs_kitti_topview.png and sim_vs_kitti_stats.png.
+Writes docs/img/sim_vs_kitti_panorama.png, sim_vs_kitti_topview.png and sim_vs_kitti_stats.png (the
+distributions of KITTI and of the simulation, and with --before those of an earlier run beside them).
 
 Run: .venv/bin/python bench/sim_realism.py [--scans 10] [--presets urban,suburban,campus] [--save out.json]
 """
@@ -288,7 +289,10 @@ def pictures(examples: dict[str, np.ndarray], stats: dict[str, dict], out_dir: P
     }
     for ax, k in zip(axes, centres, strict=True):
         for name, s in stats.items():
-            ax.plot(centres[k], s[k], lw=2.2 if name.startswith("KITTI") else 1.0, label=name)
+            style = {"lw": 2.4, "color": "k"} if name.startswith("KITTI") else {"lw": 1.2}
+            if "before" in name:
+                style = {"lw": 1.2, "ls": "--", "color": "tab:red"}
+            ax.plot(centres[k], s[k], label=name, **style)
         ax.set_xlabel(xlabel[k], fontsize=8)
         ax.set_title(k, fontsize=9)
         ax.tick_params(labelsize=7)
@@ -307,6 +311,7 @@ def main() -> None:
     ap.add_argument("--img", type=Path, default=REPO / "docs" / "img")
     ap.add_argument("--no-pictures", action="store_true")
     ap.add_argument("--save", type=Path, default=None, help="write the figures as JSON here")
+    ap.add_argument("--before", type=Path, default=None, help="a --save JSON of an earlier run: drawn beside this one")
     args = ap.parse_args()
     if not (args.shared / "kitti_mini").exists():
         raise SystemExit(f"{args.shared / 'kitti_mini'} is absent: nothing real to compare with")
@@ -342,7 +347,12 @@ def main() -> None:
     if not args.no_pictures:
         examples = {"KITTI 00/000000": real_data["scans"][0]}
         examples.update({f"sim {p}": s["scans"][len(s["scans"]) // 2] for p, s in sims.items()})
-        pictures(examples, {k: v for k, v in stats.items() if k != "sim (all presets)"}, args.img)
+        curves = {"KITTI": real}
+        if args.before:
+            old = json.loads(args.before.read_text())["stats"]["sim (all presets)"]
+            curves["sim before (all presets)"] = {k: np.asarray(v) for k, v in old.items()}
+        curves["sim (all presets)"] = stats["sim (all presets)"]
+        pictures(examples, curves, args.img)
         print(f"pictures in {args.img}")
 
 

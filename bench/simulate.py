@@ -1,17 +1,39 @@
-"""Simulation speed: HDL-64 sweeps rendered per second (target >= 10/s), plus world generation time.
+"""Simulation speed and memory: HDL-64 sweeps per second (target >= 10/s on one thread), world generation time,
+and the peak resident memory of `spherevlad simulate` against the drive length (frames are streamed to the
+writers, so it should stay flat).
 
-Run: .venv/bin/python bench/simulate.py [--scans 50] [--preset urban] [--sensor hdl64]
+Run: .venv/bin/python bench/simulate.py [--scans 50] [--preset urban] [--sensor hdl64] [--lengths 50,100,200]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
+import tempfile
 import time
 
 import numpy as np
 
-from spherevlad_ros.sim import generate_world, render_scan, simulate_drive
+from spherevlad_ros.sim import simulate_drive
+
+
+def _peak_rss_of_simulate(length: float, preset: str, sensor: str) -> tuple[float, float, int]:
+    """(peak RSS MiB, wall s, frames) of one `spherevlad simulate` run writing an MCAP bag, in a fresh process."""
+    with tempfile.TemporaryDirectory() as tmp:
+        code = (
+            "import sys, resource, json; from spherevlad_ros.cli import main; "
+            f"rc = main(['simulate', '--preset', {preset!r}, '--sensor', {sensor!r}, '--length', '{length}', "
+            f"'--out', {tmp!r} + '/o', '--no-progress']); "
+            "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)"
+        )
+        t = time.perf_counter()
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        wall = time.perf_counter() - t
+    peak = next(int(line.split()[1]) for line in out.stdout.splitlines() if line.startswith("PEAK"))
+    frames = int(next(line for line in out.stdout.splitlines() if '"frames"' in line).split(":")[1].strip(" ,"))
+    return peak / 1024.0, wall, frames
 
 
 def main() -> None:
@@ -19,35 +41,41 @@ def main() -> None:
     ap.add_argument("--scans", type=int, default=50)
     ap.add_argument("--preset", default="urban")
     ap.add_argument("--sensor", default="hdl64")
-    ap.add_argument("--size", type=float, default=400.0)
+    ap.add_argument("--lengths", default="50,100,200", help="drive lengths (m) for the peak-memory runs; '' = none")
     args = ap.parse_args()
 
     t = time.perf_counter()
-    world = generate_world(args.preset, seed=0, size=args.size)
-    t_gen = time.perf_counter() - t
+    drive = simulate_drive(args.preset, args.sensor, seed=0, length=args.scans * 1.0 + 10.0)
+    t_plan = time.perf_counter() - t
     t = time.perf_counter()
-    world.raycaster  # noqa: B018 - builds the Embree scene
+    drive.world.raycaster  # noqa: B018 - builds the Embree scene
     t_bvh = time.perf_counter() - t
-    drive = simulate_drive(args.preset, args.sensor, seed=0, length=args.scans * 1.0, world=world, render=False)
-    poses = drive.poses[: args.scans]
-    render_scan(world, args.sensor, poses[0], rng=0)  # warm-up
+    drive.scan(0)  # warm-up
+    n = min(args.scans, len(drive) - 1)
     t, c = time.perf_counter(), time.process_time()
-    n_points = [len(render_scan(world, args.sensor, T, rng=k)) for k, T in enumerate(poses)]
+    n_points = [len(drive.scan(k).points) for k in range(1, n + 1)]
     t_render, c_render = time.perf_counter() - t, time.process_time() - c
-    t = time.perf_counter()
-    full = simulate_drive(args.preset, args.sensor, seed=0, length=40.0, world=world, motion_distortion=True)
-    t_full = time.perf_counter() - t
-    print(f"machine: {os.cpu_count()} cpus, load average {os.getloadavg()[0]:.1f}")
     print(
-        f"world {args.preset} {args.size:.0f} m: {world.faces.shape[0]} triangles, generated in {t_gen:.2f} s, "
+        f"machine: {os.cpu_count()} cpus, load average {os.getloadavg()[0]:.1f}; "
+        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}"
+    )
+    print(
+        f"world {args.preset} {drive.world.size:.0f} m: {drive.world.faces.shape[0]} triangles, "
+        f"{len(drive.world.slots)} changing objects; town, route and visits in {t_plan:.2f} s, "
         f"Embree scene built in {t_bvh:.2f} s"
     )
     print(
-        f"{args.sensor}: {len(poses) / t_render:.1f} scans/s ({len(poses)} scans, "
-        f"{np.mean(n_points):.0f} points/scan, static sweeps; {c_render / len(poses) * 1e3:.0f} ms CPU per scan "
-        "over all threads)"
+        f"{args.sensor}, full default sweeps (motion distortion, changes, road users, artefacts): "
+        f"{n / t_render:.1f} scans/s wall, {n / c_render:.1f} scans/s per CPU second "
+        f"({n} scans, {np.mean(n_points):.0f} points/scan, {c_render / n * 1e3:.0f} ms CPU per scan)"
     )
-    print(f"{args.sensor} with motion distortion, full simulate_drive: {len(full.frames) / t_full:.1f} scans/s")
+    lengths = [float(x) for x in args.lengths.split(",") if x.strip()]
+    if lengths:
+        print("| length | frames | peak RSS | wall |")
+        print("|---|---|---|---|")
+        for length in lengths:
+            peak, wall, frames = _peak_rss_of_simulate(length, args.preset, args.sensor)
+            print(f"| {length:.0f} m | {frames} | {peak:.0f} MiB | {wall:.0f} s |")
 
 
 if __name__ == "__main__":

@@ -137,3 +137,13 @@ def test_highway_is_long_straight_and_sparse():
     assert mean_edge > 2.5 * np.mean([ur.roads.edge_length(e) for e in range(len(ur.roads.edges))])
     assert hw.counts["buildings"] < 0.2 * ur.counts["buildings"]
     assert PRESETS["rural"] is PRESETS["village"]
+
+
+def test_a_frame_renders_the_same_alone_or_in_a_drive():
+    kw = {"seed": 3, "length": 40.0, "revisit": "none", "world_size": 200.0, "scan_spacing": 4.0}
+    a = simulate_drive("urban", "vlp16", **kw)
+    b = simulate_drive("urban", "vlp16", **kw)
+    in_order = [f.points.tobytes() for f in a.iter_frames()]
+    k = len(b) - 2
+    assert b.scan(k).points.tobytes() == in_order[k]  # rendered first, out of order
+    assert b.scan(1).points.tobytes() == in_order[1]

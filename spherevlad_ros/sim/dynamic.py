@@ -229,11 +229,11 @@ class _Scene:
     """A small Embree scene with its faces' material, reflectivity and normals, and the bounding cylinders
     (x, y, z bottom, z top, radius) of its objects, so only rays that can reach one are cast."""
 
-    def __init__(self, mb: MeshBuilder, objs: np.ndarray) -> None:
+    def __init__(self, mb: MeshBuilder, objs: np.ndarray, origin: np.ndarray) -> None:
         from .raycast import Raycaster
 
         verts, faces, self.material, self.refl = mb.build()
-        self.caster = Raycaster(_Mesh(verts, faces))
+        self.caster = Raycaster(_Mesh(verts, faces), origin=origin)
         self.normals = self.caster.face_normals
         self.objs = objs
 
@@ -291,6 +291,11 @@ def _candidates(
 class _Mesh:
     vertices: np.ndarray
     faces: np.ndarray
+
+
+def world_origin(world: World) -> np.ndarray:
+    """A fixed point of the world (its centre at ground level) that every changing scene is cast around."""
+    return np.array([0.0, 0.0, float(world.height(0.0, 0.0))])
 
 
 def _has_faces(mb: MeshBuilder) -> bool:
@@ -377,7 +382,7 @@ class Dynamics:
                 vis2 = self._visit(ids2, t)
                 mb = MeshBuilder()
                 shown = slot_geometry(self.world, ids2, vis2, self.seed, mb)
-                static = _Scene(mb, shown) if _has_faces(mb) else None
+                static = _Scene(mb, shown, world_origin(self.world)) if _has_faces(mb) else None
                 self._cache = (xy.copy(), ids2, vis2, static)
         scenes: list[_Scene | None] = [None] * SECTORS
         if self.traffic is not None:
@@ -390,7 +395,7 @@ class Dynamics:
                 car = kind == 0
                 _car_boxes(base[car], size[car], yaw[car], refl[car], mb)
                 mb.add_boxes(base[~car], size[~car], yaw[~car], Material.CAR, refl[~car] * 0.6)
-                scenes[k] = _Scene(mb, _cylinders(base, size)) if _has_faces(mb) else None
+                scenes[k] = _Scene(mb, _cylinders(base, size), world_origin(self.world)) if _has_faces(mb) else None
         density = None
         if self._crown_tree is not None:
             ids = np.asarray(self._crown_tree.query_ball_point(xy, _REACH), np.int64)
@@ -420,6 +425,6 @@ def default_layer(world: World) -> FrameLayer | None:
         ids = np.arange(len(world.slots))
         shown = slot_geometry(world, ids, np.zeros(len(ids), np.int64), world.seed, mb)
         if _has_faces(mb):
-            layer = FrameLayer([None] * SECTORS, _Scene(mb, shown), None)
+            layer = FrameLayer([None] * SECTORS, _Scene(mb, shown, world_origin(world)), None)
     world._default_layer = (layer,)
     return layer

@@ -14,11 +14,12 @@ from embreex.mesh_construction import TriangleMesh
 class Raycaster:
     """First-hit ray queries against one triangle mesh (vertices (V,3), faces (F,3))."""
 
-    def __init__(self, world) -> None:
+    def __init__(self, world, origin: np.ndarray | None = None) -> None:
         vertices = np.asarray(world.vertices, dtype=np.float64)
         faces = np.asarray(world.faces, dtype=np.int64)
-        # Cast in a frame centred on the mesh so float32 keeps sub-millimetre precision.
-        self.origin = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+        # Cast in a frame centred on the mesh so float32 keeps sub-millimetre precision (or on a given origin, so
+        # scenes of different extent give the same bits for the same triangle).
+        self.origin = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0)) if origin is None else np.asarray(origin)
         self._scene = rtcore_scene.EmbreeScene()
         self._mesh = TriangleMesh(
             scene=self._scene,
