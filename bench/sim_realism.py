@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from spherevlad_ros.scan_io import read_kitti_bin
+from spherevlad_ros.io.scan_io import read_kitti_bin
 from spherevlad_ros.sim import get_sensor, simulate_drive
 
 REPO = Path(__file__).resolve().parent.parent
@@ -126,7 +126,7 @@ def change_share(a: np.ndarray, b: np.ndarray, T_ab: np.ndarray, max_range: floa
 
 def _kitti_lidar_poses(seq: Path) -> np.ndarray:
     """LiDAR poses inv(Tr) @ P @ Tr; a leading frame-number column (kitti_pairs) is dropped."""
-    from spherevlad_ros.datasets import read_kitti_calib_tr
+    from spherevlad_ros.io.datasets import read_kitti_calib_tr
 
     rows = np.loadtxt(seq / "poses.txt", ndmin=2)[:, -12:]
     poses = np.tile(np.eye(4), (len(rows), 1, 1))

@@ -154,7 +154,7 @@ def test_augmenter_rolls_and_reprojects() -> None:
 
 
 def test_augmenter_revoxels_in_the_turned_frame() -> None:
-    from spherevlad_ros.submaps import voxel_downsample
+    from spherevlad_ros.core.submaps import voxel_downsample
 
     rng = np.random.default_rng(0)
     pts = rng.uniform(-30, 30, (5000, 3)).astype(np.float32)
@@ -313,7 +313,7 @@ def test_checkpoint_resume_matches_an_uninterrupted_run(tmp_path, mining: str) -
 
 # -- recipe and command line -------------------------------------------------------------------------------------
 def test_recipe_runs_without_kitti(tmp_path) -> None:
-    from spherevlad_ros.submaps import SubmapConfig
+    from spherevlad_ros.core.submaps import SubmapConfig
     from spherevlad_ros.training.recipe import kitti_sources, load_recipe
 
     recipe = load_recipe(Path(__file__).resolve().parent.parent / "config" / "default_model.yaml")
