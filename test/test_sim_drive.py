@@ -100,3 +100,10 @@ def test_bad_arguments():
         simulate_drive(length=-1.0)
     with pytest.raises(ValueError, match="frame_rate"):
         simulate_drive(length=50.0, frame_rate=0.0)
+
+
+def test_very_short_revisiting_drive_and_absurd_length():
+    d = simulate_drive("urban", "vlp16", seed=0, length=5.0, revisit="both", world_size=200.0, render=False)
+    assert len(d) > 0
+    with pytest.raises(ValueError, match="at most"):
+        simulate_drive(length=1e9, render=False)

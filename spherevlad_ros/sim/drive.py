@@ -150,7 +150,7 @@ def plan_route(roads: RoadGraph, length: float, revisit: str, rng: np.random.Gen
         target = max(target * 0.7, 1.0)
     # Too short for detours: turn around at the ends of the core instead.
     n_pass = 3.0 if revisit in ("same", "both") else 2.0
-    core = _random_walk(roads, start, -1, length / n_pass - 8.0, rng, set(), strict=True)
+    core = _random_walk(roads, start, -1, max(length / n_pass - 8.0, 1.0), rng, set(), strict=True)
     rev = _reverse(core)
     rev[0] = Leg(rev[0].edge, rev[0].forward, uturn_before=True)
     plan = list(core) + rev
