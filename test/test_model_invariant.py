@@ -90,3 +90,16 @@ def test_model_file_keeps_variant_and_voxel(tmp_path) -> None:
     plain = tmp_path / "plain.pt"
     export_model(net, plain, name="spherevlad++", projection=ProjectionConfig(bandwidth=16))
     assert load_model(plain, device="cpu").identity != loaded.identity
+
+
+@pytest.mark.parametrize("variant", ["official", "invariant"])
+def test_for_inference_folds_batch_norm_without_changing_outputs_or_weights(variant: str) -> None:
+    net = _trained_like("spherevlad++", variant)
+    fast = net.for_inference()
+    x = torch.rand(3, 1, 32, 32) * 2 - 1
+    with torch.no_grad():
+        torch.testing.assert_close(fast(x), net(x), atol=1e-5, rtol=1e-5)
+    assert list(fast.state_dict()) == list(net.state_dict())
+    assert all(torch.equal(a, b) for a, b in zip(fast.state_dict().values(), net.state_dict().values(), strict=True))
+    with pytest.raises(RuntimeError, match="cannot be trained"):
+        fast.train()

@@ -218,3 +218,14 @@ def test_inference_blocks_fold_batch_norm_and_cache_spectra() -> None:
     assert not conv.frozen
     with pytest.raises(ValueError, match="features"):
         fold_batch_norm(blocks[0][0], torch.nn.BatchNorm3d(3))
+
+
+def test_so3_convolution_with_roll_equals_the_rolled_input() -> None:
+    torch.manual_seed(0)
+    conv = _with_bias(SO3Convolution(3, 2, 6, 4, so3_near_identity_grid()), 2)
+    x = torch.randn(2, 3, 12, 12, 12)
+    with torch.no_grad():
+        both = conv(x, True)
+        expected = torch.cat([conv(x), conv(torch.roll(x, 1, dims=3))])
+    assert both.shape == (4, 2, 8, 8, 8)
+    assert _rel(both, expected) < 1e-5

@@ -38,9 +38,16 @@ class SpatialAttention(nn.Module):
         return torch.softmax(torch.bmm(query, key), dim=-1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """[B, C, H, W] -> [B, C, H, W] (the official layer also returns the map; use `attention_map` for it)."""
+        """[B, C, H, W] -> [B, C, H, W] (the official layer also returns the map; use `attention_map` for it).
+
+        Computed one sample at a time, so each N x N map stays in the CPU's cache between its three passes.
+        """
         b, c, h, w = x.shape
-        attention = self.attention_map(x)
+        query = self.query_conv(x).view(b, -1, h * w).permute(0, 2, 1)
+        key = self.key_conv(x).view(b, -1, h * w)
         value = self.value_conv(x).view(b, -1, h * w)
-        out = torch.bmm(value, attention.permute(0, 2, 1)).view(b, c, h, w)
-        return self.gamma * out + x
+        out = torch.empty_like(value)
+        for i in range(b):
+            attention = torch.softmax(torch.mm(query[i], key[i]), dim=-1)
+            out[i] = torch.mm(value[i], attention.t())
+        return self.gamma * out.view(b, c, h, w) + x

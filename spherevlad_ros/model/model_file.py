@@ -128,6 +128,8 @@ def export_model(
     if bool(getattr(model, "use_attention", name == "spherevlad++")) != (name == "spherevlad++"):
         raise ValueError(f"model name {name!r} does not match the network (spherevlad++ is the one with attention)")
     net = copy.deepcopy(model).to("cpu").eval()
+    if isinstance(net, SphereVLADNet):
+        net = net.for_inference()
     state_keys = list(net.state_dict().keys())
     wrapper = ScriptedSphereVlad(net, projection).eval()
     with _quiet_jit():

@@ -19,6 +19,7 @@ Variants (same modules, same state_dict, so official checkpoints load into both)
 
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -32,6 +33,14 @@ MODEL_NAMES = ("spherevlad++", "spherevlad")
 VARIANTS = ("invariant", "official")
 FEATURE_DIM = 16
 NUM_CLUSTERS = 32
+
+
+class FoldedBatchNorm3d(nn.BatchNorm3d):
+    """A BatchNorm3d whose eval-mode map lives in the preceding convolution (`SphereVLADNet.for_inference`):
+    the identity, holding the same parameters and statistics so state_dicts stay the same."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x
 
 
 def _block(conv: nn.Module, features: int, batch_norm: bool) -> nn.Sequential:
@@ -77,15 +86,42 @@ class SphereVLADNet(nn.Module):
         self.attention = SpatialAttention(FEATURE_DIM) if attention else nn.Identity()
         self.vlad = NetVLAD(num_clusters=NUM_CLUSTERS, dim=FEATURE_DIM)
 
+    def for_inference(self) -> SphereVLADNet:
+        """An eval-mode copy for deployment: kernel spectra cached, each BatchNorm folded into its convolution,
+        ReLUs in place. Same state_dict and outputs; training it again is not supported (train() raises)."""
+        net = copy.deepcopy(self).eval()
+        for block in (net.conv1, net.conv2, net.conv3, net.conv4):
+            conv, norm = block[0], block[1]
+            if isinstance(norm, nn.BatchNorm3d) and norm.running_var is not None and norm.running_mean is not None:
+                scale = torch.rsqrt(norm.running_var + norm.eps)
+                shift = -norm.running_mean * scale
+                if norm.affine:
+                    scale, shift = scale * norm.weight, shift * norm.weight + norm.bias
+                conv.freeze(scale, shift)
+                folded = FoldedBatchNorm3d(norm.num_features, norm.eps, norm.momentum, norm.affine)
+                folded.load_state_dict(norm.state_dict())
+                block[1] = folded.eval()
+            else:
+                conv.freeze()
+            block[2] = nn.ReLU(inplace=True)
+        net.deployed = True
+        return net
+
+    def train(self, mode: bool = True) -> SphereVLADNet:
+        if mode and getattr(self, "deployed", False):
+            raise RuntimeError("a for_inference() copy cannot be trained: train the original network")
+        return super().train(mode)
+
     def encode_grid(self, x: torch.Tensor) -> torch.Tensor:
         """Encoder output [B', 16, 2b/8, 2b/8, 2b/8]: B' = B, or 8 B rolled copies (copy-major) if invariant."""
         if not self.invariant:
             return self.conv4(self.conv3(self.conv2(self.conv1(x))))
-        # copy s is the network applied to the panorama rolled by s columns; alpha is dim 3 of every SO(3) grid
+        # copy s is the network applied to the panorama rolled by s columns; alpha is dim 3 of every SO(3) grid;
+        # conv2 and conv3 take their rolled copies in the spectral domain (with_roll)
         y = self.conv1(torch.cat([x, torch.roll(x, 1, dims=3)], 0))  # copies 0, 1
-        y = self.conv2(torch.cat([y, torch.roll(y, 1, dims=3)], 0))  # copies 0..3 (2 = roll of 0, 3 = roll of 1)
-        y = torch.cat([y, torch.roll(y, 1, dims=3)], 0)  # copies 0..7
-        return self.conv4(self.conv3(y))
+        y = self.conv2[2](self.conv2[1](self.conv2[0](y, True)))  # copies 0..3 (2 = roll of 0, 3 = roll of 1)
+        y = self.conv3[2](self.conv3[1](self.conv3[0](y, True)))  # copies 0..7
+        return self.conv4(y)
 
     def local_features(self, x: torch.Tensor) -> torch.Tensor:
         """Features NetVLAD aggregates: [B, 16, 2b/8, P], unit length over channels, after attention.

@@ -169,6 +169,8 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
         "e_gamma": e_gamma,
         "w_analysis": w,
         "mp_sign": mp_sign,
+        # cos / sin of m * (one input alpha step), to turn the alpha DFT of a signal into that of its roll by one
+        "roll_phase": np.stack([np.cos(m * np.pi / b_in), np.sin(m * np.pi / b_in)], 1),
         "k_spectrum": _complex(k).reshape(len(grid), -1),
         "d_synthesis": _synthesis_matrix(b_out, n_l),
         "g_synthesis": _inverse_gamma(b_out, n_l),
@@ -247,25 +249,44 @@ class _SphericalConvolution(nn.Module):
             self.register_buffer(name, _as_buffer(value, torch.get_default_dtype()), persistent=False)
         self.frozen = False
         self.register_buffer("frozen_spectrum", torch.zeros(0, 0, 0, 2), persistent=False)
+        # with freeze(scale, shift): the output's per-channel affine map folded into the cached spectrum and bias
+        self.register_buffer("fold_scale", torch.ones(nfeature_out), persistent=False)
+        self.register_buffer("fold_shift", torch.zeros(nfeature_out), persistent=False)
+        self.register_buffer("frozen_bias", torch.zeros(1, nfeature_out, 1, 1, 1), persistent=False)
         self.register_load_state_dict_post_hook(_unfreeze_after_load)
 
     def _constants(self) -> Constants:
         raise NotImplementedError
 
     def kernel_spectrum(self) -> torch.Tensor:
+        return self.spectrum_of(self.kernel)
+
+    def spectrum_of(self, kernel: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
-    def freeze(self) -> _SphericalConvolution:
-        """Cache the kernel's spectrum for inference (saves a matmul per call at batch 1); undone by train()."""
+    def freeze(self, scale: torch.Tensor | None = None, shift: torch.Tensor | None = None) -> _SphericalConvolution:
+        """Cache the kernel's spectrum for inference (saves a matmul per call at batch 1); undone by train().
+
+        With `scale` and `shift` ([nfeature_out] each) the frozen layer computes scale * conv(x) + shift per output
+        channel (an eval-mode BatchNorm folded in, see `SphereVLADNet.for_inference`); parameters stay as they are.
+        """
         with torch.no_grad():
-            spectrum = self.kernel_spectrum().detach()
+            if scale is not None:
+                self.fold_scale = scale.detach().to(self.kernel).reshape(-1).clone()
+            if shift is not None:
+                self.fold_shift = shift.detach().to(self.kernel).reshape(-1).clone()
+            spectrum = self.spectrum_of(self.kernel * self.fold_scale.reshape(1, -1, 1)).detach()
             self.frozen_spectrum = (torch.view_as_real(spectrum) if spectrum.is_complex() else spectrum).contiguous()
+            self.frozen_bias = (self.bias * self.fold_scale.reshape(1, -1, 1, 1, 1)
+                                + self.fold_shift.reshape(1, -1, 1, 1, 1)).contiguous()  # fmt: skip
         self.frozen = True
         return self
 
     def unfreeze(self) -> _SphericalConvolution:
         self.frozen = False
         self.frozen_spectrum = self.frozen_spectrum.new_zeros(0, 0, 0, 2)
+        self.fold_scale = torch.ones_like(self.fold_scale)
+        self.fold_shift = torch.zeros_like(self.fold_shift)
         return self
 
     def train(self, mode: bool = True) -> _SphericalConvolution:
@@ -302,11 +323,11 @@ class S2Convolution(_SphericalConvolution):
     def _constants(self) -> Constants:
         return _s2_constants(self.b_in, self.b_out, self.grid, self.scaling)
 
-    def kernel_spectrum(self) -> torch.Tensor:
-        """The last synthesis GEMM with the kernel folded in: [(I, ring, n, re/im), (O, gamma)] real."""
+    def spectrum_of(self, kernel: torch.Tensor) -> torch.Tensor:
+        """The last synthesis GEMM with `kernel` folded in: [(I, ring, n, re/im), (O, gamma)] real."""
         fi, fo, b2 = self.nfeature_in, self.nfeature_out, 2 * self.b_out
         phase = self.g_phase.reshape(len(self.grid), -1, b2)  # [g, (ring, n, re/im), gamma]
-        return torch.einsum("iog,gkc->ikoc", self.kernel, phase).reshape(fi * phase.shape[1], fo * b2)
+        return torch.einsum("iog,gkc->ikoc", kernel, phase).reshape(fi * phase.shape[1], fo * b2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b2 = 2 * self.b_in
@@ -333,7 +354,7 @@ class S2Convolution(_SphericalConvolution):
         a = a.reshape(bo2, 2, rings, n_l + 1, bo2, nb, fi).permute(5, 4, 0, 6, 2, 3, 1).reshape(nb * bo2 * bo2, -1)
         w = self.frozen_spectrum if self.frozen else self.kernel_spectrum()
         out = torch.mm(a, w).reshape(nb, bo2, bo2, fo, bo2).permute(0, 3, 1, 2, 4).contiguous()
-        return out.add_(self.bias)
+        return out.add_(self.frozen_bias if self.frozen else self.bias)
 
 
 class SO3Convolution(_SphericalConvolution):
@@ -349,14 +370,16 @@ class SO3Convolution(_SphericalConvolution):
     def _constants(self) -> Constants:
         return _so3_constants(self.b_in, self.b_out, self.grid, self.scaling)
 
-    def kernel_spectrum(self) -> torch.Tensor:
-        """conj of s2cnn's kernel spectrum (scaling included) as [l, p*I, n*O] complex, laid out for the product."""
+    def spectrum_of(self, kernel: torch.Tensor) -> torch.Tensor:
+        """conj of s2cnn's spectrum of `kernel` (scaling included) as [l, p*I, n*O] complex, as the product needs."""
         fi, fo, n_l = self.nfeature_in, self.nfeature_out, self.b_out
-        ys = torch.mm(self.kernel.reshape(fi * fo, -1), self.k_spectrum)
+        ys = torch.mm(kernel.reshape(fi * fo, -1), self.k_spectrum)
         ys = torch.view_as_complex(ys.reshape(fi, fo, n_l, 2 * n_l, n_l + 1, 2)).permute(2, 3, 0, 4, 1)
         return ys.reshape(n_l, 2 * n_l * fi, (n_l + 1) * fo)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, with_roll: bool = False) -> torch.Tensor:
+        """[B, I, 2b, 2b, 2b] -> [B, O, 2b', 2b', 2b']; with_roll: [2B, ...], the outputs for x and then for x
+        rolled by one alpha sample (torch.roll(x, 1, dims=3)), without forming the rolled input."""
         b2 = 2 * self.b_in
         if not torch.jit.is_tracing() and (
             x.dim() != 5 or x.shape[1] != self.nfeature_in or x.shape[2] != b2 or x.shape[3] != b2 or x.shape[4] != b2
@@ -366,6 +389,14 @@ class SO3Convolution(_SphericalConvolution):
         nb = x.shape[0]
         fi, fo = self.nfeature_in, self.nfeature_out
         y = torch.matmul(self.e_alpha, x.reshape(nb * fi * b2, b2, b2))  # [(B, I, beta), (m, cos/sin), gamma]
+        if with_roll:
+            # a roll by one step multiplies the alpha spectrum by e^{-i m step}: a rotation of each (cos, sin) pair
+            yc = y.reshape(nb, fi * b2, n_l, 2, b2)
+            c = self.roll_phase[:, 0].reshape(n_l, 1)
+            s = self.roll_phase[:, 1].reshape(n_l, 1)
+            rolled = torch.stack([c * yc[:, :, :, 0] - s * yc[:, :, :, 1], s * yc[:, :, :, 0] + c * yc[:, :, :, 1]], 3)
+            y = torch.cat([yc, rolled], 0)
+            nb = 2 * nb
         y = torch.mm(y.reshape(nb * fi * b2 * n_l, 2 * b2), self.e_gamma)  # [(B, I, beta, m), (p, re/im)]
         xf = torch.view_as_complex(y.reshape(nb * fi, b2, n_l * 2 * n_l, 2)).permute(2, 1, 0).contiguous()
         xh = torch.bmm(self.w_analysis, torch.view_as_real(xf).reshape(n_l * 2 * n_l, b2, nb * fi * 2))
@@ -376,7 +407,7 @@ class SO3Convolution(_SphericalConvolution):
         xh = xh.reshape(n_l, 2 * n_l * nb, 2 * n_l * fi)  # [l, m*B, p*I]
         ys = torch.view_as_complex(self.frozen_spectrum) if self.frozen else self.kernel_spectrum()
         z = _complex_mm(xh, ys, False)  # [l, m*B, n*O]
-        z = _add_bias(z, self.bias, nb, fo)
+        z = _add_bias(z, self.frozen_bias if self.frozen else self.bias, nb, fo)
         return _so3_synthesis(z, self.d_synthesis, self.g_synthesis, self.a_synthesis, n_l, nb, fo)
 
 
