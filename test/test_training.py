@@ -331,9 +331,10 @@ def test_export_command_writes_a_loadable_model(tmp_path) -> None:
     torch.save({"model": net.state_dict(), "step": 3, "config": {"lr": 1e-3}}, tmp_path / "last.pt")
     out = tmp_path / "m.pt"
     args = ["export", "--checkpoint", str(tmp_path / "last.pt"), "--model", "spherevlad", "--output", str(out)]
-    assert main([*args, "--bandwidth", "8"]) == 0
+    assert main([*args, "--bandwidth", "8", "--variant", "official", "--voxel", "0"]) == 0
     loaded = load_model(out, device="cpu")
     assert loaded.metadata["training"]["steps"] == 3 and loaded.metadata["bandwidth"] == 8
+    assert loaded.variant == "official" and loaded.projection.voxel == 0.0
     pano = torch.zeros(2, 1, 16, 16)
     with torch.no_grad():
         assert torch.allclose(loaded.encode_panoramas(pano), net.eval()(pano), atol=1e-5)
@@ -430,6 +431,7 @@ def test_recipe_stages_switch_the_network_variant(tmp_path) -> None:
         "projection": {"bandwidth": 8},
         "train": {"lr": 1e-3, "batch_tuples": 2, "max_steps": 1, "mining": "cached", "checkpoint_every": 0},
         "augment": {"reproject_probability": 0.0},
+        "network": {"variant": "official"},
         "finetune": {"spherevlad": [{"train": {"max_steps": 2}},
                                     {"variant": "invariant", "train": {"max_steps": 3}}]},
         "output": {"checkpoint_dir": str(tmp_path)},

@@ -69,11 +69,11 @@ def cmd_export(args: argparse.Namespace) -> int:
     """Export a training checkpoint (last.pt) as a TorchScript model file with metadata."""
 
     state = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
-    projection = ProjectionConfig(bandwidth=args.bandwidth, radius=args.radius)
-    net = build_model(args.model, projection.bandwidth)
+    projection = ProjectionConfig(bandwidth=args.bandwidth, radius=args.radius, voxel=args.voxel)
+    net = build_model(args.model, projection.bandwidth, variant=args.variant)
     net.load_state_dict(state["model"] if "model" in state else state)
     training = {
-        "command": f"spherevlad export --checkpoint {args.checkpoint} --model {args.model}",
+        "command": f"spherevlad export --checkpoint {args.checkpoint} --model {args.model} --variant {args.variant}",
         "checkpoint": str(args.checkpoint),
         "steps": int(state.get("step", 0)) if isinstance(state, dict) else 0,
         "config": state.get("config", {}) if isinstance(state, dict) else {},
@@ -117,6 +117,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--output", required=True, help="model file to write")
     e.add_argument("--bandwidth", type=int, default=32)
     e.add_argument("--radius", type=float, default=50.0)
+    e.add_argument("--voxel", type=float, default=0.4, help="voxel the model snaps input points to (m; 0: none)")
+    e.add_argument(
+        "--variant", default="invariant", choices=["invariant", "official"], help="network variant (default invariant)"
+    )
     e.set_defaults(func=cmd_export)
 
     d = subparsers.add_parser("train-default", help="train, evaluate and ship the default models (make model)")
