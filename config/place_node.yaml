@@ -143,6 +143,10 @@
       # Each kind of bad-input warning is logged at most once per this many seconds (all are counted). [range 0 ..
       # 3600]
       period: 5.0
+    lio_loop:
+      # Least seconds between two messages on lio_loop/loop_closure_detection; later pairs wait, in order. LIO-SAM
+      # takes one pair a second and keeps five (config/lio_sam.yaml sets 1.0); 0 = publish at once. [range 0 .. 60]
+      min_interval: 0.0
     markers:
       # Most recent loop closures drawn in ~/loop_markers. [range 0 .. 1000000]
       max_loops: 1000

@@ -27,6 +27,7 @@ from spherevlad_ros.core.runner import ScanRunner
 from spherevlad_ros.core.types import LoopCandidate
 from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.evaluation.closures import GT_RADIUS, GroundTruth, evaluate_closures, pose_graph_ate, write_closures
+from spherevlad_ros.evaluation.lio_sam import lio_sam_summary
 from spherevlad_ros.evaluation.plots import plot_replay
 from spherevlad_ros.io.bags import BagInfo, bag_info, iter_messages
 from spherevlad_ros.io.pointcloud import cloud_header, message_to_scan
@@ -41,6 +42,7 @@ class ReplayResult:
     stats: dict[str, Any]
     evaluation: dict[str, Any] | None = None
     ate: dict[str, Any] | None = None
+    lio_sam: dict[str, Any] | None = None
     files: list[Path] = field(default_factory=list)
     scans: int = 0
     unreadable: int = 0
@@ -156,6 +158,7 @@ def _evaluate(
     timed = submaps if truth.by_order else [(i, record.pose_stamps.get(i, s), P, d) for i, s, P, d in submaps]
     result.evaluation = evaluate_closures(result.candidates, timed, truth, config, gt_radius)
     result.ate = pose_graph_ate(result.candidates, submaps, truth.at(np.array([s[1] for s in timed])))
+    result.lio_sam = lio_sam_summary(result.candidates, truth.scan_stamps, truth.at(truth.scan_stamps))
 
 
 def _write_outputs(
@@ -178,6 +181,7 @@ def _write_outputs(
         "stats": result.stats,
         "evaluation": {k: v for k, v in (result.evaluation or {}).items() if k != "gt_positions"},
         "ate": {k: v for k, v in (result.ate or {}).items() if k != "optimised"},
+        "lio_sam": result.lio_sam,
         "config": config.to_dict(),
     }
     (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=1, default=str))

@@ -47,7 +47,7 @@ def test_params_file_is_current_and_loads_as_the_defaults():
     PipelineConfig.from_dict({k: v for k, v in flat.items() if k.split(".")[0] in PipelineConfig().to_dict()})
 
 
-@pytest.mark.parametrize("profile", ["vlp16", "hdl64", "os1_128"])
+@pytest.mark.parametrize("profile", ["vlp16", "hdl64", "os1_128", "lio_sam"])
 def test_sensor_profiles_only_name_known_parameters(profile):
     values = yaml.safe_load((CONFIG / f"{profile}.yaml").read_text())["/**"]["ros__parameters"]
     known = {s.name: s for s in params.all_params()}

@@ -33,6 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="urban", help="town preset: urban (default), suburban, campus")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backend", default="spherevlad++", help="spherevlad++ (default), spherevlad, scancontext")
+    p.add_argument(
+        "--config", type=Path, default=None, help="pipeline parameters or a node params file (config/lio_sam.yaml)"
+    )
     p.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"))
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -69,7 +72,10 @@ def run(args: argparse.Namespace) -> int:
             f"scans; bag {bag} ({time.perf_counter() - t0:.0f} s)",
             flush=True,
         )
-        config = PipelineConfig.from_dict({"descriptor.backend": args.backend})
+        overrides = {"descriptor.backend": args.backend}
+        config = (
+            PipelineConfig.from_file(args.config, overrides) if args.config else PipelineConfig.from_dict(overrides)
+        )
         print(f"replaying through the pipeline ({args.backend}) ...", flush=True)
         result = replay(bag, "/points", config, poses="/ground_truth/odom", out=out, progress=not args.no_progress)
     except (SphereVladError, ValueError, OSError) as exc:

@@ -122,6 +122,13 @@ def print_summary(result: ReplayResult) -> None:
             f"relative poses right (within {tol['translation_m']:g} m and {tol['yaw_deg']:g} deg of the ground truth): "
             f"{ev['constraints_ok']}/{judged}"
         )
+    if result.lio_sam:
+        lio = result.lio_sam
+        why = ", ".join(f"{k} {v}" for k, v in lio["discarded"].items())
+        print(
+            f"LIO-SAM's loop input would take {lio['accepted']} of {lio['offered']} closures"
+            + (f" (discarded: {why}; config/lio_sam.yaml, docs/node.md)" if why else "")
+        )
     if result.ate:
         print(f"ATE odometry {result.ate['ate_before_m']:.3f} m -> pose graph {result.ate['ate_after_m']:.3f} m")
     warnings = {k: v for k, v in st.items() if k.startswith("warnings.")}

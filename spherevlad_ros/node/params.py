@@ -9,8 +9,10 @@ description and range), the start-up log, the documented `config/place_node.yaml
 
 from __future__ import annotations
 
+import difflib
 import sys
 import textwrap
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +49,14 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
         0.0,
         3600.0,
     ),
+    ParamSpec(
+        "lio_loop.min_interval",
+        0.0,
+        "Least seconds between two messages on lio_loop/loop_closure_detection; later pairs wait, in order. "
+        "LIO-SAM takes one pair a second and keeps five (config/lio_sam.yaml sets 1.0); 0 = publish at once.",
+        0.0,
+        60.0,
+    ),
     ParamSpec("markers.max_loops", 1000, "Most recent loop closures drawn in ~/loop_markers.", 0, 1_000_000),
 )
 
@@ -59,6 +69,24 @@ def pipeline_params(config: PipelineConfig | None = None) -> tuple[ParamSpec, ..
 def all_params() -> tuple[ParamSpec, ...]:
     """Every parameter the node declares: pipeline keys first, then node-only ones."""
     return pipeline_params() + NODE_PARAMS
+
+
+ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
+"""Parameters rclpy declares on every node."""
+
+
+def unknown_overrides(overrides: Iterable[str], declared: Iterable[str]) -> str | None:
+    """One line naming the overrides (params files, `-p`) that match no declared parameter, with the closest
+    declared name each; None when all are known. `qos_overrides.*` belong to rclpy's QoS overrides."""
+    known = set(declared) | set(ROS_PARAMETERS)
+    unknown = sorted(n for n in overrides if n not in known and not n.startswith("qos_overrides."))
+    if not unknown:
+        return None
+    parts = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, sorted(known), n=1, cutoff=0.6)
+        parts.append(f"{name!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+    return f"unknown parameter{'s' * (len(unknown) > 1)} {', '.join(parts)}; place_node --list-parameters lists them"
 
 
 def yaml_scalar(value: Any) -> str:

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.core.pacing import Pacer
 from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
 from spherevlad_ros.core.ratelimit import WarningCounter
 from spherevlad_ros.core.runner import ScanRunner
@@ -62,8 +63,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help / bad option: argparse already printed
         return int(exc.code or 0)
     if options.list_parameters:
-        for spec in params.all_params():
-            print(f"{spec.name} = {spec.default!r}  # {spec.description} {spec.constraints}".rstrip())
+        try:
+            for spec in params.all_params():
+                print(f"{spec.name} = {spec.default!r}  # {spec.description} {spec.constraints}".rstrip())
+            sys.stdout.flush()
+        except BrokenPipeError:  # `place_node --list-parameters | head`: the reader has what it wanted
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
 
     import rclpy
@@ -144,6 +149,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         self._last_diag_totals: tuple[int, int, int] = (0, 0, 0)
 
         self._create_publishers()
+        self._loop_pacer = Pacer(node_cfg["lio_loop.min_interval"], self.pub_loop.publish)
         factory = pipeline_factory or _default_pipeline
         self.pipeline = factory(
             pipeline_cfg,
@@ -167,6 +173,10 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         self._create_services()
         self._subscription = self._create_subscription()
         self._diag_timer = self.create_timer(node_cfg["diagnostics.period"], self._publish_diagnostics)
+        if self._loop_pacer.interval > 0:
+            self._pacer_timer = self.create_timer(
+                min(0.1, self._loop_pacer.interval / 4), lambda: self._loop_pacer.poll(time.monotonic())
+            )
         log.info(
             f"ready: listening on {self._subscription.topic_name} "
             f"({'reliable' if pipeline_cfg.input.reliable else 'sensor-data'} QoS), "
@@ -203,6 +213,9 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             if problem:
                 raise ConfigError(problem)
             values[spec.name] = value
+        unknown = params.unknown_overrides(getattr(self, "_parameter_overrides", {}), values)
+        if unknown:
+            raise ConfigError(unknown)
         return values
 
     def _log_effective_values(self) -> None:
@@ -291,7 +304,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         """Pipeline worker thread: an accepted, verified loop closure."""
         try:
             m = self._messages
-            self.pub_loop.publish(m.loop_closure_msg(candidate))
+            self._loop_pacer.offer(m.loop_closure_msg(candidate), time.monotonic())
             self.pub_candidates.publish(m.candidate_msg(candidate))
             self.pub_constraint.publish(m.constraint_msg(candidate, self._cfg["frames.submap_prefix"]))
             self.candidates_published += 1
