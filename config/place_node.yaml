@@ -121,10 +121,15 @@
       # Torch device: 'auto', 'cpu', 'cuda' or 'cuda:N'.
       device: "auto"
     frames:
-      # Frame id of ~/odometry, ~/submap_poses and ~/loop_markers (the KISS-ICP world).
-      odom: "odom"
-      # Child frame id of ~/odometry; '' = the cloud's frame_id.
+      # Frame id of ~/odometry, ~/submap_poses and ~/loop_markers: the base's start pose (REP 105), named apart from
+      # the robot's own 'odom' as kiss-icp does.
+      odom: "odom_lidar"
+      # Child frame id of ~/odometry; '' = the cloud's frame_id (then frames.base_from_sensor must be zero).
       base: ""
+      # The sensor's static pose in frames.base: [x, y, z, roll, pitch, yaw] (m, rad; what a
+      # static_transform_publisher of base -> sensor holds). ~/odometry then carries the base's pose, and
+      # ~/submap_poses and ~/loop_markers are in the base's odometry frame.
+      base_from_sensor: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
       # Prefix of the submap frame names in ~/loop_constraint (header.frame_id = prefix + match id, child_frame_id =
       # prefix + query id).
       submap_prefix: "submap_"

@@ -38,7 +38,7 @@ def test_loop_closure_reaches_every_output_topic(tmp_path):
         assert cand["query_stamp"] == 100.3 and cand["match_stamp"] == 100.0
         c = constraints.last()
         assert (c.header.frame_id, c.child_frame_id) == ("submap_0", "submap_3")
-        assert odom.last().header.frame_id == "odom" and odom.last().child_frame_id == "lidar"
+        assert odom.last().header.frame_id == "odom_lidar" and odom.last().child_frame_id == "lidar"
         # Latched outputs reach a subscriber that joins late.
         poses = h.record(PoseArray, "/place_node/submap_poses", latched=True)
         markers = h.record(MarkerArray, "/place_node/loop_markers", latched=True)

@@ -21,8 +21,24 @@ from spherevlad_ros.core.schema import ParamSpec
 
 # Node-only parameters.
 NODE_PARAMS: tuple[ParamSpec, ...] = (
-    ParamSpec("frames.odom", "odom", "Frame id of ~/odometry, ~/submap_poses and ~/loop_markers (the KISS-ICP world)."),
-    ParamSpec("frames.base", "", "Child frame id of ~/odometry; '' = the cloud's frame_id."),
+    ParamSpec(
+        "frames.odom",
+        "odom_lidar",
+        "Frame id of ~/odometry, ~/submap_poses and ~/loop_markers: the base's start pose (REP 105), named apart "
+        "from the robot's own 'odom' as kiss-icp does.",
+    ),
+    ParamSpec(
+        "frames.base",
+        "",
+        "Child frame id of ~/odometry; '' = the cloud's frame_id (then frames.base_from_sensor must be zero).",
+    ),
+    ParamSpec(
+        "frames.base_from_sensor",
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        "The sensor's static pose in frames.base: [x, y, z, roll, pitch, yaw] (m, rad; what a static_transform_"
+        "publisher of base -> sensor holds). ~/odometry then carries the base's pose, and ~/submap_poses and "
+        "~/loop_markers are in the base's odometry frame.",
+    ),
     ParamSpec(
         "frames.submap_prefix",
         "submap_",
@@ -93,6 +109,8 @@ def yaml_scalar(value: Any) -> str:
     """A value as ROS 2 params-file YAML keeps its type: floats always with a decimal point, strings quoted."""
     if isinstance(value, bool):
         return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(yaml_scalar(v) for v in value) + "]"
     if isinstance(value, int):
         return str(value)
     if isinstance(value, float):

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.core.extrinsics import Extrinsics
 from spherevlad_ros.core.pacing import Pacer
 from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
 from spherevlad_ros.core.ratelimit import WarningCounter
@@ -135,6 +136,9 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         specs = {spec.name: spec for spec in params.all_params()}
         node_cfg = {k: v for k, v in self._values.items() if not specs[k].pipeline}
         self._cfg = node_cfg
+        self._extrinsics = Extrinsics(node_cfg["frames.base_from_sensor"])
+        if not self._extrinsics.identity and not node_cfg["frames.base"]:
+            raise ConfigError("frames.base_from_sensor is set: name the base frame in frames.base (e.g. base_link)")
         pipeline_cfg = PipelineConfig.from_dict({k: v for k, v in self._values.items() if specs[k].pipeline})
         self._pipeline_config = pipeline_cfg
         self._log_effective_values()
@@ -212,7 +216,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             problem = spec.problem(value)
             if problem:
                 raise ConfigError(problem)
-            values[spec.name] = value
+            values[spec.name] = list(value) if isinstance(spec.default, list) else value
         unknown = params.unknown_overrides(getattr(self, "_parameter_overrides", {}), values)
         if unknown:
             raise ConfigError(unknown)
@@ -296,7 +300,8 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         if result.pose is not None:
             child = self._cfg["frames.base"] or scan.frame_id or "base_link"
             stamp = scan.stamp if result.pose_stamp is None else result.pose_stamp  # when the pose holds
-            self.pub_odometry.publish(self._messages.odometry_msg(stamp, result.pose, self._cfg["frames.odom"], child))
+            pose = self._extrinsics.odometry(result.pose)
+            self.pub_odometry.publish(self._messages.odometry_msg(stamp, pose, self._cfg["frames.odom"], child))
 
     # ----------------------------------------------------------------------------------------------- outputs
 
@@ -308,7 +313,9 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             self.pub_candidates.publish(m.candidate_msg(candidate))
             self.pub_constraint.publish(m.constraint_msg(candidate, self._cfg["frames.submap_prefix"]))
             self.candidates_published += 1
-            self._loops.append((candidate.query_pose, candidate.match_pose))
+            self._loops.append(
+                (self._extrinsics.world(candidate.query_pose), self._extrinsics.world(candidate.match_pose))
+            )
             self.get_logger().info(
                 f"loop closure: submap {candidate.query_id} (t={candidate.query_stamp:.3f}) -> "
                 f"{candidate.match_id} (t={candidate.match_stamp:.3f}), distance {candidate.descriptor_distance:.3f}, "
@@ -320,7 +327,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
 
     def _on_submap(self, submap: Any) -> None:
         try:
-            self._poses_cache.append((int(submap.id), float(submap.stamp), submap.pose))
+            self._poses_cache.append((int(submap.id), float(submap.stamp), self._extrinsics.world(submap.pose)))
             self.pub_submaps.publish(
                 self._messages.submap_poses_msg(self._poses_cache, self._cfg["frames.odom"], float(submap.stamp))
             )
@@ -328,7 +335,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             self.warnings.warn("internal_error", f"publishing submap poses failed: {type(exc).__name__}: {exc}")
 
     def _publish_submap_poses(self) -> None:
-        self._poses_cache = [(int(i), float(s), p) for i, s, p in self.pipeline.submap_poses()]
+        self._poses_cache = [(int(i), float(s), self._extrinsics.world(p)) for i, s, p in self.pipeline.submap_poses()]
         self.pub_submaps.publish(
             self._messages.submap_poses_msg(self._poses_cache, self._cfg["frames.odom"], self.runner.last_stamp)
         )
