@@ -62,6 +62,6 @@ def test_node_refuses_extrinsics_without_a_base_frame(tmp_path):
     pytest.importorskip("rclpy")
     from test_node_support import FakePipeline, ros_harness
 
-    with pytest.raises(ConfigError, match="frames.base"):
+    with pytest.raises(ConfigError, match=r"frames\.base"):
         with ros_harness({"frames.base_from_sensor": MOUNT}, FakePipeline):
             pass

@@ -19,6 +19,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, Pose, PoseArray
 from nav_msgs.msg import Odometry
+from scipy.spatial.transform import Rotation
 from std_msgs.msg import ColorRGBA, Float64MultiArray, Header, MultiArrayDimension, String
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -143,3 +144,18 @@ def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.3f}" if math.isfinite(v) else str(v)
     return str(v)
+
+
+def constraint_from_msg(msg: Odometry, submap_prefix: str) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """What a pose-graph backend takes from `~/loop_constraint`: (match id, query id, T_match_query, 6x6
+    covariance in x, y, z, rot x, rot y, rot z). Inverse of `constraint_msg`."""
+    ids = []
+    for frame in (msg.header.frame_id, msg.child_frame_id):
+        if not frame.startswith(submap_prefix) or not frame[len(submap_prefix) :].isdigit():
+            raise ValueError(f"loop constraint frame {frame!r} is not {submap_prefix}<id>")
+        ids.append(int(frame[len(submap_prefix) :]))
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat((q.x, q.y, q.z, q.w)).as_matrix()
+    T[:3, 3] = (p.x, p.y, p.z)
+    return ids[0], ids[1], T, np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)
