@@ -47,6 +47,7 @@ class ReplayResult:
     scans: int = 0
     unreadable: int = 0
     wall_s: float = 0.0
+    pose_topics: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -108,7 +109,9 @@ def replay(
         candidates = pipeline.candidates()
         submaps = [(i, s, P, record.distances.get(i, math.nan)) for i, s, P in pipeline.submap_poses()]
         stats = {**pipeline.stats(), **runner.stats(), **{f"input.{k}": n for k, n in warnings.counts().items()}}
-        result = ReplayResult(candidates, submaps, stats, scans=len(record.stamps), wall_s=wall)
+        result = ReplayResult(
+            candidates, submaps, stats, scans=len(record.stamps), wall_s=wall, pose_topics=info.pose_topics
+        )
         result.unreadable = unreadable + sum(warnings.counts().get(k, 0) for k in ("bad_cloud", "empty_cloud"))
         if truth is not None:
             _evaluate(result, truth, record, config, gt_radius)

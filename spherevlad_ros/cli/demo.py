@@ -6,19 +6,24 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import shutil
 import sys
 import time
 from pathlib import Path
 
-from spherevlad_ros.cli.replay import print_summary
+from spherevlad_ros.cli.replay import print_summary, progress_wanted
 from spherevlad_ros.core.backend import UNTRAINED_NOTE
 from spherevlad_ros.core.config import PipelineConfig
 from spherevlad_ros.errors import SphereVladError
 from spherevlad_ros.model.model_file import default_model_path
 from spherevlad_ros.replay import replay
+from spherevlad_ros.sim.sensors import SENSORS
 from spherevlad_ros.sim.simulation import simulate_drive
 from spherevlad_ros.sim.writers import write_rosbag
+
+DEFAULT_OUT = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "spherevlad_ros" / "demo"
+"""Regenerable output (a 220 MB bag): a cache, not the working directory."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -27,9 +32,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="simulate a drive with revisits, replay it through the pipeline, report closures and ATE",
         description=__doc__,
     )
-    p.add_argument("--out", type=Path, default=Path("demo_out"), help="output directory (default demo_out)")
+    p.add_argument(
+        "--out", type=Path, default=DEFAULT_OUT, help=f"output directory, about 250 MB (default {DEFAULT_OUT})"
+    )
     p.add_argument("--length", type=float, default=350.0, help="metres to drive (default 350)")
-    p.add_argument("--sensor", default="vlp16", help="vlp16 (default), hdl64, os1_64, os1_128")
+    p.add_argument("--sensor", default="vlp16", choices=sorted(SENSORS), help="simulated LiDAR (default vlp16)")
     p.add_argument("--preset", default="urban", help="town preset: urban (default), suburban, campus")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backend", default="spherevlad++", help="spherevlad++ (default), spherevlad, scancontext")
@@ -77,7 +84,9 @@ def run(args: argparse.Namespace) -> int:
             PipelineConfig.from_file(args.config, overrides) if args.config else PipelineConfig.from_dict(overrides)
         )
         print(f"replaying through the pipeline ({args.backend}) ...", flush=True)
-        result = replay(bag, "/points", config, poses="/ground_truth/odom", out=out, progress=not args.no_progress)
+        result = replay(
+            bag, "/points", config, poses="/ground_truth/odom", out=out, progress=progress_wanted(args.no_progress)
+        )
     except (SphereVladError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -13,6 +13,16 @@ from spherevlad_ros.errors import ConfigError, SphereVladError
 from spherevlad_ros.evaluation.closures import GT_RADIUS
 from spherevlad_ros.replay import ReplayResult, replay
 
+CHECK_COUNTS = frozenset(
+    {"verification_rejected", "overlap_rejected", "consistency_rejected", "odometry_implausible", "ambiguous"}
+)
+"""Pipeline counts of database hits that verification or consistency turned down: its work, not faults."""
+
+
+def progress_wanted(no_progress: bool) -> bool:
+    """Progress bars only on a terminal (a log file would get one carriage-return line per update)."""
+    return not no_progress and sys.stderr.isatty()
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -85,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
             localisation_only=args.localisation,
             out=args.out,
             rate=args.rate,
-            progress=not args.no_progress,
+            progress=progress_wanted(args.no_progress),
             gt_radius=args.gt_radius,
         )
     except (SphereVladError, OSError) as exc:
@@ -105,10 +115,20 @@ def print_summary(result: ReplayResult) -> None:
     )
     if not st.get("model_trained", 1):
         print(f"WARNING: {UNTRAINED_NOTE}")
+    if result.candidates:
+        print(
+            f"  {'query':>5} {'match':>5}  {'t_query (s)':>16} {'t_match (s)':>16}  "
+            f"{'descriptor':>10}  fitness  rmse (m)"
+        )
     for c in result.candidates:
         print(
-            f"  closure {c.query_id:4d} -> {c.match_id:4d}  t=[{c.query_stamp:.3f}, {c.match_stamp:.3f}]  "
-            f"desc {c.descriptor_distance:.3f}  fitness {c.fitness:.2f}  rmse {c.rmse:.2f} m"
+            f"  {c.query_id:5d} {c.match_id:5d}  {c.query_stamp:16.3f} {c.match_stamp:16.3f}  "
+            f"{c.descriptor_distance:10.3f}  {c.fitness:7.2f}  {c.rmse:8.2f}"
+        )
+    if not result.evaluation and result.pose_topics:
+        print(
+            f"no ground truth given; the bag has pose topics {', '.join(result.pose_topics)}: "
+            f"--poses {result.pose_topics[0]} reports precision, recall and ATE"
         )
     if result.evaluation:
         ev = result.evaluation
@@ -131,8 +151,12 @@ def print_summary(result: ReplayResult) -> None:
         )
     if result.ate:
         print(f"ATE odometry {result.ate['ate_before_m']:.3f} m -> pose graph {result.ate['ate_after_m']:.3f} m")
-    warnings = {k: v for k, v in st.items() if k.startswith("warnings.")}
-    if warnings:
-        print("warnings: " + ", ".join(f"{k[9:]}={v}" for k, v in warnings.items()))
+    counts = {k[9:]: v for k, v in st.items() if k.startswith("warnings.")}
+    checks = {k: v for k, v in counts.items() if k in CHECK_COUNTS}
+    problems = {k: v for k, v in counts.items() if k not in CHECK_COUNTS}
+    if checks:
+        print("candidates the checks turned down (normal): " + ", ".join(f"{k} {v}" for k, v in checks.items()))
+    if problems:
+        print("bad input or losses: " + ", ".join(f"{k} {v}" for k, v in problems.items()))
     for f in result.files:
         print(f"wrote {f}")

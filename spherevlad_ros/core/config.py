@@ -259,7 +259,12 @@ class PipelineConfig:
         try:
             text = path.read_text()
             data = yaml.safe_load(text) if path.suffix in (".yaml", ".yml") else json.loads(text)
-        except (OSError, yaml.YAMLError, json.JSONDecodeError) as exc:
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+            problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+            raise ConfigError(f"{path}: malformed YAML{where}: {problem}") from exc
+        except (OSError, json.JSONDecodeError) as exc:
             raise ConfigError(f"{path}: cannot read parameters: {exc}") from exc
         data = data or {}
         if not isinstance(data, dict):

@@ -54,11 +54,35 @@ def open_bag(bag: str | Path) -> Iterator[Any]:
         reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY))
         reader.open()
     except _OPEN_ERRORS as exc:
-        raise DatasetError(f"cannot open bag {bag}: {exc}") from exc
+        raise DatasetError(_open_problem(bag, exc)) from exc
     try:
         yield reader
     finally:
         reader.close()
+
+
+def _open_problem(bag: Path, exc: Exception) -> str:
+    """One line saying why `bag` cannot be opened and, where there is one, how to recover."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if bag.is_file():
+        with bag.open("rb") as f:
+            head = f.read(13)
+        if head != b"#ROSBAG V2.0\n":
+            hint = "; give the rosbag2 folder that holds it" if bag.suffix in (".mcap", ".db3") else ""
+            return f"cannot open bag {bag}: not a ROS 1 bag (no '#ROSBAG V2.0' header) nor a rosbag2 folder{hint}"
+        return f"cannot open bag {bag}: damaged ROS 1 bag ({text}); `rosbag reindex` may recover it"
+    if bag.is_dir() and not (bag / "metadata.yaml").is_file():
+        files = sorted(p.name for p in bag.iterdir() if p.suffix in (".mcap", ".db3"))
+        hint = f" (it holds {', '.join(files[:3])}: `ros2 bag reindex {bag}` writes one)" if files else ""
+        return f"cannot open bag folder {bag}: no metadata.yaml, so it is not a rosbag2 bag{hint}"
+    if "end magic" in text:
+        return (
+            f"cannot open bag folder {bag}: an MCAP file ends early (truncated recording: {text}); "
+            f"`mcap recover FILE -o FIXED.mcap` (the mcap CLI) rewrites what it holds, then `ros2 bag reindex {bag}`"
+        )
+    if "magic" in text:
+        return f"cannot open bag folder {bag}: a storage file is not MCAP or is damaged ({text})"
+    return f"cannot open bag {bag}: {text}"
 
 
 def _connections(reader: Any, bag: Path, topic: str) -> list[Any]:

@@ -1,0 +1,68 @@
+"""Errors a user reads: one clear line each, no traceback (bags, params files, demo options), and the replay's
+summary names what it counts."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+from test_pipeline_support import loop_drive, write_bag
+
+from spherevlad_ros.cli import main as cli_main
+
+
+@pytest.fixture(scope="module")
+def good_bag(tmp_path_factory):
+    return write_bag(tmp_path_factory.mktemp("good") / "drive", loop_drive(laps=0.2, step=2.0, density=0.05), "mcap")
+
+
+def _replay_error(capsys, *args: str) -> str:
+    code = cli_main(["replay", *args, "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code != 0 and len(err) == 1, err
+    assert "Traceback" not in err[0]
+    return err[0]
+
+
+def test_malformed_yaml_config(tmp_path, good_bag, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("matching:\n  top_k: [1, 2\n  b: {")
+    line = _replay_error(capsys, str(good_bag), "--config", str(bad))
+    assert "bad.yaml: malformed YAML (line" in line
+
+
+def test_random_bytes_as_a_bag(tmp_path, capsys):
+    bag = tmp_path / "random.bag"
+    bag.write_bytes(bytes(range(256)) * 8)
+    assert "not a ROS 1 bag" in _replay_error(capsys, str(bag))
+
+
+def test_folder_with_a_garbage_mcap_names_the_folder(tmp_path, capsys):
+    folder = tmp_path / "garbage"
+    folder.mkdir()
+    (folder / "x.mcap").write_bytes(b"\xdd" * 3000)
+    line = _replay_error(capsys, str(folder))
+    assert f"bag folder {folder}" in line and "metadata.yaml" in line and "x.mcap" in line
+
+
+def test_truncated_mcap_says_how_to_recover(tmp_path, good_bag, capsys):
+    folder = tmp_path / "truncated"
+    shutil.copytree(good_bag, folder)
+    mcap = next(folder.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size * 2 // 3])
+    line = _replay_error(capsys, str(folder))
+    assert "truncated" in line and "mcap recover" in line
+
+
+def test_demo_rejects_an_unknown_sensor_before_simulating(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["demo", "--sensor", "vlp32"])
+    out = capsys.readouterr()
+    assert exc.value.code == 2 and "simulating" not in out.out and "vlp32" in out.err
+
+
+def test_replay_summary_hints_ground_truth_and_names_counts(tmp_path, good_bag, capsys):
+    assert cli_main(["replay", str(good_bag), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "--poses /gt reports precision, recall and ATE" in out
+    assert "warnings:" not in out
