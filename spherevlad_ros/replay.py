@@ -29,6 +29,7 @@ from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.evaluation.closures import GT_RADIUS, GroundTruth, evaluate_closures, pose_graph_ate, write_closures
 from spherevlad_ros.evaluation.lio_sam import lio_sam_summary
 from spherevlad_ros.evaluation.plots import plot_replay
+from spherevlad_ros.evaluation.trajectory import write_tum
 from spherevlad_ros.io.bags import BagInfo, bag_info, iter_messages
 from spherevlad_ros.io.pointcloud import cloud_header, message_to_scan
 
@@ -48,6 +49,8 @@ class ReplayResult:
     unreadable: int = 0
     wall_s: float = 0.0
     pose_topics: list[str] = field(default_factory=list)
+    truth: tuple[np.ndarray, np.ndarray] | None = None
+    """(stamps, poses) of the ground truth where the submap key poses hold."""
 
 
 @dataclass
@@ -160,8 +163,26 @@ def _evaluate(
     submaps = result.submaps
     timed = submaps if truth.by_order else [(i, record.pose_stamps.get(i, s), P, d) for i, s, P, d in submaps]
     result.evaluation = evaluate_closures(result.candidates, timed, truth, config, gt_radius)
-    result.ate = pose_graph_ate(result.candidates, submaps, truth.at(np.array([s[1] for s in timed])))
+    stamps = np.array([s[1] for s in timed])
+    result.truth = (stamps, truth.at(stamps))
+    result.ate = pose_graph_ate(result.candidates, submaps, result.truth[1])
     result.lio_sam = lio_sam_summary(result.candidates, truth.scan_stamps, truth.at(truth.scan_stamps))
+
+
+def _write_trajectories(out: Path, result: ReplayResult) -> list[Path]:
+    """odometry.tum, and with ground truth optimised.tum and ground_truth.tum: the submap key poses, one stamp
+    each (where the key pose holds), so `evo_ape tum ground_truth.tum optimised.tum -a` pairs them exactly."""
+    if not result.submaps:
+        return []
+    poses = np.stack([s[2] for s in result.submaps])
+    stamps = result.truth[0] if result.truth is not None else np.array([s[1] for s in result.submaps])
+    files = [write_tum(out / "odometry.tum", stamps, poses)]
+    if result.truth is not None:
+        files.append(write_tum(out / "ground_truth.tum", stamps, result.truth[1]))
+        optimised = (result.ate or {}).get("optimised")
+        if optimised is not None:
+            files.append(write_tum(out / "optimised.tum", stamps, optimised))
+    return files
 
 
 def _write_outputs(
@@ -187,6 +208,7 @@ def _write_outputs(
         "lio_sam": result.lio_sam,
         "config": config.to_dict(),
     }
+    result.files += _write_trajectories(out, result)
     (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=1, default=str))
     result.files.append(out / "summary.json")
     if plot and result.submaps:

@@ -74,6 +74,21 @@ def test_replay_reports_precision_recall_and_writes_files(results):
     assert (out / "trajectory.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_replay_writes_tum_trajectories_that_give_its_ate(results):
+    from spherevlad_ros.evaluation.trajectory import ate
+    from spherevlad_ros.io.poses import read_tum_poses
+
+    res = results["mcap"]
+    out = res.files[0].parent
+    loaded = {}
+    for name in ("odometry", "optimised", "ground_truth"):
+        stamps, poses = read_tum_poses(out / f"{name}.tum")
+        assert len(stamps) == len(res.submaps) and np.all(np.diff(stamps) > 0), name
+        loaded[name] = poses
+    assert ate(loaded["odometry"], loaded["ground_truth"]) == pytest.approx(res.ate["ate_before_m"], abs=1e-6)
+    assert ate(loaded["optimised"], loaded["ground_truth"]) == pytest.approx(res.ate["ate_after_m"], abs=1e-6)
+
+
 def test_cli_replay_with_prior_database_in_localisation_mode(results, bags, tmp_path, capsys):
     """Second session: localise against the first replay's database; the same places are recognised."""
     prior = results["mcap"].files[0].parent / "database"

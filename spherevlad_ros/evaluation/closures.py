@@ -16,7 +16,8 @@ from spherevlad_ros.core.geometry import gravity_aligned, roll_pitch_yaw, yaw_of
 from spherevlad_ros.core.jsonsafe import json_safe
 from spherevlad_ros.core.types import LoopCandidate
 from spherevlad_ros.errors import DatasetError
-from spherevlad_ros.evaluation.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
+from spherevlad_ros.evaluation.pose_graph import LoopConstraint, optimise_pose_graph
+from spherevlad_ros.evaluation.trajectory import ate
 from spherevlad_ros.io.bags import read_pose_topic
 from spherevlad_ros.io.poses import detect_pose_format, interpolate_poses, read_kitti_poses, read_tum_poses
 
@@ -160,14 +161,14 @@ def pose_graph_ate(
         for c in candidates
         if c.match_id in row and c.query_id in row
     ]
-    before = absolute_trajectory_error(poses, truth_poses)
+    before = ate(poses, truth_poses)
     try:
         optimised = optimise_pose_graph(poses, loops) if loops else poses
     except ImportError:
         return {"ate_before_m": before, "ate_after_m": float("nan"), "loops": len(loops), "note": "gtsam missing"}
     return {
         "ate_before_m": before,
-        "ate_after_m": absolute_trajectory_error(optimised, truth_poses),
+        "ate_after_m": ate(optimised, truth_poses),
         "loops": len(loops),
         "optimised": optimised,
     }
