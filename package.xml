@@ -22,9 +22,15 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-psutil</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <!--
-    pip-only dependencies (no rosdep keys on every platform): torch, kiss-icp, rosbags, scipy, tqdm,
-    matplotlib, trimesh/embreex (simulator), faiss-cpu (large-map index), gtsam (pose-graph example).
+    pip-only dependencies (no rosdep keys): torch, kiss-icp, rosbags, pointcloud2, trimesh/embreex (simulator),
+    faiss-cpu (large-map index), gtsam (pose-graph example); requirements-system-ros.txt installs them.
     They are declared in setup.py (install_requires / extras) and installed, pinned, by the Makefile
     from requirements.lock.
   -->

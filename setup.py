@@ -15,12 +15,14 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
+        (f"share/{PACKAGE}/rviz", glob("rviz/*.rviz")),
     ],
     python_requires=">=3.10",
     install_requires=[
         "numpy",
         "torch>=2.4",
-        "kiss-icp>=1.3.0",
+        "kiss-icp==1.3.0",  # GuardedOdometry drives KISS-ICP 1.3.0 internals (test_odometry_guard.py)
         "rosbags>=0.10",
         "scipy",
         "tqdm",
