@@ -5,7 +5,7 @@ cost does not depend on the content), batches of 2 tuples, measured for the defa
 "cached" and "exact" hard-subset mining and for the full backward of "mean" (see TrainConfig.mining).
 The first step (cache fill, warm-up) is not timed.
 
-    .venv/bin/python bench/train.py [--steps 6] [--threads 2] [--bandwidth 32]
+    .venv/bin/python bench/train.py [--steps 6] [--threads 2] [--bandwidth 32] [--variants invariant official]
 """
 
 from __future__ import annotations
@@ -34,10 +34,12 @@ def dataset(bandwidth: int, n: int = 200) -> TupleDataset:
     return TupleDataset(pano, TupleMiner(pos), Augmenter(AugmentConfig(reproject_probability=0.0)))
 
 
-def measure(name: str, bandwidth: int, steps: int, reduction: str, mining: str) -> float:
+def measure(name: str, bandwidth: int, steps: int, reduction: str, mining: str, variant: str) -> float:
     torch.manual_seed(0)
     cfg = TrainConfig(batch_tuples=2, max_steps=steps + 1, reduction=reduction, mining=mining, checkpoint_every=0)
-    trainer = Trainer(build_model(name, bandwidth), dataset(bandwidth), cfg)
+    data = dataset(bandwidth)
+    data.lazy = mining == "cached"  # as the recipe trains: only the 5 forwarded members are augmented
+    trainer = Trainer(build_model(name, bandwidth, variant=variant), data, cfg)
     trainer.train()
     seconds = [h["seconds"] for h in trainer.history[1:]]  # the first step warms up caches
     return 2 * len(seconds) / sum(seconds)
@@ -48,14 +50,18 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--bandwidth", type=int, default=32)
+    parser.add_argument("--variants", nargs="+", default=["invariant", "official"], choices=["invariant", "official"])
+    parser.add_argument("--no-full", action="store_true", help="only the recipe's max + cached mining")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} threads, bandwidth {args.bandwidth}, batch 2 tuples x 22")
-    for name in ("spherevlad++", "spherevlad"):
-        for reduction, mining in (("max", "cached"), ("max", "exact"), ("mean", "none")):
-            tps = measure(name, args.bandwidth, args.steps, reduction, mining)
-            label = f"{reduction}, mining {mining}"
-            print(f"{name:13s} {label:22s} {tps:6.2f} tuples/s")
+    settings = [("max", "cached")] if args.no_full else [("max", "cached"), ("max", "exact"), ("mean", "none")]
+    for variant in args.variants:
+        for name in ("spherevlad++", "spherevlad"):
+            for reduction, mining in settings:
+                tps = measure(name, args.bandwidth, args.steps, reduction, mining, variant)
+                label = f"{reduction}, mining {mining}"
+                print(f"{name:13s} {variant:10s} {label:22s} {tps:6.2f} tuples/s")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak resident memory: {peak:.0f} MiB")
 
