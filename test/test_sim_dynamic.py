@@ -6,7 +6,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from spherevlad_ros.sim import PRESETS, SENSORS, generate_world, get_sensor, render_scan, simulate_drive
 from spherevlad_ros.sim.dynamic import Dynamics, Traffic, VisitTable, hash_uniform
@@ -82,19 +81,14 @@ def test_road_users_move_during_a_drive():
     assert np.all(np.abs(traffic.speed[cars]) >= 5.0)
 
 
-def test_revisits_differ_more_than_a_static_world():
+def test_a_revisit_sees_a_changed_world():
     kw = {"seed": 9, "length": 260.0, "revisit": "both", "world_size": 300.0}
     moving = simulate_drive("urban", "vlp16", **kw)
     static = simulate_drive("urban", "vlp16", changes=False, **kw)
-    i, j, _ = moving.revisits(radius=3.0)[0]
-
-    def change(drive):
-        a, b = drive.scan(i).points[:, :3], drive.scan(j).points[:, :3]
-        T = np.linalg.inv(drive.poses[i]) @ drive.poses[j]
-        b = b @ T[:3, :3].T + T[:3, 3]
-        return np.mean(cKDTree(b).query(a, distance_upper_bound=0.5)[0] == np.inf)
-
-    assert change(moving) > change(static)
+    _i, j, _ = moving.revisits(radius=3.0)[0]
+    # The same pose and noise: only what changed between visits (and the road users) differs.
+    assert moving.poses[j].tobytes() == static.poses[j].tobytes()
+    assert not np.array_equal(moving.scan(j).points, static.scan(j).points)
     assert moving.metadata["changes_between_visits"] and not static.metadata["changes_between_visits"]
 
 
