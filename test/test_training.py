@@ -340,17 +340,23 @@ def test_export_command_writes_a_loadable_model(tmp_path) -> None:
         assert torch.allclose(loaded.encode_panoramas(pano), net.eval()(pano), atol=1e-5)
 
 
-def test_recipe_finetune_stage_starts_from_the_main_stage(tmp_path) -> None:
-    from spherevlad_ros.training.recipe import DEFAULT_RECIPE, TrainingData, merge
-    from spherevlad_ros.training.run import train_model
+def _random_training_data():
+    """Two loops of 30 submaps of random points, projected at bandwidth 8 (a recipe's TrainingData)."""
+    from spherevlad_ros.training.recipe import TrainingData
 
     pos, groups = _two_loops(30)
     rng = np.random.default_rng(0)
-    cfg = ProjectionConfig(bandwidth=8)
     points = [rng.uniform(-20, 20, (500, 3)).astype(np.float32) for _ in pos]
-    pano = torch.from_numpy(np.stack([project_numpy(p, cfg) for p in points]))
-    data = TrainingData(pano, pos, np.zeros(len(pos)), groups, np.arange(len(pos)) * 3.0,
+    pano = torch.from_numpy(np.stack([project_numpy(p, ProjectionConfig(bandwidth=8)) for p in points]))
+    return TrainingData(pano, pos, np.zeros(len(pos)), groups, np.arange(len(pos)) * 3.0,
                         [p.astype(np.float16) for p in points])  # fmt: skip
+
+
+def test_recipe_finetune_stage_starts_from_the_main_stage(tmp_path) -> None:
+    from spherevlad_ros.training.recipe import DEFAULT_RECIPE, merge
+    from spherevlad_ros.training.run import train_model
+
+    data = _random_training_data()
     recipe = merge(DEFAULT_RECIPE, {
         "projection": {"bandwidth": 8},
         "train": {"lr": 1e-3, "batch_tuples": 2, "max_steps": 2, "mining": "cached", "checkpoint_every": 0},
@@ -418,15 +424,10 @@ def test_density_augmentation_draws_a_voxel_and_a_share_of_points() -> None:
 
 
 def test_recipe_stages_switch_the_network_variant(tmp_path) -> None:
-    from spherevlad_ros.training.recipe import DEFAULT_RECIPE, TrainingData, merge
+    from spherevlad_ros.training.recipe import DEFAULT_RECIPE, merge
     from spherevlad_ros.training.run import train_model, variant_of
 
-    pos, groups = _two_loops(30)
-    rng = np.random.default_rng(0)
-    points = [rng.uniform(-20, 20, (500, 3)).astype(np.float32) for _ in pos]
-    pano = torch.from_numpy(np.stack([project_numpy(p, ProjectionConfig(bandwidth=8)) for p in points]))
-    data = TrainingData(pano, pos, np.zeros(len(pos)), groups, np.arange(len(pos)) * 3.0,
-                        [p.astype(np.float16) for p in points])  # fmt: skip
+    data = _random_training_data()
     recipe = merge(DEFAULT_RECIPE, {
         "projection": {"bandwidth": 8},
         "train": {"lr": 1e-3, "batch_tuples": 2, "max_steps": 1, "mining": "cached", "checkpoint_every": 0},
