@@ -30,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output directory (default demo_out)")
     p.add_argument("--length", type=float, default=350.0, help="metres to drive (default 350)")
     p.add_argument("--sensor", default="vlp16", help="vlp16 (default), hdl64, os1_64, os1_128")
-    p.add_argument("--preset", default="urban", help="town preset: urban (default), suburban, campus")
+    p.add_argument("--preset", default="urban", help="town preset: urban (default), suburban, campus, highway, village")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backend", default="spherevlad++", help="spherevlad++ (default), spherevlad, scancontext")
     p.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"))
@@ -56,7 +56,12 @@ def run(args: argparse.Namespace) -> int:
     )
     try:
         drive = simulate_drive(
-            args.preset, args.sensor, seed=args.seed, length=args.length, revisit="both", motion_distortion=True
+            args.preset,
+            args.sensor,
+            seed=args.seed,
+            length=args.length,
+            revisit="both",
+            motion_distortion=True,
         )
         bag = out / f"drive_{args.storage}"
         if bag.exists():
@@ -64,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         write_rosbag(drive, bag, storage=args.storage, topic="/points", odom_topic="/ground_truth/odom")
         revisits = drive.revisits()
         print(
-            f"  {len(drive.frames)} scans, {drive.metadata['length_driven_m']:.0f} m, "
+            f"  {len(drive)} scans, {drive.metadata['length_driven_m']:.0f} m, "
             f"{sum(s for *_, s in revisits)} same- and {sum(not s for *_, s in revisits)} reverse-direction revisit "
             f"scans; bag {bag} ({time.perf_counter() - t0:.0f} s)",
             flush=True,
