@@ -119,8 +119,8 @@ class Queries:
     position: np.ndarray
 
 
-def positions(maps: Maps) -> list[Place]:
-    return [Place(seq, maps.poses[seq][f]) for seq in QUERY_SEQUENCES for f in QUERY_FRAMES]
+def positions(maps: Maps, sequences: Sequence[str] = QUERY_SEQUENCES) -> list[Place]:
+    return [Place(seq, maps.poses[seq][f]) for seq in sequences for f in QUERY_FRAMES]
 
 
 def perturbed(base: list[Place], n: int, draws: np.ndarray) -> Queries:
@@ -196,6 +196,13 @@ def main() -> None:
         "--model", type=Path, action="append", default=[], help="model file (repeatable; default: the shipped two)"
     )
     p.add_argument("--queries", type=int, default=120, help="queries per density / offset cell (default 120)")
+    p.add_argument(
+        "--query-sequences",
+        nargs="+",
+        default=list(QUERY_SEQUENCES),
+        help="where queries come from (default the held-out 03 04 05; 00 01 02 are the training sequences, for "
+        "choices that must not look at held-out data)",
+    )
     p.add_argument("--voxel", type=float, default=0.4, help="map voxel of the viewpoint and offset sweeps (m)")
     p.add_argument("--radius", type=float, default=50.0, help="submap radius (m)")
     p.add_argument("--success-radius", type=float, default=10.0, help="metres, horizontal (default 10)")
@@ -216,13 +223,14 @@ def main() -> None:
     maps = Maps(args.root, SEQUENCES)
     descriptors = load_descriptors(args.model, args.radius)
     database = [Place(seq, maps.poses[seq][f]) for seq in SEQUENCES for f in DATABASE_FRAMES]
-    base = positions(maps)
+    base = positions(maps, args.query_sequences)
     rng = np.random.default_rng(args.seed)
     n = args.queries
     random_draws = np.column_stack([rng.uniform(-3.0, 3.0, (n, 2)), rng.uniform(0.0, 2 * np.pi, n)])
     offset_yaw, offset_dir = rng.uniform(0.0, 2 * np.pi, n), rng.uniform(0.0, 2 * np.pi, n)
     print(
-        f"KITTI {', '.join(SEQUENCES)} (queries from {', '.join(QUERY_SEQUENCES)}): database {len(database)} submaps "
+        f"KITTI {', '.join(SEQUENCES)} (queries from {', '.join(args.query_sequences)}): "
+        f"database {len(database)} submaps "
         f"(frames {DATABASE_FRAMES}), {len(base)} query positions (frames 1-8), radius {args.radius:g} m, success "
         f"radius {args.success_radius:g} m, seed {args.seed}; maps fused in {time.perf_counter() - t0:.1f} s"
     )

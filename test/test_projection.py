@@ -193,3 +193,19 @@ def test_voxel_snaps_points_to_voxel_centres():
     assert not np.allclose(project_numpy((centres + jitter).astype(np.float32)), snapped)
     with pytest.raises(ValueError, match="voxel"):
         ProjectionConfig(voxel=-1.0)
+
+
+def test_subcolumns_average_the_nearest_range_of_azimuth_slices():
+    cfg = ProjectionConfig(normalisation="none", subcolumns=4)
+    # two points in one pixel, in different slices: the pixel holds their mean; one slice: their minimum
+    col_width = 2 * np.pi / 64
+    az = np.array([0.3 * col_width, 0.8 * col_width]) - np.pi + 1e-6  # column 63's first and last slice
+    pts = np.stack([np.cos(-az) * [5.0, 9.0], np.sin(-az) * [5.0, 9.0], [0.0, 0.0]], 1).astype(np.float32)
+    image = project_numpy(pts, cfg)
+    assert image.max() == pytest.approx(7.0, abs=1e-4)
+    same_slice = np.stack([np.cos(-az[:1]) * [5.0, 9.0], np.sin(-az[:1]) * [5.0, 9.0], [0.0, 0.0]], 1)
+    assert project_numpy(same_slice.astype(np.float32), cfg).max() == pytest.approx(5.0, abs=1e-4)
+    np.testing.assert_array_equal(project_numpy(pts, ProjectionConfig(normalisation="none", subcolumns=1)),
+                                  project_numpy(pts, RAW))  # fmt: skip
+    with pytest.raises(ValueError, match="subcolumns"):
+        ProjectionConfig(subcolumns=0)

@@ -69,11 +69,14 @@ class ScriptedSphereVlad(nn.Module):
         self.radius = float(projection.radius)
         self.normalisation = str(projection.normalisation)
         self.voxel = float(projection.voxel)
+        self.subcolumns = int(projection.subcolumns)
 
     @torch.jit.export
     def project(self, points: torch.Tensor) -> torch.Tensor:
         """Panorama (2b, 2b) of points (N, >=3) (extra columns ignored, float32)."""
-        return project_tensor(points.to(torch.float32), self.bandwidth, self.radius, self.normalisation, self.voxel)
+        return project_tensor(
+            points.to(torch.float32), self.bandwidth, self.radius, self.normalisation, self.voxel, self.subcolumns
+        )
 
     @torch.jit.export
     def encode_panoramas(self, panoramas: torch.Tensor) -> torch.Tensor:
@@ -142,6 +145,7 @@ def export_model(
         "radius": projection.radius,
         "normalisation": projection.normalisation,
         "voxel": projection.voxel,
+        "subcolumns": projection.subcolumns,
         "variant": str(getattr(net, "variant", "official")),
         "descriptor_dim": int(getattr(net, "descriptor_dim", 512)),
         "attention": bool(getattr(net, "use_attention", name == "spherevlad++")),
@@ -245,7 +249,12 @@ def projection_from_metadata(metadata: dict) -> ProjectionConfig:
     voxel = metadata.get("voxel", 0.0)
     if isinstance(voxel, bool) or not isinstance(voxel, (int, float)):
         raise ValueError(f"voxel should be a number, got {voxel!r}")
-    return ProjectionConfig(metadata["bandwidth"], metadata["radius"], metadata["normalisation"], float(voxel))
+    subcolumns = metadata.get("subcolumns", 1)
+    if isinstance(subcolumns, bool) or not isinstance(subcolumns, int):
+        raise ValueError(f"subcolumns should be an integer, got {subcolumns!r}")
+    return ProjectionConfig(
+        metadata["bandwidth"], metadata["radius"], metadata["normalisation"], float(voxel), subcolumns
+    )
 
 
 class LoadedModel:
@@ -265,8 +274,8 @@ class LoadedModel:
         # what makes descriptors comparable: the weights AND the projection (same weights, other radius: other space)
         p = self.projection
         settings = f"{self.sha256}|b={p.bandwidth}|r={p.radius!r}|{p.normalisation}"
-        if p.voxel or self.variant != "official":  # files from before these settings keep their identity
-            settings += f"|v={p.voxel!r}|{self.variant}"
+        if p.voxel or self.variant != "official" or p.subcolumns != 1:  # older files keep their identity
+            settings += f"|v={p.voxel!r}|{self.variant}|s={p.subcolumns}"
         self.identity: str = hashlib.sha256(settings.encode()).hexdigest()
 
     def __repr__(self) -> str:
@@ -347,9 +356,10 @@ def load_model(
     for method in ("project", "encode_panoramas", "soft_assignments"):
         if not hasattr(module, method):
             raise ModelFileError(f"{path}: archive lacks the {method}() method")
-    for key in ("bandwidth", "radius", "normalisation", "voxel"):
-        stored = getattr(module, key, 0.0 if key == "voxel" else None)
-        wanted = metadata.get(key, 0.0)
+    defaults = {"voxel": 0.0, "subcolumns": 1}
+    for key in ("bandwidth", "radius", "normalisation", "voxel", "subcolumns"):
+        stored = getattr(module, key, defaults.get(key))
+        wanted = metadata.get(key, defaults.get(key))
         if key in ("radius", "voxel"):
             same = stored is not None and math.isclose(stored, wanted)
         else:

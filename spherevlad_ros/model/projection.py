@@ -21,6 +21,11 @@ size, aligned with the submap frame). Points in one voxel then project to one pi
 accumulated cloud and the same cloud voxelised finer than ``voxel`` give nearly the same panorama, whatever the
 submapper did. 0 (the official setting) leaves the points as they are.
 
+Azimuth anti-aliasing: with ``subcolumns`` = s > 1 each pixel holds the mean over its s equal azimuth slices of
+the nearest range in each non-empty slice. A turn by a fraction of a column then moves a pixel's value by at most
+that fraction of a slice's worth, where the nearest-point pixel would jump; 1 (the official setting) is the
+nearest point of the whole pixel.
+
 Defined degenerate results: an empty cloud, or one with no point inside the radius, gives an image of all -1
 (``"official"``) or all 0 (``"none"``); if every pixel holds the same range (max == min) the official image is
 all -1 too, instead of the NaN the official code would produce.
@@ -47,6 +52,7 @@ class ProjectionConfig:
     radius: float = 50.0
     normalisation: str = "official"
     voxel: float = 0.0
+    subcolumns: int = 1
 
     def __post_init__(self) -> None:
         if int(self.bandwidth) != self.bandwidth or self.bandwidth < 1:
@@ -60,6 +66,9 @@ class ProjectionConfig:
         self.voxel = float(self.voxel)
         if not math.isfinite(self.voxel) or self.voxel < 0.0:
             raise ValueError(f"voxel must be a finite number of metres >= 0, got {self.voxel!r}")
+        if isinstance(self.subcolumns, bool) or int(self.subcolumns) != self.subcolumns or self.subcolumns < 1:
+            raise ValueError(f"subcolumns must be a positive integer, got {self.subcolumns!r}")
+        self.subcolumns = int(self.subcolumns)
 
     def to_dict(self) -> dict:
         """Plain dict (for model file metadata)."""
@@ -76,7 +85,12 @@ def _columns(points: torch.Tensor) -> torch.Tensor:
 
 
 def project_tensor(
-    points: torch.Tensor, bandwidth: int, radius: float, normalisation: str, voxel: float = 0.0
+    points: torch.Tensor,
+    bandwidth: int,
+    radius: float,
+    normalisation: str,
+    voxel: float = 0.0,
+    subcolumns: int = 1,
 ) -> torch.Tensor:
     """TorchScript-friendly core of `project_points`: (N, >=3) float tensor -> (2b, 2b) tensor, same device.
 
@@ -103,14 +117,22 @@ def project_tensor(
     azimuth = torch.nan_to_num(torch.atan(y / x), nan=0.0) + torch.relu(-torch.sign(x)) * signed_pi
     colatitude = torch.acos(torch.clamp(z / depth, -1.0, 1.0))
     # official: col = floor(0.5 * (-atan2(y, x) / pi + 1) * 2b), row = floor((1 - (asin(z / r) + pi/2) / pi) * 2b)
-    col = torch.clamp(torch.floor(azimuth * (-0.5 * size / math.pi) + 0.5 * size), 0.0, float(size - 1))
+    cols = size * subcolumns
+    col = torch.clamp(torch.floor(azimuth * (-0.5 * cols / math.pi) + 0.5 * cols), 0.0, float(cols - 1))
     row = torch.clamp(torch.floor(colatitude * (size / math.pi)), 0.0, float(size - 1))
-    # dropped points (and any NaN) go to the spare pixel size * size
-    spare = float(size * size)
-    index = torch.nan_to_num(valid * (row * size + col - spare) + spare, nan=spare).to(torch.int64)
-    grid = torch.full([size * size + 1], math.inf, dtype=depth.dtype, device=depth.device)
-    grid = grid.scatter_reduce(0, index, depth, reduce="amin", include_self=True)[: size * size]
-    image = torch.where(torch.isinf(grid), torch.zeros_like(grid), grid).view(size, size)
+    # dropped points (and any NaN) go to the spare cell size * cols
+    spare = float(size * cols)
+    index = torch.nan_to_num(valid * (row * cols + col - spare) + spare, nan=spare).to(torch.int64)
+    grid = torch.full([size * cols + 1], math.inf, dtype=depth.dtype, device=depth.device)
+    grid = grid.scatter_reduce(0, index, depth, reduce="amin", include_self=True)[: size * cols]
+    if subcolumns == 1:
+        image = torch.where(torch.isinf(grid), torch.zeros_like(grid), grid).view(size, size)
+    else:
+        slices = grid.view(size, size, subcolumns)
+        filled = torch.isfinite(slices)
+        total = torch.where(filled, slices, torch.zeros_like(slices)).sum(-1)
+        count = filled.sum(-1).to(total.dtype)
+        image = total / torch.clamp(count, min=1.0)
     if normalisation == "none":
         return image
     low = image.min()
@@ -129,7 +151,14 @@ def project_points(points: torch.Tensor, config: ProjectionConfig | None = None)
     if points.dim() != 2 or points.size(1) < 3:
         raise PointCloudError(f"points must have shape (N, 3), got {tuple(points.shape)}")
     # float32 like the model file's own projection, so training and deployment see identical panoramas
-    return project_tensor(points.to(torch.float32), config.bandwidth, config.radius, config.normalisation, config.voxel)
+    return project_tensor(
+        points.to(torch.float32),
+        config.bandwidth,
+        config.radius,
+        config.normalisation,
+        config.voxel,
+        config.subcolumns,
+    )
 
 
 def as_points_array(points: np.ndarray) -> np.ndarray:
