@@ -5,8 +5,8 @@
 seed: 0
 models: [spherevlad++, spherevlad]
 
-# The official network size and projection, plus the voxel the model file snaps input points to (density).
-projection: {bandwidth: 32, radius: 50.0, normalisation: official, voxel: 0.4}
+projection: {bandwidth: 32, radius: 50.0, normalisation: official, subcolumns: 1}   # the official projection
+network: {variant: official}   # the variant trained; `export` below says what ships
 submap: {spacing: 3.0, window: 20.0, radius: 50.0, voxel_size: 0.4, max_scans: 40}
 
 data:
@@ -68,28 +68,18 @@ validation:
 # and held-out Recall@1 fell by ~20 points at 30/60/120/150 deg. So every tuple member is re-projected at a
 # continuous yaw and a translation of up to +-3 m, re-voxelised in its turned frame like the evaluation's
 # queries, and a consistency term pulls the anchor's descriptor towards that of a second such view of it.
-#
-# Stage 3 (what ships): the invariant variant (spherevlad_ros/model/network.py: NetVLAD over the 8 column-rolled
-# copies, so every column roll gives the same descriptor) with the projection's voxel (projection.voxel below),
-# trained for density: each tuple member is re-projected from a random share (50-100 %) of its points, optionally
-# re-voxelised coarser (0.6 / 0.8 m), at a continuous yaw and a +-3 m shift. Long: resumable across sessions.
 finetune:
   spherevlad++:
-    - checkpoint: spherevlad++-finetune
-      variant: official
-      train: {lr: 5.0e-4, lr_step: 600, lr_gamma: 0.5, max_time_s: 4200, consistency_weight: 1.0}
-      augment: {roll: true, reproject_probability: 1.0, max_translation: 3.0, revoxel: 0.4}
-    - checkpoint: spherevlad++-invariant
-      variant: invariant
-      train: {lr: 3.0e-4, lr_step: 3000, lr_gamma: 0.5, max_time_s: 72000, consistency_weight: 1.0, cache_refresh: 200}
-      augment: {roll: true, reproject_probability: 1.0, max_translation: 3.0, revoxel: 0.0,
-                revoxel_choices: [0.0, 0.0, 0.6, 0.8], keep_fraction: 0.5}
-  spherevlad:
-    - checkpoint: spherevlad-invariant
-      variant: invariant
-      train: {lr: 3.0e-4, lr_step: 3000, lr_gamma: 0.5, max_time_s: 36000, consistency_weight: 1.0, cache_refresh: 200}
-      augment: {roll: true, reproject_probability: 1.0, max_translation: 3.0, revoxel: 0.0,
-                revoxel_choices: [0.0, 0.0, 0.6, 0.8], keep_fraction: 0.5}
+    checkpoint: spherevlad++-finetune
+    train: {lr: 5.0e-4, lr_step: 600, lr_gamma: 0.5, max_time_s: 4200, consistency_weight: 1.0}
+    augment: {roll: true, reproject_probability: 1.0, max_translation: 3.0, revoxel: 0.4}
+
+# What ships (docs/model_card.md): the trained weights in the invariant variant (spherevlad_ros/model/network.py:
+# NetVLAD over the 8 column-rolled copies, the same descriptor for every column roll) with a 4-slice azimuth
+# anti-aliased projection (model/projection.py, `subcolumns`). Neither changes the weights.
+export:
+  variant: invariant
+  projection: {subcolumns: 4}
 
 output: {dir: spherevlad_ros/models, checkpoint_dir: runs/default_model, cache_dir: cache/submaps}
 

@@ -34,11 +34,11 @@ SEQUENCES = ("00", "01", "02", "03", "04", "05")
 
 SHIPPED_MISSES = pytest.mark.xfail(
     strict=False,
-    reason="shipped SphereVLAD++: 1500 -> 720 at 0.380, distractor 02/scan 8 at 0.295 (issue #12; a new model is "
-    "being trained)",
+    reason="shipped SphereVLAD++ (invariant, 4-slice projection): 1500 -> 720 at 0.261, distractor 02/scan 9 at "
+    "0.207 (issue #12, open)",
 )
 SHIPPED_ABLATION_MISSES = pytest.mark.xfail(
-    strict=False, reason="shipped SphereVLAD: 1500 -> 720 at 0.573, distractor 02/scan 8 at 0.529 (issue #12)"
+    strict=False, reason="shipped SphereVLAD: 1500 -> 720 at 0.629, distractor 04/scan 9 at 0.485 (issue #12, open)"
 )
 
 

@@ -103,3 +103,18 @@ def test_for_inference_folds_batch_norm_without_changing_outputs_or_weights(vari
     assert all(torch.equal(a, b) for a, b in zip(fast.state_dict().values(), net.state_dict().values(), strict=True))
     with pytest.raises(RuntimeError, match="cannot be trained"):
         fast.train()
+
+
+@pytest.mark.parametrize("name", ["spherevlad++", "spherevlad"])
+def test_shipped_model_is_the_invariant_variant_and_exactly_roll_invariant(name: str) -> None:
+    from spherevlad_ros.model import default_model_path
+
+    loaded = load_model(default_model_path(name), device="cpu")
+    assert loaded.variant == "invariant" and loaded.projection.subcolumns == 4
+    rng = np.random.default_rng(1)
+    points = np.concatenate([rng.uniform(-40, 40, (6000, 3)), rng.normal([8, 3, 1], 2, (2000, 3))]).astype(np.float32)
+    pano = torch.from_numpy(loaded.project(points))[None, None]
+    base = loaded.encode_panoramas(pano)
+    for k in (1, 3, 8, 21, 63):
+        moved = loaded.encode_panoramas(torch.roll(pano, k, dims=3))
+        assert float((moved - base).norm() / base.norm()) < 1e-5, k

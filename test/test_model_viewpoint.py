@@ -81,12 +81,7 @@ def test_random_weights_are_viewpoint_invariant(random_model, scans):
     assert stats["ratio"] < 0.25, stats
 
 
-# The shipped SphereVLAD (the ablation, no attention) finds 16 of 18 rotated KITTI scans (0.89): a known shortfall
-# of the short CPU training, recorded in docs/model_card.md; the bar stays and the case is reported, not hidden.
-KNOWN_SHORTFALL = pytest.mark.xfail(reason="shipped SphereVLAD: 16/18 rotated KITTI scans (docs/model_card.md)")
-
-
-@pytest.mark.parametrize("name", ["spherevlad++", pytest.param("spherevlad", marks=KNOWN_SHORTFALL)])
+@pytest.mark.parametrize("name", ["spherevlad++", "spherevlad"])
 def test_trained_weights_are_viewpoint_invariant(scans, name):
     path = default_model_path(name)
     if not path.is_file():

@@ -69,7 +69,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     """Export a training checkpoint (last.pt) as a TorchScript model file with metadata."""
 
     state = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
-    projection = ProjectionConfig(bandwidth=args.bandwidth, radius=args.radius, voxel=args.voxel)
+    projection = ProjectionConfig(
+        bandwidth=args.bandwidth, radius=args.radius, voxel=args.voxel, subcolumns=args.subcolumns
+    )
     net = build_model(args.model, projection.bandwidth, variant=args.variant)
     net.load_state_dict(state["model"] if "model" in state else state)
     training = {
@@ -117,7 +119,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--output", required=True, help="model file to write")
     e.add_argument("--bandwidth", type=int, default=32)
     e.add_argument("--radius", type=float, default=50.0)
-    e.add_argument("--voxel", type=float, default=0.4, help="voxel the model snaps input points to (m; 0: none)")
+    e.add_argument("--voxel", type=float, default=0.0, help="voxel the model snaps input points to (m; 0: none)")
+    e.add_argument("--subcolumns", type=int, default=4, help="azimuth slices per panorama pixel (1: official)")
     e.add_argument(
         "--variant", default="invariant", choices=["invariant", "official"], help="network variant (default invariant)"
     )

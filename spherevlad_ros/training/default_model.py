@@ -18,11 +18,10 @@ from pathlib import Path
 from spherevlad_ros.training.recipe import load_recipe
 from spherevlad_ros.training.run import (
     _json_safe,
+    export_of,
     load_data,
-    projection_of,
     train_model,
     training_metadata,
-    variant_of,
 )
 
 LOG = logging.getLogger(__name__)
@@ -51,7 +50,7 @@ def train_default(
     """Run the recipe for each model (train=False: evaluate the files already there); {name: {...}}."""
     import torch
 
-    from spherevlad_ros.model import export_model, load_model
+    from spherevlad_ros.model import build_model, export_model, load_model
 
     recipe = load_recipe(config)
     threads = recipe["train"].get("threads")
@@ -72,7 +71,10 @@ def train_default(
         for name in names:
             net, record = train_model(name, recipe, data, val, resume=resume, log=log, overrides=overrides)
             training = training_metadata(recipe, data, record, command)
-            export_model(net, summary[name]["path"], name=name, projection=projection_of(recipe), training=training)
+            projection, variant = export_of(recipe, name)
+            shipped = build_model(name, projection.bandwidth, variant=variant)
+            shipped.load_state_dict(net.state_dict())
+            export_model(shipped, summary[name]["path"], name=name, projection=projection, training=training)
             os.chmod(summary[name]["path"], 0o644)
             log(f"{name}: wrote {summary[name]['path']}")
     if evaluate and recipe.get("evaluation"):
@@ -100,8 +102,9 @@ def _reexport(loaded, path: Path, name: str, recipe: dict, training: dict) -> No
     """Re-export the weights of a loaded model file with new training metadata (same weights, same sha256)."""
     from spherevlad_ros.model import build_model, export_model
 
-    net = build_model(name, projection_of(recipe).bandwidth, variant=variant_of(recipe, name))
+    projection, variant = export_of(recipe, name)
+    net = build_model(name, projection.bandwidth, variant=variant)
     scripted = loaded.module.state_dict()
     net.load_state_dict({k: scripted[f"net.{k}"] for k in net.state_dict()})
-    export_model(net.eval(), path, name=name, projection=projection_of(recipe), training=training)
+    export_model(net.eval(), path, name=name, projection=projection, training=training)
     os.chmod(path, 0o644)

@@ -35,7 +35,7 @@ LOG = logging.getLogger(__name__)
 DEFAULT_RECIPE: dict[str, Any] = {
     "seed": 0,
     "models": ["spherevlad++", "spherevlad"],
-    "projection": {"bandwidth": 32, "radius": 50.0, "normalisation": "official", "voxel": 0.4},
+    "projection": {"bandwidth": 32, "radius": 50.0, "normalisation": "official", "subcolumns": 4},
     "network": {"variant": "invariant"},
     "submap": {"spacing": 3.0, "window": 20.0, "radius": 50.0, "voxel_size": 0.4, "max_scans": 40},
     "data": {

@@ -29,6 +29,14 @@ def projection_of(recipe: dict) -> ProjectionConfig:
     return ProjectionConfig(**recipe["projection"])
 
 
+def export_of(recipe: dict, name: str) -> tuple[ProjectionConfig, str]:
+    """The projection and network variant a recipe ships `name` with: its `export` section over the training
+    projection and the last stage's variant (the network's weights do not depend on either)."""
+    section = recipe.get("export", {})
+    projection = ProjectionConfig(**{**recipe["projection"], **section.get("projection", {})})
+    return projection, str(section.get("variant", variant_of(recipe, name)))
+
+
 def variant_of(recipe: dict, name: str | None = None) -> str:
     """The network variant a recipe ships for `name`: its last fine-tuning stage's, else the recipe's (default
     "official")."""
