@@ -26,14 +26,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from spherevlad_ros.core.geometry import yaw_matrix
 from spherevlad_ros.core.submaps import voxel_downsample
 from spherevlad_ros.model.projection import ProjectionConfig, project_points
-
-
-def yaw_matrix(yaw: float) -> np.ndarray:
-    """Rotation (3, 3) about z by yaw radians (counter-clockwise seen from above)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def roll_panorama(panorama: torch.Tensor, k: int) -> torch.Tensor:
@@ -53,7 +48,7 @@ def transform_points(points: np.ndarray, yaw: float, translation: np.ndarray | N
         t = np.zeros(3)
         t[: len(translation)] = translation
         xyz = xyz - t
-    return (xyz @ yaw_matrix(yaw).T).astype(np.float32)
+    return (xyz @ yaw_matrix(yaw)[:3, :3].T).astype(np.float32)
 
 
 @dataclass

@@ -15,9 +15,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from spherevlad_ros.core.jsonsafe import json_safe
 from spherevlad_ros.training.recipe import load_recipe
 from spherevlad_ros.training.run import (
-    _json_safe,
     export_of,
     load_data,
     train_model,
@@ -32,7 +32,7 @@ def write_json(path: Path, obj: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     with os.fdopen(fd, "w") as f:
-        json.dump(_json_safe(obj), f, indent=2, sort_keys=True)
+        json.dump(json_safe(obj), f, indent=2, sort_keys=True)
     os.chmod(tmp, 0o644)  # shipped with the package: readable by everyone, like the rest of it
     os.replace(tmp, path)
 

@@ -4,17 +4,16 @@ from __future__ import annotations
 
 import copy
 import logging
-import math
 import platform
 import time
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
+from spherevlad_ros.core.jsonsafe import json_safe
 from spherevlad_ros.model.projection import ProjectionConfig
 from spherevlad_ros.training.augment import AugmentConfig, Augmenter
 from spherevlad_ros.training.recipe import TrainingData, collect_sources, merge
@@ -56,18 +55,6 @@ def load_data(recipe: dict, key: str = "data", log: Callable[[str], None] = LOG.
         return None
     max_points = int(recipe["data"].get("reproject_max_points", 20000))
     return TrainingData.from_sources(sources, projection_of(recipe), max_points, seed=int(recipe["seed"]))
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, (np.floating, np.integer)):
-        return _json_safe(value.item())
-    return value
 
 
 def validation_recall(model: torch.nn.Module, val: TrainingData | None) -> dict[str, float]:
@@ -220,13 +207,13 @@ def _train_stage(
         "threads": torch.get_num_threads(),
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
     }
-    return trainer.module.to("cpu").eval(), _json_safe(record)
+    return trainer.module.to("cpu").eval(), json_safe(record)
 
 
 def training_metadata(recipe: dict, data: TrainingData, record: dict, command: str) -> dict:
     """The `training` block of a model file's metadata: command, recipe, data actually used, training record."""
     recipe = copy.deepcopy(recipe)
-    return _json_safe(
+    return json_safe(
         {
             "command": command,
             "recipe": recipe,
