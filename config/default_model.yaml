@@ -5,8 +5,8 @@
 seed: 0
 models: [spherevlad++, spherevlad]
 
-# The official network size and projection, plus the voxel the model file snaps input points to (density).
-projection: {bandwidth: 32, radius: 50.0, normalisation: official, voxel: 0.4}
+projection: {bandwidth: 32, radius: 50.0, normalisation: official, subcolumns: 1}   # the official projection
+network: {variant: official}   # the variant trained; `export` below says what ships
 submap: {spacing: 3.0, window: 20.0, radius: 50.0, voxel_size: 0.4, max_scans: 40}
 
 data:
@@ -30,9 +30,8 @@ data:
 
 tuples: {positive_radius: 8.0, negative_radius: 16.0, num_positives: 2, num_negatives: 18}
 augment: {roll: true, reproject_probability: 0.15, max_translation: 1.0}
-# From step 700 on: re-project half of the tuple members, from origins moved by up to +-3 m. Added during the
-# first run, once its held-out checks showed translation as a weakness: queries turned by 90 or 180 deg kept
-# Recall@1 at 100% while +-2 m shifts cost 30 points. Step-based, so a fresh run reproduces it.
+# From step 700 on: re-project half of the tuple members, from origins moved by up to +-3 m (translation is the
+# harder perturbation; see docs/model_card.md). Step-based, so a fresh run reproduces it.
 augment_schedule:
   - {step: 700, reproject_probability: 0.5, max_translation: 3.0}
 
@@ -68,28 +67,18 @@ validation:
 # and held-out Recall@1 fell by ~20 points at 30/60/120/150 deg. So every tuple member is re-projected at a
 # continuous yaw and a translation of up to +-3 m, re-voxelised in its turned frame like the evaluation's
 # queries, and a consistency term pulls the anchor's descriptor towards that of a second such view of it.
-#
-# Stage 3 (what ships): the invariant variant (spherevlad_ros/model/network.py: NetVLAD over the 8 column-rolled
-# copies, so every column roll gives the same descriptor) with the projection's voxel (projection.voxel below),
-# trained for density: each tuple member is re-projected from a random share (50-100 %) of its points, optionally
-# re-voxelised coarser (0.6 / 0.8 m), at a continuous yaw and a +-3 m shift. Long: resumable across sessions.
 finetune:
   spherevlad++:
-    - checkpoint: spherevlad++-finetune
-      variant: official
-      train: {lr: 5.0e-4, lr_step: 600, lr_gamma: 0.5, max_time_s: 4200, consistency_weight: 1.0}
-      augment: {roll: true, reproject_probability: 1.0, max_translation: 3.0, revoxel: 0.4}
-    - checkpoint: spherevlad++-invariant
-      variant: invariant
-      train: {lr: 3.0e-4, lr_step: 3000, lr_gamma: 0.5, max_time_s: 72000, consistency_weight: 1.0, cache_refresh: 200}
-      augment: {roll: true, reproject_probability: 1.0, max_translation: 3.0, revoxel: 0.0,
-                revoxel_choices: [0.0, 0.0, 0.6, 0.8], keep_fraction: 0.5}
-  spherevlad:
-    - checkpoint: spherevlad-invariant
-      variant: invariant
-      train: {lr: 3.0e-4, lr_step: 3000, lr_gamma: 0.5, max_time_s: 36000, consistency_weight: 1.0, cache_refresh: 200}
-      augment: {roll: true, reproject_probability: 1.0, max_translation: 3.0, revoxel: 0.0,
-                revoxel_choices: [0.0, 0.0, 0.6, 0.8], keep_fraction: 0.5}
+    checkpoint: spherevlad++-finetune
+    train: {lr: 5.0e-4, lr_step: 600, lr_gamma: 0.5, max_time_s: 4200, consistency_weight: 1.0}
+    augment: {roll: true, reproject_probability: 1.0, max_translation: 3.0, revoxel: 0.4}
+
+# What ships (docs/model_card.md): the trained weights in the invariant variant (spherevlad_ros/model/network.py:
+# NetVLAD over the 8 column-rolled copies, the same descriptor for every column roll) with a 4-slice azimuth
+# anti-aliased projection (model/projection.py, `subcolumns`). Neither changes the weights.
+export:
+  variant: invariant
+  projection: {subcolumns: 4}
 
 output: {dir: spherevlad_ros/models, checkpoint_dir: runs/default_model, cache_dir: cache/submaps}
 

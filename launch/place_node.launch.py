@@ -1,6 +1,6 @@
 """place_node with its parameters file, a sensor profile and optional LIO-SAM profile.
 
-    ros2 launch spherevlad_ros place_node.launch.py topic:=/velodyne_points profile:=hdl64 namespace:=robot1
+ros2 launch spherevlad_ros place_node.launch.py topic:=/velodyne_points profile:=hdl64 namespace:=robot1
 """
 
 from launch import LaunchDescription
