@@ -136,3 +136,12 @@ def test_ground_truth_from_tum_and_kitti_files(tmp_path):
     np.testing.assert_allclose(by_order.at(stamps), poses, atol=1e-6)
     with pytest.raises(ValueError, match="neither"):
         GroundTruth.from_spec(str(tmp_path / "missing.txt"), tmp_path)
+
+
+def test_closure_kinds_check_the_place_and_the_relative_pose():
+    from spherevlad_ros.evaluation.plots import closure_kind
+
+    assert closure_kind({"correct": True, "constraint_ok": True}) == "right place and relative pose"
+    assert closure_kind({"correct": True, "constraint_ok": False}) == "right place, relative pose off"
+    assert closure_kind({"correct": False, "constraint_ok": True}) == "places apart, relative pose fits"
+    assert closure_kind({"correct": False, "constraint_ok": False}) == "wrong place"

@@ -146,6 +146,7 @@ def evaluate_closures(
         "positives": n_pos,
         "recall": float((found & positives).sum() / n_pos) if n_pos else float("nan"),
         "per_candidate": per_candidate,
+        "missed": [int(ids[k]) for k in np.flatnonzero(positives & ~found)],
         "gt_positions": pos,
     }
 

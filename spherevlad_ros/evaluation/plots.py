@@ -11,7 +11,7 @@ import numpy as np
 matplotlib.use("Agg")
 from matplotlib import pyplot as plt
 
-from spherevlad_ros.core.geometry import align_points
+from spherevlad_ros.core.geometry import align_rigid, transform_points
 from spherevlad_ros.core.types import LoopCandidate
 from spherevlad_ros.model.snr import plot_assignment_histogram
 
@@ -93,6 +93,24 @@ def plot_all(report: dict[str, Any], out_dir: str | Path) -> list[Path]:
     return [p for p in written if p is not None]
 
 
+CLOSURE_KINDS = {
+    "right place and relative pose": "tab:green",
+    "right place, relative pose off": "tab:orange",
+    "places apart, relative pose fits": "tab:olive",
+    "wrong place": "tab:red",
+    "closure (no ground truth)": "tab:green",
+}
+
+
+def closure_kind(mark: dict[str, Any] | None) -> str:
+    """Legend entry of a closure: the place test and the relative-pose test, both."""
+    if mark is None:
+        return "closure (no ground truth)"
+    if mark["correct"]:
+        return "right place and relative pose" if mark.get("constraint_ok") else "right place, relative pose off"
+    return "places apart, relative pose fits" if mark.get("constraint_ok") else "wrong place"
+
+
 def plot_replay(
     path: Path,
     submaps: list[Any],
@@ -101,43 +119,58 @@ def plot_replay(
     optimised: np.ndarray | None = None,
     title: str = "",
 ) -> Path:
-    """PNG of the trajectory (ground truth when known, else odometry) with the closures drawn."""
+    """PNG of the drive (ground truth where known, odometry and pose graph aligned onto it), coloured by time,
+    with the closures by kind and the revisits no closure found."""
     odo = np.array([s[2][:3, 3] for s in submaps]).reshape(-1, 3)
-    fig, ax = plt.subplots(figsize=(8, 8))
-    if evaluation is not None and len(odo) >= 3 and np.isfinite(evaluation["gt_positions"]).all():
-        gt = np.c_[evaluation["gt_positions"], np.zeros(len(odo))]
-        ax.plot(gt[:, 0], gt[:, 1], "k-", lw=1.0, label="ground truth")
-        xy = align_points(odo, gt)[:, :2]
-        ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:blue", lw=0.8, alpha=0.8, label="KISS-ICP odometry")
+    stamps = np.array([s[1] for s in submaps], dtype=np.float64)
+    gt_xy = np.asarray((evaluation or {}).get("gt_positions", np.zeros((0, 2))), np.float64).reshape(-1, 2)
+    ok = np.isfinite(gt_xy).all(axis=1) if len(gt_xy) == len(odo) else np.zeros(len(odo), bool)
+    base = odo[:, :2].copy()
+    lines: list[tuple[np.ndarray, str, str]] = []
+    if ok.sum() >= 3:
+        gt = np.c_[gt_xy, np.zeros(len(odo))]
+
+        def onto_truth(points: np.ndarray) -> np.ndarray:
+            return transform_points(points, align_rigid(points[ok], gt[ok]))
+
+        base = onto_truth(odo)[:, :2]
+        base[ok] = gt_xy[ok]
+        lines.append((gt, "black", "ground truth"))
+        lines.append((onto_truth(odo), "tab:blue", "odometry"))
         if optimised is not None and len(optimised) == len(odo):
-            o = align_points(optimised[:, :3, 3], gt)
-            ax.plot(o[:, 0], o[:, 1], "-", color="tab:orange", lw=0.8, label="pose graph")
-        base = gt[:, :2]
-    else:
-        ax.plot(odo[:, 0], odo[:, 1], "-", color="tab:blue", lw=1.0, label="KISS-ICP odometry")
-        base = odo[:, :2]
+            lines.append((onto_truth(optimised[:, :3, 3]), "tab:orange", "pose graph"))
+    span = np.ptp(base, axis=0) if len(base) else np.ones(2)
+    ratio = float(np.clip((span[0] + 10.0) / (span[1] + 10.0), 0.5, 3.0))
+    fig, ax = plt.subplots(figsize=(6.0 * ratio + 2.0, 6.0) if ratio >= 1 else (8.0, 6.0 / ratio))
+    for xy, color, label in lines:
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=color, lw=0.9, alpha=0.8, label=label)
+    points = ax.scatter(
+        base[:, 0],
+        base[:, 1],
+        c=stamps - (stamps[0] if len(stamps) else 0.0),
+        cmap="viridis",
+        s=10,
+        zorder=3,
+        label="ground truth (colour: time)" if ok.sum() >= 3 else "odometry (colour: time)",
+    )
+    fig.colorbar(points, ax=ax, shrink=0.7, label="time since start [s]")
     row = {int(s[0]): k for k, s in enumerate(submaps)}
     marks = (evaluation or {}).get("per_candidate") or [None] * len(candidates)
-    labelled = set()
+    labelled: set[str] = set()
     for c, mark in zip(candidates, marks, strict=False):
         if c.query_id not in row or c.match_id not in row:
             continue
         a, b = base[row[c.query_id]], base[row[c.match_id]]
-        if mark is None:
-            kind = "closure"
-        elif mark["correct"]:
-            kind = "correct closure"
-        elif mark.get("constraint_ok"):
-            kind = "places further apart, right relative pose"
-        else:
-            kind = "wrong closure"
-        color = {"wrong closure": "tab:red", "places further apart, right relative pose": "tab:olive"}.get(
-            kind, "tab:green"
+        kind = closure_kind(mark)
+        color = CLOSURE_KINDS[kind]
+        ax.plot(
+            [a[0], b[0]], [a[1], b[1]], "-", color=color, lw=2.0, zorder=4, label=None if kind in labelled else kind
         )
-        ax.plot([a[0], b[0]], [a[1], b[1]], "-", color=color, lw=2.0, label=None if kind in labelled else kind)
-        ax.plot(a[0], a[1], "o", color=color, ms=3)
         labelled.add(kind)
-    ax.set_aspect("equal", adjustable="datalim")  # a square plot even for a long, straight drive
+    missed = [row[i] for i in (evaluation or {}).get("missed", []) if i in row]
+    if missed:
+        ax.plot(base[missed, 0], base[missed, 1], "x", color="tab:red", ms=7, zorder=5, label="revisit, no closure")
+    ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title or "loop closures")
