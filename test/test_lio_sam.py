@@ -82,3 +82,26 @@ def test_pacer_keeps_order_and_spacing(interval):
     assert [item for _, item in sent] == [0, 1, 2, 3]
     gaps = np.diff([t for t, _ in sent])
     assert np.all(gaps >= interval - 1e-9)
+
+
+@pytest.mark.ros
+def test_node_paces_lio_sam_pairs(tmp_path):
+    pytest.importorskip("rclpy")
+    import time
+
+    from std_msgs.msg import Float64MultiArray
+    from test_node_support import FakePipeline, place_cloud, ros_harness, wait_until
+
+    params = {"database.path": str(tmp_path / "db"), "lio_loop.min_interval": 0.5}
+    with ros_harness(params, FakePipeline) as h:
+        arrivals: list[float] = []
+        loops = h.record(Float64MultiArray, "/lio_loop/loop_closure_detection")
+        h.tester.create_subscription(
+            Float64MultiArray, "/lio_loop/loop_closure_detection", lambda m: arrivals.append(time.monotonic()), 10
+        )
+        pub = h.publisher("/points")
+        for place, stamp in zip([0, 5, 10, 0, 5], [100.0, 100.1, 100.2, 100.3, 100.4], strict=True):
+            pub.publish(place_cloud(place, stamp))
+        assert wait_until(lambda: len(loops) == 2 and len(arrivals) == 2)
+        assert [list(m.data) for m in loops.messages] == [[100.3, 100.0], [100.4, 100.1]]
+        assert arrivals[1] - arrivals[0] >= 0.4
