@@ -139,10 +139,10 @@ class ScanRunner:
         self.submitted += 1
         try:
             stamp, frame_id = header()
-            notes = self.guard.check_header(stamp, frame_id)
+            checked = self.guard.check_header(stamp, frame_id)
             scan, more = convert()
             scan, limited = self.guard.limit(scan)
-            notes += more + ([limited] if limited is not None else [])
+            notes = self.guard.commit(checked) + more + ([limited] if limited is not None else [])
         except Rejected as rej:
             self.rejected += 1
             self.warn(rej.kind, str(rej))
@@ -226,6 +226,8 @@ class ScanRunner:
             "stamp_gaps": stamps.gaps,
             "frames_missing_estimate": stamps.missing,
             "max_stamp_gap_s": stamps.max_gap,
+            "stamp_jumps": stamps.jumps,
+            "stamp_outliers": stamps.outliers,
             "process_ms_last": self.process_ms,
         }
 

@@ -502,6 +502,9 @@ def make_cloud(
 def cloud_header(msg: Any) -> tuple[float, str]:
     """(stamp in seconds, frame_id) of a PointCloud2; raises Rejected("bad_cloud") when the header is unusable."""
     try:
+        nanosec = int(msg.header.stamp.nanosec)
+        if not 0 <= nanosec < 1_000_000_000:
+            raise Rejected("bad_stamp", f"header stamp nanosec {nanosec} is outside 0 .. 999999999")
         return stamp_to_sec(msg.header.stamp), str(msg.header.frame_id)
     except (AttributeError, TypeError, ValueError, OverflowError) as exc:
         raise Rejected("bad_cloud", f"unusable header: {type(exc).__name__}: {exc}") from exc
