@@ -20,6 +20,7 @@ import io
 import json
 import os
 import shutil
+import stat
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +35,12 @@ FORMAT = "spherevlad_ros.descriptor_database"
 FORMAT_VERSION = 1
 _META, _DESC, _ENTRIES = "meta.json", "descriptors.npy", "entries.csv"
 _CLOUDS, _COUNTS = "clouds.npy", "cloud_counts.npy"
+_FILES = frozenset({_META, _DESC, _ENTRIES, _CLOUDS, _COUNTS})
+MAX_META_BYTES = 1 << 20
+MAX_DIM = 1 << 20
+MAX_ID = 1 << 62  # ids are int64 in memory; far below its limit so a session can always add more
+_NPY_HEADER = 1 << 16  # an .npy header is at most this long (format 2/3 headers included)
+_ROW_BYTES = 4096  # an entries.csv row: 19 numbers and two short names
 _COLUMNS = ["id", "stamp", "stamp_start", "stamp_end", "distance", "frame", "session"] + [
     f"T{r}{c}" for r in range(3) for c in range(4)
 ]
@@ -61,8 +68,15 @@ def write_database(
     entries: list[DatabaseEntry],
     meta: dict[str, Any],
 ) -> Path:
-    """Write a database to directory `path` atomically (old or new survives any crash); returns the path."""
-    target = Path(path).absolute()
+    """Write a database to directory `path` atomically (old or new survives any crash); returns the path.
+
+    `path` may be a symbolic link to the directory (it is followed). An existing directory is replaced only when it
+    is empty or a database of ours (our meta.json and nothing but our files); anything else is refused with a
+    DatabaseError, as are values that `read_database` would refuse (NaN/Inf, ids, next_id).
+    """
+    target = Path(os.path.realpath(Path(path).expanduser()))
+    validate_contents(dim, next_id, descriptors, entries, "cannot save")
+    check_replaceable(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     _remove_dead_temporaries(target)
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
@@ -100,6 +114,74 @@ def write_database(
     return target
 
 
+def check_replaceable(target: Path) -> None:
+    """DatabaseError unless `target` is absent, an empty directory or a database directory of ours."""
+    if not os.path.lexists(target):
+        return
+    if not target.is_dir():
+        raise DatabaseError(f"{target} exists and is not a directory: refusing to replace it with a database")
+    try:
+        names = set(os.listdir(target))
+    except OSError as exc:
+        raise DatabaseError(f"cannot list {target}: {exc}") from exc
+    if not names:
+        return
+    if _META not in names:
+        raise DatabaseError(
+            f"{target} is not a spherevlad_ros database (no {_META}, it holds {_some(names)}): refusing to replace "
+            "a directory that is not ours; set database.path to a new or empty directory"
+        )
+    meta = _read_meta(target)
+    if meta.get("format") != FORMAT:
+        raise DatabaseError(f"{target / _META} is not a spherevlad_ros database's: refusing to replace {target}")
+    foreign = names - _FILES
+    if foreign:
+        raise DatabaseError(
+            f"{target} holds files that are not part of a database ({_some(foreign)}): refusing to replace it; "
+            "move them or set database.path to a new or empty directory"
+        )
+
+
+def _some(names: set[str], n: int = 5) -> str:
+    listed = sorted(names)
+    return ", ".join(listed[:n]) + (f" and {len(listed) - n} more" if len(listed) > n else "")
+
+
+def validate_contents(dim: int, next_id: int, descriptors: np.ndarray, entries: list[DatabaseEntry], what: str) -> None:
+    """DatabaseError naming the first field that a database may not hold (shared by save and load)."""
+    if isinstance(dim, bool) or not isinstance(dim, int | np.integer) or not 1 <= dim <= MAX_DIM:
+        raise DatabaseError(f"{what}: dim = {dim!r} is not an integer in 1 .. {MAX_DIM}")
+    if isinstance(next_id, bool) or not isinstance(next_id, int | np.integer) or not 0 <= next_id <= MAX_ID:
+        raise DatabaseError(f"{what}: next_id = {_short(next_id)} is not an integer in 0 .. 2^62")
+    if descriptors.shape != (len(entries), dim):
+        raise DatabaseError(f"{what}: descriptors have shape {descriptors.shape}, expected {(len(entries), dim)}")
+    if not np.all(np.isfinite(descriptors)):
+        row = int(np.flatnonzero(~np.all(np.isfinite(descriptors), axis=1))[0])
+        raise DatabaseError(f"{what}: descriptors row {row} holds NaN or Inf")
+    previous = -1
+    for row, e in enumerate(entries):
+        where = f"{what}: entry {row} (id {e.id})"
+        if isinstance(e.id, bool) or not isinstance(e.id, int | np.integer) or not previous < e.id < next_id:
+            raise DatabaseError(f"{where}: id is not increasing and below next_id = {next_id}")
+        previous = int(e.id)
+        for name, unknown_ok in (("stamp", False), ("stamp_start", True), ("stamp_end", True), ("distance", False)):
+            value = getattr(e, name)
+            number = isinstance(value, float | int | np.floating | np.integer)
+            if not number or not (np.isfinite(value) or (unknown_ok and np.isnan(value))):
+                allowed = "a finite number or NaN (unknown)" if unknown_ok else "a finite number"
+                raise DatabaseError(f"{where}: {name} = {value!r} is not {allowed}")
+        pose = np.asarray(e.pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise DatabaseError(f"{where}: pose is not a finite 4x4 matrix")
+        if e.cloud is not None and not np.all(np.isfinite(e.cloud)):
+            raise DatabaseError(f"{where}: cloud holds NaN or Inf points")
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:20] + f"...({len(text)} characters)"
+
+
 def _entries_csv(entries: list[DatabaseEntry]) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
@@ -117,8 +199,12 @@ def _entries_csv(entries: list[DatabaseEntry]) -> str:
 def read_database(
     path: str | os.PathLike[str], expected_identity: str | None = None, expected_dim: int | None = None
 ) -> StoredDatabase:
-    """Read a database directory; DatabaseError when it is missing, corrupt, truncated or from another model."""
-    target = Path(path).absolute()
+    """Read a database directory; DatabaseError when it is missing, corrupt, truncated or from another model.
+
+    Only regular files are opened (never a FIFO or a device), and each file's size is checked against meta.json
+    before it is read. Every field is validated (`validate_contents`).
+    """
+    target = Path(os.path.realpath(Path(path).expanduser()))
     if not (target / _META).exists():
         backup = _backup_of(target)
         if backup is not None and (backup / _META).exists():
@@ -130,11 +216,16 @@ def read_database(
         raise DatabaseError(f"{target / _META} is not a spherevlad_ros descriptor database")
     if meta["format_version"] > FORMAT_VERSION:
         raise DatabaseError(f"{target} has format version {meta['format_version']}; this build reads <= 1")
-    try:
-        dim, count, next_id = int(meta["dim"]), int(meta["count"]), int(meta["next_id"])
-        identity = str(meta["identity"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise DatabaseError(f"{target / _META} lacks a valid {exc}") from exc
+    for key, high in (("dim", MAX_DIM), ("count", MAX_ID), ("next_id", MAX_ID)):
+        value = meta.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= high:
+            raise DatabaseError(f"{target / _META}: {key} = {_short(value)} is not an integer in 0 .. {high}")
+    dim, count, next_id = meta["dim"], meta["count"], meta["next_id"]
+    if not isinstance(meta.get("identity"), str):
+        raise DatabaseError(f"{target / _META}: identity = {_short(meta.get('identity'))} is not a string")
+    identity = meta["identity"]
+    if dim < 1 or next_id < count:
+        raise DatabaseError(f"{target / _META}: dim = {dim}, count = {count}, next_id = {next_id} do not fit together")
     if expected_dim is not None and dim != int(expected_dim):
         raise DatabaseError(f"database {target} holds {dim}-D descriptors, the descriptor makes {expected_dim}-D")
     if expected_identity is not None and identity != expected_identity:
@@ -142,24 +233,22 @@ def read_database(
             f"database {target} was made with descriptor identity {identity[:16]}..., "
             f"not {str(expected_identity)[:16]}... (another model or settings): refusing to mix them"
         )
-    desc_bytes = _read_checked(target / _DESC, meta.get("descriptors_sha256"))
-    entries_bytes = _read_checked(target / _ENTRIES, meta.get("entries_sha256"))
+    desc_bytes = _read_checked(target / _DESC, meta.get("descriptors_sha256"), _NPY_HEADER + 4 * count * dim)
+    entries_bytes = _read_checked(target / _ENTRIES, meta.get("entries_sha256"), _ROW_BYTES * (count + 1))
     desc = _npy(desc_bytes, target / _DESC, np.float32, (count, dim))
     entries = _parse_entries(entries_bytes, target / _ENTRIES)
     if len(entries) != count:
         raise DatabaseError(f"{target / _ENTRIES} has {len(entries)} entries, meta.json says {count}")
-    counts = _npy(
-        _read_checked(target / _COUNTS, meta.get("cloud_counts_sha256")), target / _COUNTS, np.int64, (count,)
-    )
-    clouds_raw = _read_checked(target / _CLOUDS, meta.get("clouds_sha256"))
-    clouds = _npy(clouds_raw, target / _CLOUDS, np.float32, (int(counts.sum()), 3))
-    if np.any(counts < 0):
-        raise DatabaseError(f"{target / _COUNTS} holds negative counts")
+    counts_raw = _read_checked(target / _COUNTS, meta.get("cloud_counts_sha256"), _NPY_HEADER + 8 * count)
+    counts = _npy(counts_raw, target / _COUNTS, np.int64, (count,))
+    if np.any(counts < 0) or np.any(counts > MAX_ID // 16):
+        raise DatabaseError(f"{target / _COUNTS} holds negative or impossible counts")
+    total = int(counts.sum(dtype=np.float64)) if count else 0
+    clouds_raw = _read_checked(target / _CLOUDS, meta.get("clouds_sha256"), _NPY_HEADER + 12 * total)
+    clouds = _npy(clouds_raw, target / _CLOUDS, np.float32, (total, 3))
     for e, chunk in zip(entries, np.split(clouds, np.cumsum(counts)[:-1]) if count else [], strict=True):
         e.cloud = chunk if len(chunk) else None
-    ids = np.array([e.id for e in entries], dtype=np.int64)
-    if len(ids) and (np.any(np.diff(ids) <= 0) or ids[0] < 0 or ids[-1] >= next_id):
-        raise DatabaseError(f"{target / _ENTRIES} ids are not increasing and below next_id")
+    validate_contents(dim, next_id, desc, entries, f"{target} is corrupt")
     extra = {k: v for k, v in meta.items() if k not in _RESERVED_META}
     return StoredDatabase(dim, identity, next_id, desc, entries, extra)
 
@@ -270,23 +359,66 @@ def _swap_in(tmp: Path, target: Path) -> None:
     shutil.rmtree(backup, ignore_errors=True)
 
 
+def _read_regular(path: Path, max_bytes: int) -> bytes:
+    """The bytes of a regular file of at most `max_bytes`; DatabaseError for anything else (FIFO, device, ...)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        raise DatabaseError(f"cannot open {path}: {exc}") from exc
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise DatabaseError(f"{path} is not a regular file (it is {_file_kind(info.st_mode)}): refusing to read it")
+        if info.st_size > max_bytes:
+            raise DatabaseError(f"{path} is {info.st_size} bytes, more than meta.json allows ({max_bytes})")
+        chunks, size = [], 0
+        while True:
+            chunk = os.read(fd, min(1 << 24, max_bytes + 1 - size))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+            if size > max_bytes:
+                raise DatabaseError(f"{path} grew beyond {max_bytes} bytes while it was read")
+        return b"".join(chunks)
+    except OSError as exc:
+        raise DatabaseError(f"cannot read {path}: {exc}") from exc
+    finally:
+        os.close(fd)
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+    ):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
 def _read_meta(target: Path) -> dict[str, Any]:
     try:
-        meta = json.loads((target / _META).read_text("utf-8"))
+        meta = json.loads(_read_regular(target / _META, MAX_META_BYTES).decode("utf-8"))
     except FileNotFoundError as exc:
         raise DatabaseError(f"{target} is not a database (no {_META})") from exc
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DatabaseError(f"{target / _META} is corrupt: {exc}") from exc
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # ValueError: bad JSON, 5000-digit numbers
+        raise DatabaseError(f"{target / _META} is corrupt: {type(exc).__name__}: {str(exc)[:200]}") from exc
     if not isinstance(meta, dict):
         raise DatabaseError(f"{target / _META} is corrupt: not an object")
     return meta
 
 
-def _read_checked(path: Path, sha256: Any) -> bytes:
+def _read_checked(path: Path, sha256: Any, max_bytes: int) -> bytes:
     try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise DatabaseError(f"cannot read {path}: {exc}") from exc
+        data = _read_regular(path, max_bytes)
+    except FileNotFoundError as exc:
+        raise DatabaseError(f"cannot read {path}: it does not exist") from exc
     if not isinstance(sha256, str) or hashlib.sha256(data).hexdigest() != sha256:
         raise DatabaseError(f"{path} is truncated or corrupt (checksum differs from meta.json)")
     return data
