@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 import time
 from collections import deque
@@ -28,6 +27,7 @@ from spherevlad_ros.core.types import Scan, ScanResult
 from spherevlad_ros.errors import ConfigError, SphereVladError
 from spherevlad_ros.io.pointcloud import cloud_header, message_to_scan
 from spherevlad_ros.node import params
+from spherevlad_ros.node.lifecycle import JobGate, ShutdownSignals, ros_argument_error
 
 NODE_NAME = "place_node"
 
@@ -67,19 +67,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.logging import LoggingSeverity, set_logger_level
     from rclpy.signals import SignalHandlerOptions
 
     # Our own SIGINT/SIGTERM handling (KeyboardInterrupt out of spin_once) keeps the ROS context valid while the
     # node closes, so the autosave and the last log lines still reach /rosout.
-    rclpy.init(args=[sys.argv[0], *ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    previous_term = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
-    previous_int = signal.signal(signal.SIGINT, _raise_keyboard_interrupt)  # also when started with SIGINT ignored
+    set_logger_level("rcl", LoggingSeverity.FATAL)  # rcl's own line on bad arguments: ours below says it in one
+    try:
+        rclpy.init(args=[sys.argv[0], *ros_args], signal_handler_options=SignalHandlerOptions.NO)
+    except RuntimeError as exc:  # RCLError: unreadable params file, `-p` without a value
+        print(f"[{NODE_NAME}] cannot start: invalid ROS arguments: {ros_argument_error(exc)}", file=sys.stderr)
+        return 2
+    finally:
+        set_logger_level("rcl", LoggingSeverity.UNSET)
+    signals = ShutdownSignals(NODE_NAME)  # also when started with SIGINT ignored
     node = None
     code = 0
     try:
         node = PlaceNode()
-        executor = SingleThreadedExecutor()
+        # Services run beside the clouds and the diagnostics (their own callback group): a save or load never
+        # holds up the cloud callback, and a call that finds a job running is answered "busy" at once.
+        executor = MultiThreadedExecutor(num_threads=3)
         executor.add_node(node)
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.2)
@@ -89,18 +98,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"[{NODE_NAME}] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
         code = 2
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not interrupt the autosave
+        signals.shutting_down()  # later signals must not interrupt the autosave
         if node is not None:
-            node.close()
+            if not node.close() and code == 0:
+                code = 1  # the autosave failed: a supervisor must notice
             node.destroy_node()
         rclpy.try_shutdown()
-        signal.signal(signal.SIGTERM, previous_term)
-        signal.signal(signal.SIGINT, previous_int)
+        signals.ignore()  # until the process is gone (interpreter finalisation would restore the default: a kill)
     return code
-
-
-def _raise_keyboard_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
 
 
 # The ROS part is imported lazily so `place_node --help` works without a ROS environment.
@@ -126,6 +131,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
 
         self._messages = messages
         self._closed = False
+        self._jobs = JobGate()
         self._values = self._declare_parameters()
         specs = {spec.name: spec for spec in params.all_params()}
         node_cfg = {k: v for k, v in self._values.items() if not specs[k].pipeline}
@@ -166,7 +172,7 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
 
         self._create_services()
         self._subscription = self._create_subscription()
-        self._diag_timer = self.create_timer(node_cfg["diagnostics.period"], self._publish_diagnostics)
+        self._diag_timer = self._create_diagnostics_timer(node_cfg["diagnostics.period"])
         log.info(
             f"ready: listening on {self._subscription.topic_name} "
             f"({'reliable' if pipeline_cfg.input.reliable else 'sensor-data'} QoS), "
@@ -243,11 +249,28 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
     def _create_services(self) -> None:
+        from rclpy.callback_groups import ReentrantCallbackGroup
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from std_srvs.srv import Trigger
 
-        self.create_service(Trigger, "~/save_database", self._srv_save)
-        self.create_service(Trigger, "~/load_database", self._srv_load)
-        self.create_service(Trigger, "~/reset", self._srv_reset)
+        # KEEP_ALL: no request is dropped from the node's queue (the default depth 10 dropped calls of a storm);
+        # reentrant: while one job runs, other calls are answered "busy" at once (see _answer).
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE
+        )
+        group = ReentrantCallbackGroup()
+        for name, callback in (
+            ("save_database", self._srv_save),
+            ("load_database", self._srv_load),
+            ("reset", self._srv_reset),
+        ):
+            self.create_service(Trigger, f"~/{name}", callback, qos_profile=qos, callback_group=group)
+
+    def _create_diagnostics_timer(self, period: float) -> Any:
+        """A steady-clock timer: with use_sim_time and no /clock, ROS time stands still, and so would a ROS timer."""
+        from rclpy.clock import Clock, ClockType
+
+        return self.create_timer(period, self._publish_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _create_subscription(self) -> Any:
         from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -373,13 +396,22 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
     # ----------------------------------------------------------------------------------------------- services
 
     def _answer(self, response: Any, action: str, work: Callable[[], str]) -> Any:
-        """Fill a Trigger response from `work()` (its success message) or the exception it raised, and log it."""
+        """Fill a Trigger response from `work()` (its success message) or the exception it raised, and log it.
+
+        One job at a time: a call that finds another one running is answered at once, `success: false, busy`.
+        """
+        if not self._jobs.try_enter(action):
+            response.success = False
+            response.message = f"busy: {self._jobs.running or 'another call'} is in progress; {action} not done"
+            return response
         try:
             response.success, response.message = True, work()
             self.get_logger().info(response.message)
         except Exception as exc:  # a service answers every failure (not only DatabaseError/OSError) instead of dying
             response.success, response.message = False, f"{action} failed: {type(exc).__name__}: {exc}"
             self.get_logger().error(response.message)
+        finally:
+            self._jobs.leave()
         return response
 
     def _srv_save(self, request: Any, response: Any) -> Any:
@@ -422,18 +454,23 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
 
     # ----------------------------------------------------------------------------------------------- shutdown
 
-    def close(self) -> None:
-        """Stop the processing thread, finish encoding, autosave if asked, close the pipeline. Idempotent."""
+    def close(self) -> bool:
+        """Stop the processing thread, finish encoding, autosave if asked, close the pipeline. Idempotent.
+
+        Returns False when the autosave failed (main() then exits 1).
+        """
         if self._closed:
-            return
+            return True
         self._closed = True
         log = self.get_logger()
+        self._jobs.close(60.0)  # a running save/load finishes first; later calls are answered busy
         runner = getattr(self, "runner", None)
         if runner is not None:
             runner.close()
         pipeline = getattr(self, "pipeline", None)
         if pipeline is None:
-            return
+            return True
+        ok = True
         try:
             pipeline.wait_idle(30.0)
             if self._cfg["database.autosave"]:
@@ -442,9 +479,11 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
                 log.info(f"autosaved the database to {path}")
         except (SphereVladError, OSError) as exc:
             log.error(f"autosave failed: {type(exc).__name__}: {exc}")
+            ok = False
         finally:
             pipeline.close()
         log.info(f"stopped after {self.messages_in} clouds, {self.candidates_published} loop closures")
+        return ok
 
 
 class _RosLogHandler(logging.Handler):
