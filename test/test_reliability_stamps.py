@@ -106,3 +106,15 @@ def test_through_the_node_a_malformed_future_cloud_and_a_future_outlier_do_not_b
         assert stats["scans_processed"] == 15 + 1 + 8, stats  # two dropped behind the outlier, then recovered
         assert stats["stamp_outliers"] == 1 and stats["warnings.stamp_outlier"] == 1
         assert stats["frames_missing_estimate"] == 0
+
+
+def test_diagnostics_keep_coming_with_use_sim_time_and_no_clock():
+    """Issue 17, item 12: ROS time stands still without /clock; the diagnostics timer runs on the steady clock."""
+    pytest.importorskip("rclpy")
+    from diagnostic_msgs.msg import DiagnosticArray
+    from test_node_support import FakePipeline, ros_harness, wait_until
+
+    with ros_harness({"use_sim_time": True, "diagnostics.period": 0.1}, FakePipeline) as h:
+        diags = h.record(DiagnosticArray, "/diagnostics")
+        assert h.node.get_parameter("use_sim_time").value is True
+        assert wait_until(lambda: len(diags) >= 3, 60.0), "no /diagnostics with use_sim_time and no /clock"
