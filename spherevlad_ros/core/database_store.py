@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from spherevlad_ros.core.files import file_kind
 from spherevlad_ros.core.types import DatabaseEntry
 from spherevlad_ros.errors import DatabaseError
 
@@ -370,7 +371,7 @@ def _read_regular(path: Path, max_bytes: int) -> bytes:
     try:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):
-            raise DatabaseError(f"{path} is not a regular file (it is {_file_kind(info.st_mode)}): refusing to read it")
+            raise DatabaseError(f"{path} is not a regular file (it is {file_kind(info.st_mode)}): refusing to read it")
         if info.st_size > max_bytes:
             raise DatabaseError(f"{path} is {info.st_size} bytes, more than meta.json allows ({max_bytes})")
         chunks, size = [], 0
@@ -387,19 +388,6 @@ def _read_regular(path: Path, max_bytes: int) -> bytes:
         raise DatabaseError(f"cannot read {path}: {exc}") from exc
     finally:
         os.close(fd)
-
-
-def _file_kind(mode: int) -> str:
-    for test, name in (
-        (stat.S_ISDIR, "a directory"),
-        (stat.S_ISFIFO, "a FIFO"),
-        (stat.S_ISCHR, "a character device"),
-        (stat.S_ISBLK, "a block device"),
-        (stat.S_ISSOCK, "a socket"),
-    ):
-        if test(mode):
-            return name
-    return "not a regular file"
 
 
 def _read_meta(target: Path) -> dict[str, Any]:
