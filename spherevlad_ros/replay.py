@@ -28,7 +28,7 @@ from spherevlad_ros.core.types import LoopCandidate
 from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.evaluation.closures import GT_RADIUS, GroundTruth, evaluate_closures, pose_graph_ate, write_closures
 from spherevlad_ros.evaluation.plots import plot_replay
-from spherevlad_ros.io.bags import BagInfo, bag_info, iter_messages
+from spherevlad_ros.io.bags import BagCorruptError, BagInfo, bag_info, iter_messages
 from spherevlad_ros.io.pointcloud import cloud_header, message_to_scan
 
 LOG = logging.getLogger("spherevlad_ros.replay")
@@ -45,6 +45,8 @@ class ReplayResult:
     scans: int = 0
     unreadable: int = 0
     wall_s: float = 0.0
+    corrupt: str | None = None
+    """Why the bag ended early (its storage is damaged); the results cover the messages read before."""
 
 
 @dataclass
@@ -87,6 +89,7 @@ def replay(
     config.worker.block_when_full = rate is None
     log = logger or LOG
     info = bag_info(bag, topic)
+    info.require_clouds()
     truth = GroundTruth.from_spec(poses, info.bag) if poses else None
     record = _Recorder()
     pipeline = PlaceRecognitionPipeline(config, descriptor=descriptor, on_submap=record.submap, logger=log)
@@ -98,7 +101,10 @@ def replay(
         if database is not None:
             pipeline.load_database(database, localisation_only=localisation_only)
         start = time.perf_counter()
-        unreadable = _feed(runner, info, record, rate, progress, start)
+        try:
+            unreadable, corrupt = _feed(runner, info, record, rate, progress, start), None
+        except BagCorruptError as exc:  # keep what was read before the damage: the result says why it ended
+            unreadable, corrupt = exc.unreadable, str(exc)
         runner.wait_idle()
         pipeline.flush()
         pipeline.wait_idle(None)
@@ -107,6 +113,7 @@ def replay(
         submaps = [(i, s, P, record.distances.get(i, math.nan)) for i, s, P in pipeline.submap_poses()]
         stats = {**pipeline.stats(), **runner.stats(), **{f"input.{k}": n for k, n in warnings.counts().items()}}
         result = ReplayResult(candidates, submaps, stats, scans=len(record.stamps), wall_s=wall)
+        result.corrupt = corrupt
         result.unreadable = unreadable + sum(warnings.counts().get(k, 0) for k in ("bad_cloud", "empty_cloud"))
         if truth is not None:
             _evaluate(result, truth, record, config, gt_radius)
@@ -121,28 +128,35 @@ def replay(
 def _feed(
     runner: ScanRunner, info: BagInfo, record: _Recorder, rate: float | None, progress: bool, start: float
 ) -> int:
-    """Hand every cloud of the bag to the runner (paced by `rate`); returns how many could not be decoded."""
+    """Hand every cloud of the bag to the runner (paced by `rate`); returns how many could not be decoded.
+
+    A BagCorruptError (storage damaged part-way) passes through, carrying that count as `unreadable`.
+    """
     unreadable = 0
     first: float | None = None
     messages = iter_messages(info.bag, info.topic)
     if progress:
         messages = tqdm(messages, total=info.count, desc="replay", unit="scan")
-    for _, msg in messages:
-        if msg is None:
-            unreadable += 1
-            continue
-        try:
-            stamp, _frame = cloud_header(msg)
-        except Rejected:  # the runner counts it below
-            stamp = math.nan
-        if math.isfinite(stamp):
-            record.stamps.append(stamp)
-        if rate is not None and math.isfinite(stamp):
-            first = stamp if first is None else first
-            delay = (stamp - first) / rate - (time.perf_counter() - start)
-            if delay > 0:
-                time.sleep(delay)
-        runner.submit(lambda msg=msg: cloud_header(msg), lambda msg=msg: message_to_scan(msg))
+    try:
+        for _, msg in messages:
+            if msg is None:
+                unreadable += 1
+                continue
+            try:
+                stamp, _frame = cloud_header(msg)
+            except Rejected:  # the runner counts it below
+                stamp = math.nan
+            if math.isfinite(stamp):
+                record.stamps.append(stamp)
+            if rate is not None and math.isfinite(stamp):
+                first = stamp if first is None else first
+                delay = (stamp - first) / rate - (time.perf_counter() - start)
+                if delay > 0:
+                    time.sleep(delay)
+            runner.submit(lambda msg=msg: cloud_header(msg), lambda msg=msg: message_to_scan(msg))
+    except BagCorruptError as exc:
+        exc.unreadable = unreadable
+        raise
     return unreadable
 
 
@@ -173,6 +187,7 @@ def _write_outputs(
         "topic": info.topic,
         "scans": result.scans,
         "unreadable": result.unreadable,
+        "corrupt": result.corrupt,
         "wall_s": result.wall_s,
         "model_trained": pipeline.trained,
         "stats": result.stats,

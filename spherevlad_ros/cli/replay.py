@@ -92,6 +92,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print_summary(result)
+    if result.corrupt:
+        print(f"error: {result.corrupt}; the results above cover the {result.scans} clouds before it", file=sys.stderr)
+        return 1
     return 0
 
 

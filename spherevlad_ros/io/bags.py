@@ -7,12 +7,15 @@ missing topic or a pose topic without usable poses raises DatasetError naming th
 from __future__ import annotations
 
 import logging
+import sqlite3
+import struct
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import apsw
 import numpy as np
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.rosbag1 import ReaderError as Rosbag1Error
@@ -29,6 +32,31 @@ LOG = logging.getLogger(__name__)
 _OPEN_ERRORS = (AnyReaderError, Rosbag1Error, Rosbag2Error, TypesysError, OSError, KeyError, ValueError)
 DECODE_ERRORS = (SerdeError, TypesysError, KeyError, ValueError, TypeError, AssertionError)
 """What deserialising one damaged message raises (rosbags' own types, or the decoder's on short buffers)."""
+READ_ERRORS = (
+    apsw.Error,
+    sqlite3.Error,
+    AnyReaderError,
+    Rosbag1Error,
+    Rosbag2Error,
+    OSError,
+    EOFError,
+    struct.error,
+    KeyError,
+    ValueError,
+)
+"""What reading a bag whose storage is damaged part-way raises (sqlite3 through apsw, MCAP, ROS 1 chunks)."""
+CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
+
+
+class BagCorruptError(DatasetError):
+    """The bag's storage is damaged after `read` messages of the topic; those were delivered before."""
+
+    def __init__(self, bag: Path, topic: str, read: int, cause: BaseException):
+        super().__init__(
+            f"bag {bag} is corrupt after {read} messages of {topic}: {type(cause).__name__}: {str(cause)[:200]}"
+        )
+        self.read = read
+        self.unreadable = 0
 
 
 POSE_TYPES = ("/Odometry", "/PoseStamped", "/PoseWithCovarianceStamped")
@@ -42,6 +70,14 @@ class BagInfo:
     topic: str
     count: int = 0
     pose_topics: list[str] = field(default_factory=list)
+    msgtypes: list[str] = field(default_factory=list)
+    """The topic's message types (one per connection)."""
+
+    def require_clouds(self) -> None:
+        """DatasetError unless the topic carries sensor_msgs/PointCloud2."""
+        wrong = sorted({t for t in self.msgtypes if t != CLOUD_TYPE})
+        if wrong:
+            raise DatasetError(f"topic {self.topic} of {self.bag} carries {', '.join(wrong)}, not {CLOUD_TYPE}")
 
 
 @contextmanager
@@ -73,23 +109,35 @@ def bag_info(bag: str | Path, topic: str) -> BagInfo:
     """Check the bag has `topic` and count its messages; list its pose topics (Odometry, PoseStamped, ...)."""
     info = BagInfo(Path(bag), topic)
     with open_bag(info.bag) as reader:
-        info.count = sum(c.msgcount for c in _connections(reader, info.bag, topic))
+        conns = _connections(reader, info.bag, topic)
+        info.count = sum(c.msgcount for c in conns)
+        info.msgtypes = [c.msgtype for c in conns]
         info.pose_topics = sorted({c.topic for c in reader.connections if c.msgtype.endswith(POSE_TYPES)})
     return info
 
 
 def iter_messages(bag: str | Path, topic: str) -> Iterator[tuple[int, Any | None]]:
     """(index, deserialised message) of `topic` in bag order; a damaged message is logged and yields None (the
-    caller counts it; the index still advances, so poses paired by order stay paired)."""
+    caller counts it; the index still advances, so poses paired by order stay paired). Storage damaged part-way
+    raises BagCorruptError after the messages before it were yielded."""
     bag = Path(bag)
     with open_bag(bag) as reader:
-        for index, (conn, _, raw) in enumerate(reader.messages(connections=_connections(reader, bag, topic))):
+        stream = reader.messages(connections=_connections(reader, bag, topic))
+        index = 0
+        while True:
+            try:
+                conn, _, raw = next(stream)
+            except StopIteration:
+                return
+            except READ_ERRORS as exc:
+                raise BagCorruptError(bag, topic, index, exc) from exc
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
             except DECODE_ERRORS as exc:
                 LOG.warning("bag %s: message %d of %s cannot be decoded (%s)", bag, index, topic, exc)
                 msg = None
             yield index, msg
+            index += 1
 
 
 def read_pose_topic(bag: str | Path, topic: str, extrinsic: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
