@@ -15,7 +15,13 @@ from spherevlad_ros.descriptors.histogram import HistogramDescriptor
 from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
 from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
 from spherevlad_ros.errors import ConfigError, ModelFileError
-from spherevlad_ros.model.model_file import default_model_path, export_untrained_model, load_model, resolve_device
+from spherevlad_ros.model.model_file import (
+    LoadedModel,
+    default_model_path,
+    export_untrained_model,
+    load_model,
+    resolve_device,
+)
 
 UNTRAINED_NOTE = "the model is UNTRAINED (no shipped model file): its loop closures say nothing about SphereVLAD++"
 """The one line every tool prints or logs when it runs an untrained model."""
@@ -57,7 +63,7 @@ def make_descriptor(config: DescriptorConfig, logger: logging.Logger | None = No
     return SphereVladDescriptor(model), False
 
 
-def _load_named_model(config: DescriptorConfig) -> object:
+def _load_named_model(config: DescriptorConfig) -> LoadedModel:
     """The model file named by descriptor.model_path, which must be a regular file of the descriptor.backend's
     network; ModelFileError naming the parameter and what the path is otherwise."""
     path = Path(config.model_path).expanduser()
