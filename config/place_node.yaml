@@ -75,6 +75,36 @@
       # Reject a candidate before ICP when its best bird's-eye overlay covers less than this fraction of occupied 0.5
       # m cells (0 = always run ICP). [range 0 .. 1]
       min_overlap: 0.3
+      # Reject a closure whose ICP is degenerate: the weakest horizontal direction of the point-to-plane normal matrix
+      # holds less than this fraction of the matched points' normal energy (a bare corridor's axis); 0 = publish it
+      # with its covariance inflated along that axis instead. [range 0 .. 0.5]
+      min_constraint: 0.04
+      # Reject a closure when sliding it 2-12 m along that weakest direction keeps this fraction of the fit of the
+      # points facing it, or more (repeated facades); 0 = off. [range 0 .. 100]
+      max_ambiguity: 0.9
+    consistency:
+      # 'pairwise': a closure is published once `min_support` closures of neighbouring query submaps agree with it and
+      # odometry, and it fits the odometry's drift budget; 'off': every verified closure is published at once. [one
+      # of: 'pairwise', 'off']
+      mode: "pairwise"
+      # Agreeing closures a closure needs before it is published. [range 1 .. 100]
+      min_support: 1
+      # Closures of query submaps at most this many ids apart support each other; a closure still unsupported this
+      # many submaps later is dropped (counted as `consistency_rejected`). The latency cost: a closure waits for its
+      # neighbour's. [range 1 .. 1000]
+      window: 4
+      # Two closures agree when the loop they close with odometry is within this many metres... [range 0 .. 100]
+      max_translation: 1.0
+      # ...and this many degrees... [range 0 .. 180]
+      max_rotation: 3.0
+      # ...plus this fraction of the odometry distance inside that loop (m per m). [range 0 .. 1]
+      drift: 0.02
+      # A closure of this session is dropped (counted as `odometry_implausible`) when the correction it asks of
+      # odometry exceeds this many metres... [range 0 .. 10000]
+      odometry_slack: 3.0
+      # ...plus this fraction of the distance travelled between its two submaps (a look-alike one block away asks for
+      # tens of metres); negative = no odometry check (matches of a loaded database never have one). [range -1 .. 1]
+      odometry_drift: 0.03
     worker:
       # Submaps waiting for encoding; when full the oldest is dropped (counted in /diagnostics). [range 1 .. 1000]
       queue_size: 4

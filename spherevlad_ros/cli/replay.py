@@ -98,7 +98,12 @@ def print_summary(result) -> None:
             f"{ev['constraints_ok']}/{judged}"
         )
     if result.ate:
-        print(f"ATE odometry {result.ate['ate_before_m']:.3f} m -> pose graph {result.ate['ate_after_m']:.3f} m")
+        ate = result.ate
+        print(f"ATE odometry {ate['ate_before_m']:.3f} m -> pose graph {ate['ate_after_m']:.3f} m", end="")
+        if "ate_after_plain_m" in ate:
+            print(f" (GNC; no robust kernel {ate['ate_after_plain_m']:.3f} m, Huber {ate['ate_after_huber_m']:.3f} m)")
+        else:
+            print()
     warnings = {k: v for k, v in st.items() if k.startswith("warnings.")}
     if warnings:
         print("warnings: " + ", ".join(f"{k[9:]}={v}" for k, v in warnings.items()))

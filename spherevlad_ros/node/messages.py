@@ -5,6 +5,7 @@ cannot define messages; JSON keeps the fields named and lets new ones be added w
 
     {"version": 1, "query_id": int, "match_id": int, "query_stamp": float s, "match_stamp": float s,
      "descriptor_distance": float, "fitness": float, "rmse": float m, "yaw": float rad,
+     "constraint": float, "ambiguity": float,
      "relative_pose": [16 floats, row-major 4x4 T_match_query], "covariance": [36 floats, row-major 6x6]}
 """
 
@@ -81,6 +82,8 @@ def candidate_dict(candidate: Any) -> dict[str, Any]:
         "fitness": float(candidate.fitness),
         "rmse": float(candidate.rmse),
         "yaw": float(candidate.yaw),
+        "constraint": float(getattr(candidate, "constraint", math.nan)),
+        "ambiguity": float(getattr(candidate, "ambiguity", math.nan)),
         "relative_pose": [float(v) for v in np.asarray(candidate.relative_pose, dtype=np.float64).reshape(-1)],
         "covariance": [float(v) for v in np.asarray(candidate.covariance, dtype=np.float64).reshape(-1)],
     }

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from spherevlad_ros.pipeline.config import BACKENDS, PipelineConfig
+from spherevlad_ros.pipeline.config import BACKENDS, CONSISTENCY_MODES, PipelineConfig
 
 
 @dataclass(frozen=True)
@@ -218,6 +218,70 @@ _PIPELINE_DOCS: dict[str, tuple[str, float | None, float | None, tuple[str, ...]
         None,
     ),
     "verification.yaw_candidates": ("How many best yaw hypotheses from the descriptor are tried.", 1.0, 360.0, None),
+    "verification.min_constraint": (
+        "Reject a closure whose ICP is degenerate: the weakest horizontal direction of the point-to-plane normal "
+        "matrix holds less than this fraction of the matched points' normal energy (a bare corridor's axis); "
+        "0 = publish it with its covariance inflated along that axis instead.",
+        0.0,
+        0.5,
+        None,
+    ),
+    "verification.max_ambiguity": (
+        "Reject a closure when sliding it 2-12 m along that weakest direction keeps this fraction of the fit of "
+        "the points facing it, or more (repeated facades); 0 = off.",
+        0.0,
+        100.0,
+        None,
+    ),
+    "consistency.mode": (
+        "'pairwise': a closure is published once `min_support` closures of neighbouring query submaps agree with "
+        "it and odometry, and it fits the odometry's drift budget; 'off': every verified closure is published "
+        "at once.",
+        None,
+        None,
+        CONSISTENCY_MODES,
+    ),
+    "consistency.min_support": (
+        "Agreeing closures a closure needs before it is published.",
+        1.0,
+        100.0,
+        None,
+    ),
+    "consistency.window": (
+        "Closures of query submaps at most this many ids apart support each other; a closure still unsupported "
+        "this many submaps later is dropped (counted as `consistency_rejected`). The latency cost: a closure "
+        "waits for its neighbour's.",
+        1.0,
+        1000.0,
+        None,
+    ),
+    "consistency.max_translation": (
+        "Two closures agree when the loop they close with odometry is within this many metres...",
+        0.0,
+        100.0,
+        None,
+    ),
+    "consistency.max_rotation": ("...and this many degrees...", 0.0, 180.0, None),
+    "consistency.drift": (
+        "...plus this fraction of the odometry distance inside that loop (m per m).",
+        0.0,
+        1.0,
+        None,
+    ),
+    "consistency.odometry_slack": (
+        "A closure of this session is dropped (counted as `odometry_implausible`) when the correction it asks of "
+        "odometry exceeds this many metres...",
+        0.0,
+        10000.0,
+        None,
+    ),
+    "consistency.odometry_drift": (
+        "...plus this fraction of the distance travelled between its two submaps (a look-alike one block away "
+        "asks for tens of metres); negative = no odometry check (matches of a loaded database never have one).",
+        -1.0,
+        1.0,
+        None,
+    ),
     "worker.queue_size": (
         "Submaps waiting for encoding; when full the oldest is dropped (counted in /diagnostics).",
         1.0,

@@ -11,6 +11,7 @@ from typing import Any
 from spherevlad_ros.submaps import SubmapConfig
 
 BACKENDS = ("spherevlad++", "spherevlad", "scancontext")
+CONSISTENCY_MODES = ("pairwise", "off")
 
 
 @dataclass
@@ -83,6 +84,39 @@ class VerificationConfig:
     min_overlap: float = 0.3
     """Candidates whose best bird's-eye overlay covers less than this fraction of occupied cells are rejected
     before ICP (a cheap test: accepted loops overlap 0.47-0.70, rejected ones 0.08-0.20 in bench/pipeline.py)."""
+    min_constraint: float = 0.04
+    """Reject when the weakest horizontal direction of the point-to-plane ICP normal matrix holds less than this
+    fraction of the matched structure points' normal energy (a corridor's axis: translation along it is unobservable;
+    see spherevlad_ros/pipeline/degeneracy.py). 0 = off."""
+    max_ambiguity: float = 0.9
+    """Reject when the alignment slid 2-12 m along that weakest direction keeps this fraction of the best fitness
+    or more (repeated facades fit at another offset as well). 0 = off."""
+
+
+@dataclass
+class ConsistencyConfig:
+    """Closures are published only once other closures nearby agree with them and with odometry (PCM-style)."""
+
+    mode: str = "pairwise"
+    """"pairwise": a closure waits for `min_support` consistent closures among those of the neighbouring query
+    submaps; "off": every verified closure is published at once."""
+    min_support: int = 1
+    """How many other consistent closures a closure needs before it is published."""
+    window: int = 4
+    """Closures of query submaps at most this many submap ids apart support each other; a closure still
+    unsupported when the query is this many submaps further on is dropped (counted)."""
+    max_translation: float = 1.0
+    """Two closures agree when the loop they close with odometry is within this many metres..."""
+    max_rotation: float = 3.0
+    """...and this many degrees..."""
+    drift: float = 0.02
+    """...plus this fraction of the odometry distance inside that loop (metres per metre)."""
+    odometry_slack: float = 3.0
+    """A closure of this session is dropped at once when the correction it asks of odometry (the distance between
+    where odometry puts the query and where the closure does) exceeds this many metres..."""
+    odometry_drift: float = 0.03
+    """...plus this fraction of the distance travelled between the two submaps (KISS-ICP drifts 1-2 %); a look-alike
+    one street block away asks for tens of metres. Negative = no odometry check."""
 
 
 @dataclass
@@ -115,6 +149,7 @@ class PipelineConfig:
     submap: SubmapConfig = field(default_factory=SubmapConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     verification: VerificationConfig = field(default_factory=VerificationConfig)
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
     worker: WorkerConfig = field(default_factory=WorkerConfig)
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
 
@@ -180,13 +215,16 @@ class PipelineConfig:
             (self.verification.max_candidates >= 1, "verification.max_candidates must be >= 1"),
             (0.0 <= self.verification.min_fitness <= 1.0, "verification.min_fitness must be in [0, 1]"),
             (self.descriptor.backend in BACKENDS, f"descriptor.backend must be one of {BACKENDS}"),
+            (self.consistency.mode in CONSISTENCY_MODES, f"consistency.mode must be one of {CONSISTENCY_MODES}"),
+            (self.consistency.min_support >= 1, "consistency.min_support must be >= 1"),
+            (self.consistency.window >= 1, "consistency.window must be >= 1"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
 
 
-_SECTIONS = ("odometry", "submap", "matching", "verification", "worker", "descriptor")
+_SECTIONS = ("odometry", "submap", "matching", "verification", "consistency", "worker", "descriptor")
 
 
 def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -25,6 +25,7 @@ import numpy as np
 from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.pipeline.backend import make_descriptor
 from spherevlad_ros.pipeline.config import PipelineConfig
+from spherevlad_ros.pipeline.consistency import ConsistencyFilter
 from spherevlad_ros.pipeline.database import DatabaseEntry, DescriptorDatabase
 from spherevlad_ros.pipeline.matching import find_matches
 from spherevlad_ros.pipeline.odometry import GuardedOdometry
@@ -66,7 +67,13 @@ class LoopCandidate:
     verified: bool = True
     match_session: str = ""
     latency_ms: float = 0.0
-    """Time from the submap's completion to this candidate, milliseconds."""
+    """Time from the submap's completion to this candidate, milliseconds (including any wait for consistency)."""
+    constraint: float = float("nan")
+    """Weakest horizontal constraint of the ICP alignment (VerificationResult.constraint)."""
+    ambiguity: float = float("nan")
+    """Fitness kept when the alignment slides along its weakest axis (VerificationResult.ambiguity)."""
+    travelled: float = float("nan")
+    """Metres travelled between the match and the query submap (NaN when the match is of another session)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict (matrices as nested lists)."""
@@ -151,6 +158,7 @@ class PlaceRecognitionPipeline:
         self._session_start = len(self.db)
         self._id_offset = self.db.next_id
         self._candidates: list[LoopCandidate] = []
+        self._consistency = ConsistencyFilter(self.config.consistency)
         self._submaps: list[tuple[int, float, np.ndarray]] = []
         self._last_stamp: float | None = None
         self._frame_id = ""
@@ -315,15 +323,26 @@ class PlaceRecognitionPipeline:
                     cloud=cloud,
                 )
                 self.db.add(desc, entry)
-            if candidate is not None:
-                self._candidates.append(candidate)
-                self._latency_ms.append(candidate.latency_ms)
-                del self._latency_ms[:-1000]
-        if candidate is not None and self.on_candidate is not None:
-            try:
-                self.on_candidate(candidate)
-            except Exception:
-                self.log.exception("on_candidate callback failed")
+            dropped = (self._consistency.rejected, self._consistency.implausible)
+            published = self._consistency.submit(candidate, submap.id)
+            for kind, before, now in zip(
+                ("consistency_rejected", "odometry_implausible"),
+                dropped,
+                (self._consistency.rejected, self._consistency.implausible),
+                strict=True,
+            ):
+                if now > before:
+                    self._warnings[kind] += now - before
+            for accepted in published:
+                self._candidates.append(accepted)
+                self._latency_ms.append(accepted.latency_ms)
+            del self._latency_ms[:-1000]
+        for accepted in published:
+            if self.on_candidate is not None:
+                try:
+                    self.on_candidate(accepted)
+                except Exception:
+                    self.log.exception("on_candidate callback failed")
 
     def _yaw_hypotheses(self, query: np.ndarray, match: np.ndarray, hint: float | None) -> list[float]:
         if hint is not None:
@@ -365,6 +384,9 @@ class PlaceRecognitionPipeline:
             relative_pose=result.relative_pose,
             covariance=result.covariance,
             yaw=result.yaw,
+            constraint=result.constraint,
+            ambiguity=result.ambiguity,
+            travelled=submap.distance - entry.distance if entry.session == self.session else float("nan"),
             query_pose=submap.pose.copy(),
             match_pose=np.asarray(entry.pose).copy(),
             verified=cfg.enabled,

@@ -1,8 +1,9 @@
 """A SLAM back end consuming the loop closures: a GTSAM pose graph of the submap key poses.
 
 Nodes are the submaps' key poses from KISS-ICP odometry; consecutive nodes are joined by their odometry
-relative pose, each verified loop closure adds a (robust) between factor with the ICP relative pose and
-covariance. `absolute_trajectory_error` measures the result against ground truth after a rigid alignment.
+relative pose, each verified loop closure adds a robust (GNC, Huber or Cauchy) between factor with the ICP
+relative pose and covariance. `absolute_trajectory_error` measures the result against ground truth after a
+rigid alignment.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+POSE_GRAPH_KERNELS = ("gnc", "huber", "cauchy")
 
 
 @dataclass
@@ -44,11 +47,18 @@ def optimise_pose_graph(
     loop_min_sigma_t: float = 0.1,
     loop_min_sigma_r: float = 0.01,
     robust: bool = True,
+    kernel: str = "gnc",
 ) -> np.ndarray:
-    """Optimised (n, 4, 4) poses: odometry chain + loop closures (Huber kernel on loops), first node fixed.
+    """Optimised (n, 4, 4) poses: odometry chain + loop closures, first node fixed.
 
-    Odometry sigmas are per metre of travel between consecutive nodes (plus a small constant).
+    Odometry sigmas are per metre of travel between consecutive nodes (plus a small constant). With `robust`,
+    the loop factors get `kernel`: "gnc" (default: graduated non-convexity with a truncated quadratic and the
+    odometry as known inliers, so closures that disagree with the rest get zero weight), "huber" (linear beyond
+    1.345 sigma: a large error still pulls) or "cauchy" (a wrong closure's pull fades with its error, but so does
+    a right one's when the drift is large).
     """
+    if kernel not in POSE_GRAPH_KERNELS:
+        raise ValueError(f"kernel must be one of {POSE_GRAPH_KERNELS}, got {kernel!r}")
     import gtsam  # the optional SLAM back end of this example
 
     poses = [np.asarray(p, dtype=np.float64) for p in poses]
@@ -73,12 +83,21 @@ def optimise_pose_graph(
         noise = gtsam.noiseModel.Gaussian.Covariance(
             _gtsam_covariance(loop.covariance, loop_min_sigma_t, loop_min_sigma_r)
         )
-        if robust:
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345), noise)
+        if robust and kernel != "gnc":
+            estimator = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
+            noise = gtsam.noiseModel.Robust.Create(estimator[kernel].Create(1.345 if kernel == "huber" else 1.0), noise)
         graph.add(gtsam.BetweenFactorPose3(loop.match, loop.query, gtsam.Pose3(loop.relative_pose), noise))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(100)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+    if robust and kernel == "gnc" and graph.size() > n:
+        gnc = gtsam.GncLMParams(params)
+        gnc.setLossType(gtsam.GncLossType.TLS)
+        gnc.setKnownInliers(list(range(n)))  # the prior and the odometry chain
+        optimizer = gtsam.GncLMOptimizer(graph, initial, gnc)
+        optimizer.setInlierCostThresholdsAtProbability(0.99)  # a closure within its 99 % ellipsoid is an inlier
+        result = optimizer.optimize()
+    else:
+        result = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
     return np.stack([result.atPose3(i).matrix() for i in range(n)])
 
 

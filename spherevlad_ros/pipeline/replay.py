@@ -238,7 +238,8 @@ def evaluate_closures(
 def pose_graph_ate(
     candidates: list[LoopCandidate], submaps: list[tuple[int, float, np.ndarray, float]], truth_poses: np.ndarray
 ) -> dict[str, Any]:
-    """ATE of the submap key poses from odometry alone and after the GTSAM pose graph with the closures."""
+    """ATE of the submap key poses from odometry alone and after the GTSAM pose graph with the closures: robust
+    (GNC, `ate_after_m`), without a robust kernel (`ate_after_plain_m`) and with a Huber kernel."""
     from spherevlad_ros.pipeline.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
 
     poses = np.stack([s[2] for s in submaps]) if submaps else np.zeros((0, 4, 4))
@@ -251,11 +252,17 @@ def pose_graph_ate(
     before = absolute_trajectory_error(poses, truth_poses)
     try:
         optimised = optimise_pose_graph(poses, loops) if loops else poses
+        # The same graph with today's alternatives: no robust kernel, and a Huber kernel.
+        plain = optimise_pose_graph(poses, loops, robust=False) if loops else poses
+        huber = optimise_pose_graph(poses, loops, kernel="huber") if loops else poses
     except ImportError:
         return {"ate_before_m": before, "ate_after_m": float("nan"), "loops": len(loops), "note": "gtsam missing"}
     return {
         "ate_before_m": before,
         "ate_after_m": absolute_trajectory_error(optimised, truth_poses),
+        "ate_after_plain_m": absolute_trajectory_error(plain, truth_poses),
+        "ate_after_huber_m": absolute_trajectory_error(huber, truth_poses),
+        "kernel": "gnc",
         "loops": len(loops),
         "optimised": optimised,
     }

@@ -1,7 +1,8 @@
 """Geometric verification of a loop candidate: yaw hypotheses from the descriptor, then ICP between the submaps.
 
 Written here rather than taken from Open3D: a vectorised point-to-point ICP over a scipy cKDTree is ~60 lines,
-needs no extra native dependency in the node, and gives the residuals the covariance is built from.
+needs no extra native dependency in the node, and gives the correspondences the degeneracy analysis and the
+covariance are built from (spherevlad_ros/pipeline/degeneracy.py).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from spherevlad_ros.pipeline.config import VerificationConfig
+from spherevlad_ros.pipeline.degeneracy import analyse_alignment
 from spherevlad_ros.pipeline.pose_graph import align_rigid
 from spherevlad_ros.submaps import voxel_downsample, yaw_matrix
 
@@ -33,6 +35,10 @@ class VerificationResult:
     yaw: float = 0.0
     """The initial yaw hypothesis (radians) ICP converged from."""
     reason: str = ""
+    constraint: float = float("nan")
+    """Weakest horizontal constraint of the alignment (`Degeneracy.constraint`); NaN when not analysed."""
+    ambiguity: float = float("nan")
+    """Fitness kept when the alignment slides along that direction (`Degeneracy.ambiguity`)."""
 
 
 def panorama_yaws(
@@ -101,24 +107,6 @@ def icp(
     fitness = float(inliers.mean()) if n else 0.0
     rmse = float(np.sqrt(np.mean(dist[inliers] ** 2))) if inliers.any() else math.inf
     return T, fitness, rmse, inliers
-
-
-def icp_covariance(source: np.ndarray, T: np.ndarray, inliers: np.ndarray, rmse: float) -> np.ndarray:
-    """Covariance of a point-to-point ICP estimate, rmse^2 * (J^T J)^-1, order x, y, z, roll, pitch, yaw."""
-    p = source[inliers] @ T[:3, :3].T
-    if len(p) < 6:
-        return np.eye(6) * 1e3
-    n = len(p)
-    J = np.zeros((n, 3, 6))
-    J[:, :, :3] = np.eye(3)
-    # d(R p)/d(theta) for a small rotation is -[p]x.
-    J[:, 0, 4], J[:, 0, 5] = p[:, 2], -p[:, 1]
-    J[:, 1, 3], J[:, 1, 5] = -p[:, 2], p[:, 0]
-    J[:, 2, 3], J[:, 2, 4] = p[:, 1], -p[:, 0]
-    H = np.einsum("nki,nkj->ij", J, J)
-    sigma2 = max(rmse, 0.02) ** 2
-    cov = sigma2 * np.linalg.pinv(H)
-    return 0.5 * (cov + cov.T)
 
 
 def bev_translation(
@@ -194,7 +182,6 @@ def verify(
         return VerificationResult(False, reason="no structure above the ground to verify against")
     tree = cKDTree(dst)
     best: VerificationResult | None = None
-    best_inliers = np.zeros(len(src), bool)
     dst_structure = dst[structure_mask(dst, cfg.ground_clearance)]
     hypotheses = []
     for yaw in list(yaws)[: max(1, cfg.yaw_candidates)] or [0.0]:
@@ -214,11 +201,20 @@ def verify(
         fitness = float(inliers[structure].mean())
         if best is None or (fitness, -rmse) > (best.fitness, -best.rmse):
             best = VerificationResult(False, T, fitness, rmse, yaw=float(yaw))
-            best_inliers = inliers
     if best is None:
         return VerificationResult(False, reason="ICP diverged")
-    best.covariance = icp_covariance(src, best.relative_pose, best_inliers, best.rmse)
     best.accepted = _passes(best, cfg)
     if not best.accepted:
         best.reason = f"fitness {best.fitness:.2f} / rmse {best.rmse:.2f} m outside the gate"
+        return best
+    shape = analyse_alignment(src, dst, tree, best.relative_pose, structure, cfg.max_correspondence, query_points)
+    best.covariance, best.constraint, best.ambiguity = shape.covariance, shape.constraint, shape.ambiguity
+    if shape.constraint < cfg.min_constraint:
+        best.accepted = False
+        best.reason = f"degenerate: weakest horizontal constraint {shape.constraint:.3f} below {cfg.min_constraint:g}"
+    elif cfg.max_ambiguity > 0 and shape.ambiguity >= cfg.max_ambiguity:
+        best.accepted = False
+        best.reason = (
+            f"ambiguous: {shape.ambiguity:.2f} of the fitness {shape.ambiguous_offset:+.0f} m along the weakest axis"
+        )
     return best

@@ -1,0 +1,221 @@
+"""Loop-closure gates on repetitive streets: precision, recall, pose-graph ATE and latency, before and after.
+
+Simulates drives (held-out seeds) through a town of long straight streets lined with identical buildings
+(`corridor`: one facade repeated, the failure of issue 18) and, for reference, the `urban` town, then runs the
+pipeline over each drive with two configurations:
+
+- `today`: the gates before issue 18 (fitness / rmse only, every verified closure published at once, a Huber
+  pose graph);
+- `gated`: the shipped defaults (degeneracy and slide tests, pairwise consistency, a GNC pose graph).
+
+Prints one row per drive and configuration (closures, true / false, precision, recall, ATE of odometry and of the
+pose graph with and without a robust kernel, closure latency), then the per-configuration totals, and the
+distribution of the degeneracy figures of true and false closures (from a run with the gates measuring only).
+
+    .venv/bin/python bench/closures.py [--presets corridor,urban] [--seeds 11,12,13] [--length 700] [--sensor vlp16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from spherevlad_ros.pipeline.config import PipelineConfig
+from spherevlad_ros.pipeline.pipeline import PlaceRecognitionPipeline, Scan
+from spherevlad_ros.pipeline.replay import GroundTruth, evaluate_closures, pose_graph_ate
+from spherevlad_ros.sim import world as sim_world
+from spherevlad_ros.sim.simulation import simulate_drive
+
+CONFIGS = {
+    "today": {
+        "verification.min_constraint": 0.0,
+        "verification.max_ambiguity": 0.0,
+        "consistency.mode": "off",
+    },
+    "gated": {},
+}
+MEASURE_ONLY = CONFIGS["today"]
+
+
+def register_corridor() -> None:
+    """A town of long straight streets between rows of one repeated building (no gaps, one height, few trees)."""
+    if "corridor" in sim_world.PRESETS:
+        return
+    sim_world.PRESETS["corridor"] = dataclasses.replace(
+        sim_world.PRESETS["urban"],
+        name="corridor",
+        block=(240.0, 320.0),
+        node_jitter=0.0,
+        curve_prob=0.0,
+        edge_removal=0.0,
+        open_fraction=0.0,
+        frontage=(16.0, 16.0),
+        depth=(14.0, 14.0),
+        height=(14.0, 14.0),
+        setback=(0.5, 0.5),
+        gap=(0.0, 0.0),
+        gable_prob=0.0,
+        relief_prob=1.0,
+        wing_prob=0.0,
+        street_tree_prob=0.1,
+        parked_car_prob=0.25,
+        hedge_prob=0.0,
+        fence_prob=0.0,
+        wall_prob=0.0,
+        park_tree_density=0.0,
+        terrain_amplitude=0.2,
+        clutter_spacing=40.0,
+    )
+
+
+def run_drive(drive, overrides: dict, backend: str, dump: bool = False) -> dict:
+    """The pipeline over one simulated drive; closures evaluated against its ground truth."""
+    config = PipelineConfig.from_dict({"descriptor.backend": backend, **overrides})
+    config.worker.block_when_full = True
+    pose_stamps: dict[int, float] = {}
+    distances: dict[int, float] = {}
+
+    def remember(submap) -> None:
+        distances[int(submap.id)] = float(submap.distance)
+        pose_stamps[int(submap.id)] = float(getattr(submap, "pose_stamp", None) or submap.stamp)
+
+    pipeline = PlaceRecognitionPipeline(config, on_submap=remember)
+    try:
+        for f in drive.frames:
+            pipeline.process_scan(Scan(f.stamp, f.points[:, :3], f.times))
+        pipeline.flush()
+        pipeline.wait_idle(None)
+        candidates = pipeline.candidates()
+        submaps = [(i, pose_stamps.get(i, s), P, distances.get(i, np.nan)) for i, s, P in pipeline.submap_poses()]
+        stats = pipeline.stats()
+        stamp_of = {i: s for i, s, _ in pipeline.submap_poses()}
+        waits = [stamp_of[b] - stamp_of[a] for a, b in pipeline._consistency.waits]
+        clouds = {int(i): pipeline.db.entry(k).cloud for k, i in enumerate(pipeline.db.ids)} if dump else {}
+    finally:
+        pipeline.close()
+    truth = GroundTruth(drive.stamps, drive.poses)
+    evaluation = evaluate_closures(candidates, submaps, truth, config, radius=8.0)
+    ate = pose_graph_ate(candidates, submaps, truth.at(np.array([s[1] for s in submaps])))
+    latency = [c.latency_ms for c in candidates]
+    return {
+        "candidates": candidates,
+        "evaluation": evaluation,
+        "ate": ate,
+        "latency_ms_median": float(np.median(latency)) if latency else float("nan"),
+        "latency_ms_p90": float(np.percentile(latency, 90)) if latency else float("nan"),
+        "consistency_rejected": int(stats.get("warnings.consistency_rejected", 0)),
+        "clouds": clouds,
+        "wait_s": waits,
+    }
+
+
+def row(name: str, config: str, r: dict) -> str:
+    ev, ate = r["evaluation"], r["ate"]
+    return (
+        f"| {name} | {config} | {ev['closures']} | {ev['true_positives']} / {ev['false_positives']} | "
+        f"{ev['precision']:.3f} | {ev['recall']:.3f} ({ev['positives']}) | {ate['ate_before_m']:.2f} | "
+        f"{ate['ate_after_m']:.2f} | {ate.get('ate_after_huber_m', float('nan')):.2f} | "
+        f"{ate.get('ate_after_plain_m', float('nan')):.2f} | "
+        f"{r['latency_ms_median']:.0f} / {r['latency_ms_p90']:.0f} | "
+        f"{np.mean(r['wait_s']) if r['wait_s'] else 0.0:.2f} / {max(r['wait_s'], default=0.0):.2f} |"
+    )
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--presets", default="corridor,urban")
+    parser.add_argument("--seeds", default="11,12,13", help="held-out seeds (the gates were tuned on seed 10)")
+    parser.add_argument("--length", type=float, default=700.0)
+    parser.add_argument("--sensor", default="vlp16")
+    parser.add_argument("--backend", default="spherevlad++")
+    parser.add_argument("--configs", default="today,gated")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    parser.add_argument("--dump", type=Path, default=None, help="pickle each run's closures and clouds here")
+    args = parser.parse_args()
+    register_corridor()
+    header = (
+        "| drive | config | closures | true / false | precision | recall (revisited) | ATE odometry | "
+        "ATE graph (GNC) | Huber | no kernel | latency ms median / p90 | consistency wait s mean / max |\n"
+        + "|---" * 12
+        + "|"
+    )
+    lines, totals, figures, out = [header], {}, {"true": [], "false": []}, []
+    for preset in args.presets.split(","):
+        for seed in [int(s) for s in args.seeds.split(",")]:
+            t0 = time.perf_counter()
+            drive = simulate_drive(preset, args.sensor, seed=seed, length=args.length, revisit="both")
+            name = f"{preset} seed {seed}"
+            print(f"{name}: {len(drive.frames)} scans simulated in {time.perf_counter() - t0:.0f} s", flush=True)
+            for config in args.configs.split(","):
+                t0 = time.perf_counter()
+                r = run_drive(drive, CONFIGS[config], args.backend, dump=args.dump is not None)
+                if args.dump is not None:
+                    import pickle
+
+                    args.dump.mkdir(parents=True, exist_ok=True)
+                    keep = {k: v for k, v in r.items() if k != "ate"}
+                    with open(args.dump / f"{preset}_{seed}_{config}.pkl", "wb") as f:
+                        pickle.dump(keep, f)
+                lines.append(row(name, config, r))
+                print(lines[-1], f"({time.perf_counter() - t0:.0f} s)", flush=True)
+                tot = totals.setdefault(config, {"tp": 0, "fp": 0, "found": 0.0, "pos": 0, "worse": 0})
+                ev = r["evaluation"]
+                tot["tp"] += ev["true_positives"]
+                tot["fp"] += ev["false_positives"]
+                tot["found"] += ev["recall"] * ev["positives"] if ev["positives"] else 0.0
+                tot["pos"] += ev["positives"]
+                tot["worse"] += int(r["ate"]["ate_after_m"] > r["ate"]["ate_before_m"] + 1e-3)
+                if config == "today":
+                    for c, mark in zip(r["candidates"], ev["per_candidate"], strict=True):
+                        if mark is not None:
+                            kind = "true" if mark["correct"] else "false"
+                            figures[kind].append((c.fitness, c.constraint, c.ambiguity, mark["gt_distance"], name))
+                out.append(
+                    {
+                        "drive": name,
+                        "config": config,
+                        **{
+                            k: v
+                            for k, v in r["evaluation"].items()
+                            if k
+                            in ("closures", "true_positives", "false_positives", "precision", "recall", "positives")
+                        },
+                        "ate": {k: v for k, v in r["ate"].items() if k != "optimised"},
+                        "latency_ms_median": r["latency_ms_median"],
+                        "latency_ms_p90": r["latency_ms_p90"],
+                    }
+                )
+    print("\n".join(lines))
+    for config, t in totals.items():
+        precision = t["tp"] / max(1, t["tp"] + t["fp"])
+        print(
+            f"{config}: precision {precision:.3f} ({t['tp']} / {t['tp'] + t['fp']}), recall "
+            f"{t['found'] / max(1, t['pos']):.3f} of {t['pos']} revisited submaps, pose graph worse than odometry "
+            f"on {t['worse']} drives"
+        )
+    for kind, values in figures.items():
+        if values:
+            v = np.array([x[:4] for x in values], dtype=np.float64)
+            print(
+                f"{kind} closures ({len(v)}), gates measuring only: fitness {np.nanpercentile(v[:, 0], [5, 50, 95])}, "
+                f"constraint {np.nanpercentile(v[:, 1], [5, 50, 95])}, "
+                f"ambiguity {np.nanpercentile(v[:, 2], [5, 50, 95])}"
+            )
+    for kind in ("false",):
+        for x in figures[kind]:
+            print(f"  false: fitness {x[0]:.2f} constraint {x[1]:.3f} ambiguity {x[2]:.2f} apart {x[3]:.0f} m ({x[4]})")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
