@@ -12,7 +12,7 @@ Prints one row per drive and configuration (closures, true / false, precision, r
 pose graph with and without a robust kernel, closure latency), then the per-configuration totals, and the
 distribution of the degeneracy figures of true and false closures (from a run with the gates measuring only).
 
-    .venv/bin/python bench/closures.py [--presets corridor,urban] [--seeds 11,12,13] [--length 700] [--sensor vlp16]
+    .venv/bin/python bench/closures.py [--presets corridor,urban] [--seeds 12,13,14] [--length 700] [--sensor vlp16]
 """
 
 from __future__ import annotations
@@ -132,7 +132,9 @@ def row(name: str, config: str, r: dict) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--presets", default="corridor,urban")
-    parser.add_argument("--seeds", default="11,12,13", help="held-out seeds (the gates were tuned on seed 10)")
+    parser.add_argument(
+        "--seeds", default="12,13,14", help="held-out seeds (the gates were tuned on corridor seeds 10 and 11)"
+    )
     parser.add_argument("--length", type=float, default=700.0)
     parser.add_argument("--sensor", default="vlp16")
     parser.add_argument("--backend", default="spherevlad++")

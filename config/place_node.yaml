@@ -76,12 +76,13 @@
       # m cells (0 = always run ICP). [range 0 .. 1]
       min_overlap: 0.3
       # Reject a closure whose ICP is degenerate: the weakest horizontal direction of the point-to-plane normal matrix
-      # holds less than this fraction of the matched points' normal energy (a bare corridor's axis); 0 = publish it
-      # with its covariance inflated along that axis instead. [range 0 .. 0.5]
-      min_constraint: 0.04
-      # Reject a closure when sliding it 2-12 m along that weakest direction keeps this fraction of the fit of the
-      # points facing it, or more (repeated facades); 0 = off. [range 0 .. 100]
-      max_ambiguity: 0.9
+      # holds less than this fraction of the matched points' normal energy (a bare corridor's axis). Below 0.04 the
+      # published covariance is widened to 10 m along that axis; 0 = never reject. [range 0 .. 0.5]
+      min_constraint: 0.01
+      # Reject a closure when the query points facing that weakest direction fit, slid 2-12 m along it, at least this
+      # fraction as well as at ICP's alignment (repeated facades: ICP stopped a period off); from 0.9 the covariance
+      # is widened along the axis by the offset. 0 = off. [range 0 .. 100]
+      max_ambiguity: 1.0
     consistency:
       # 'pairwise': a closure is published once `min_support` closures of neighbouring query submaps agree with it and
       # odometry, and it fits the odometry's drift budget; 'off': every verified closure is published at once. [one
@@ -92,7 +93,7 @@
       # Closures of query submaps at most this many ids apart support each other; a closure still unsupported this
       # many submaps later is dropped (counted as `consistency_rejected`). The latency cost: a closure waits for its
       # neighbour's. [range 1 .. 1000]
-      window: 4
+      window: 6
       # Two closures agree when the loop they close with odometry is within this many metres... [range 0 .. 100]
       max_translation: 1.0
       # ...and this many degrees... [range 0 .. 180]
@@ -104,7 +105,7 @@
       odometry_slack: 3.0
       # ...plus this fraction of the distance travelled between its two submaps (a look-alike one block away asks for
       # tens of metres); negative = no odometry check (matches of a loaded database never have one). [range -1 .. 1]
-      odometry_drift: 0.03
+      odometry_drift: 0.05
     worker:
       # Submaps waiting for encoding; when full the oldest is dropped (counted in /diagnostics). [range 1 .. 1000]
       queue_size: 4

@@ -194,7 +194,7 @@ def test_consistency_off_publishes_every_closure_at_once():
 def test_the_gates_are_the_defaults_and_can_be_turned_off():
     cfg = PipelineConfig()
     assert cfg.consistency.mode == "pairwise" and cfg.verification.min_constraint > 0
-    assert 0 < cfg.verification.max_ambiguity < 1
+    assert cfg.verification.max_ambiguity > 0
     off = PipelineConfig.from_dict({"consistency.mode": "off", "verification.max_ambiguity": 0})
     assert off.consistency.mode == "off"
     with pytest.raises(ValueError, match=r"consistency\.mode"):

@@ -220,15 +220,16 @@ _PIPELINE_DOCS: dict[str, tuple[str, float | None, float | None, tuple[str, ...]
     "verification.yaw_candidates": ("How many best yaw hypotheses from the descriptor are tried.", 1.0, 360.0, None),
     "verification.min_constraint": (
         "Reject a closure whose ICP is degenerate: the weakest horizontal direction of the point-to-plane normal "
-        "matrix holds less than this fraction of the matched points' normal energy (a bare corridor's axis); "
-        "0 = publish it with its covariance inflated along that axis instead.",
+        "matrix holds less than this fraction of the matched points' normal energy (a bare corridor's axis). "
+        "Below 0.04 the published covariance is widened to 10 m along that axis; 0 = never reject.",
         0.0,
         0.5,
         None,
     ),
     "verification.max_ambiguity": (
-        "Reject a closure when sliding it 2-12 m along that weakest direction keeps this fraction of the fit of "
-        "the points facing it, or more (repeated facades); 0 = off.",
+        "Reject a closure when the query points facing that weakest direction fit, slid 2-12 m along it, at least "
+        "this fraction as well as at ICP's alignment (repeated facades: ICP stopped a period off); from 0.9 the "
+        "covariance is widened along the axis by the offset. 0 = off.",
         0.0,
         100.0,
         None,

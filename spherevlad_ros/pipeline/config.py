@@ -84,13 +84,14 @@ class VerificationConfig:
     min_overlap: float = 0.3
     """Candidates whose best bird's-eye overlay covers less than this fraction of occupied cells are rejected
     before ICP (a cheap test: accepted loops overlap 0.47-0.70, rejected ones 0.08-0.20 in bench/pipeline.py)."""
-    min_constraint: float = 0.04
+    min_constraint: float = 0.01
     """Reject when the weakest horizontal direction of the point-to-plane ICP normal matrix holds less than this
     fraction of the matched structure points' normal energy (a corridor's axis: translation along it is unobservable;
-    see spherevlad_ros/pipeline/degeneracy.py). 0 = off."""
-    max_ambiguity: float = 0.9
-    """Reject when the alignment slid 2-12 m along that weakest direction keeps this fraction of the best fitness
-    or more (repeated facades fit at another offset as well). 0 = off."""
+    see spherevlad_ros/pipeline/degeneracy.py); below 0.04 the covariance is widened along it. 0 = off."""
+    max_ambiguity: float = 1.0
+    """Reject when the query points facing that weakest direction fit, slid 2-12 m along it, at least this
+    fraction as well as at ICP's alignment (repeated facades: ICP stopped one period off); from 0.9 up to this the
+    closure is published with its covariance widened along the axis. 0 = off."""
 
 
 @dataclass
@@ -102,7 +103,7 @@ class ConsistencyConfig:
     submaps; "off": every verified closure is published at once."""
     min_support: int = 1
     """How many other consistent closures a closure needs before it is published."""
-    window: int = 4
+    window: int = 6
     """Closures of query submaps at most this many submap ids apart support each other; a closure still
     unsupported when the query is this many submaps further on is dropped (counted)."""
     max_translation: float = 1.0
@@ -114,9 +115,10 @@ class ConsistencyConfig:
     odometry_slack: float = 3.0
     """A closure of this session is dropped at once when the correction it asks of odometry (the distance between
     where odometry puts the query and where the closure does) exceeds this many metres..."""
-    odometry_drift: float = 0.03
-    """...plus this fraction of the distance travelled between the two submaps (KISS-ICP drifts 1-2 %); a look-alike
-    one street block away asks for tens of metres. Negative = no odometry check."""
+    odometry_drift: float = 0.05
+    """...plus this fraction of the distance travelled between the two submaps (KISS-ICP drifts 1-2 % on streets,
+    up to 5 % on the simulated bare corridors); a look-alike one street block away asks for tens of metres.
+    Negative = no odometry check."""
 
 
 @dataclass
