@@ -2,6 +2,10 @@
 # place_node --ros-args --params-file config/place_node.yaml --params-file config/hdl64.yaml -r points:=/velodyne_points
 /**:
   ros__parameters:
+    # Loop-closure gates (verification.min_constraint / max_ambiguity, consistency.*): place_node.yaml's defaults,
+    # which favour precision (docs/node.md, "Loop-closure gates"). A robot whose odometry drifts more than 5 % of
+    # the distance between two visits raises consistency.odometry_drift; `consistency.mode: off` publishes every
+    # verified closure at once.
     odometry:
       # KITTI's useful range.
       max_range: 80.0

@@ -3,6 +3,10 @@
 # place_node --ros-args --params-file config/place_node.yaml --params-file config/os1_128.yaml -r points:=/ouster/points
 /**:
   ros__parameters:
+    # Loop-closure gates (verification.min_constraint / max_ambiguity, consistency.*): place_node.yaml's defaults,
+    # which favour precision (docs/node.md, "Loop-closure gates"). A robot whose odometry drifts more than 5 % of
+    # the distance between two visits raises consistency.odometry_drift; `consistency.mode: off` publishes every
+    # verified closure at once.
     odometry:
       max_range: 120.0
       # Ouster clouds are organized and contain zero points for missing returns; drop those and the robot body.
