@@ -94,12 +94,16 @@ class ConsistencyFilter:
         """Whether the correction a closure asks of odometry fits the drift budget (other sessions: always)."""
         cfg = self.config
         travelled = float(getattr(candidate, "travelled", math.nan))
-        if cfg.odometry_drift < 0 or not math.isfinite(travelled):
+        if cfg.mode == "off" or cfg.odometry_drift < 0 or not math.isfinite(travelled):
             return True
         return odometry_correction(candidate) <= cfg.odometry_slack + cfg.odometry_drift * abs(travelled)
 
     def submit(self, candidate: Any | None, query_id: int) -> list[Any]:
-        """Record the outcome of query submap `query_id` (a verified closure or None); closures to publish now."""
+        """Record the outcome of query submap `query_id` (a verified closure or None); closures to publish now.
+
+        An implausible closure (see `plausible`) is counted in `implausible` and treated as none; the pipeline
+        checks `plausible` itself first, so that the next database hit can be verified instead.
+        """
         if self.config.mode == "off":
             return [] if candidate is None else [candidate]
         if candidate is not None and not self.plausible(candidate):

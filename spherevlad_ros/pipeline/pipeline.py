@@ -305,6 +305,10 @@ class PlaceRecognitionPipeline:
         candidate = None
         for match, entry in hits[: self.config.verification.max_candidates]:
             candidate = self._verify(submap, cloud, match, entry, job)
+            if candidate is not None and not self._consistency.plausible(candidate):
+                with self._lock:  # a look-alike too far from where odometry is: try the next hit
+                    self._warnings["odometry_implausible"] += 1
+                candidate = None
             if candidate is not None:
                 break
         with self._lock:
@@ -323,16 +327,10 @@ class PlaceRecognitionPipeline:
                     cloud=cloud,
                 )
                 self.db.add(desc, entry)
-            dropped = (self._consistency.rejected, self._consistency.implausible)
+            rejected = self._consistency.rejected
             published = self._consistency.submit(candidate, submap.id)
-            for kind, before, now in zip(
-                ("consistency_rejected", "odometry_implausible"),
-                dropped,
-                (self._consistency.rejected, self._consistency.implausible),
-                strict=True,
-            ):
-                if now > before:
-                    self._warnings[kind] += now - before
+            if self._consistency.rejected > rejected:
+                self._warnings["consistency_rejected"] += self._consistency.rejected - rejected
             for accepted in published:
                 self._candidates.append(accepted)
                 self._latency_ms.append(accepted.latency_ms)
