@@ -129,6 +129,39 @@ def row(name: str, config: str, r: dict) -> str:
     )
 
 
+def time_gates(dump: Path, limit: int = 30) -> None:
+    """Median cost of verification and of its degeneracy analysis alone, on the closures of pickled runs."""
+    import pickle
+
+    from scipy.spatial import cKDTree
+
+    from spherevlad_ros.pipeline.degeneracy import analyse_alignment
+    from spherevlad_ros.pipeline.verification import structure_mask, verify
+
+    config = PipelineConfig().verification
+    total, analysis = [], []
+    for path in sorted(dump.glob("*.pkl")):
+        with open(path, "rb") as f:
+            run = pickle.load(f)
+        for c in run["candidates"][:limit]:
+            query = run["clouds"][c.query_id].astype(np.float64)
+            match = run["clouds"][c.match_id].astype(np.float64)
+            t0 = time.perf_counter()
+            verify(query, match, [c.yaw], config)
+            total.append(time.perf_counter() - t0)
+            src = query[np.random.default_rng(0).choice(len(query), min(len(query), config.max_points), replace=False)]
+            t0 = time.perf_counter()
+            analyse_alignment(
+                src, match, cKDTree(match), c.relative_pose, structure_mask(src, config.ground_clearance), 1.0, query
+            )
+            analysis.append(time.perf_counter() - t0)
+    print(
+        f"verification of {len(total)} published closures: median {1e3 * np.median(total):.0f} ms, of which the "
+        f"degeneracy analysis and slide test {1e3 * np.median(analysis):.0f} ms "
+        f"(p90 {1e3 * np.percentile(analysis, 90):.0f})"
+    )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--presets", default="corridor,urban")
@@ -141,7 +174,11 @@ def main() -> int:
     parser.add_argument("--configs", default="today,gated")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     parser.add_argument("--dump", type=Path, default=None, help="pickle each run's closures and clouds here")
+    parser.add_argument("--timing", type=Path, default=None, help="only time the gates on the runs pickled here")
     args = parser.parse_args()
+    if args.timing is not None:
+        time_gates(args.timing)
+        return 0
     register_corridor()
     header = (
         "| drive | config | closures | true / false | precision | recall (revisited) | ATE odometry | "

@@ -80,7 +80,8 @@ def analyse_alignment(
     out = Degeneracy()
     if inliers.sum() < 10:
         return out
-    normals = estimate_normals(target, tree, target[idx[inliers]])
+    target_normals = _NormalCache(target, tree)
+    normals = target_normals[idx[inliers]]
     p = moved[inliers]
     residual = np.einsum("ni,ni->n", p - target[idx[inliers]], normals)
     H = point_to_plane_hessian(p - T[:3, 3], normals)
@@ -106,18 +107,35 @@ def analyse_alignment(
     if facing.sum() < 10:
         out.ambiguity = 1.0
         return out
-    target_facing = np.r_[np.abs(estimate_normals(target, tree, target) @ axis) >= 0.5, False]
     probe = src[facing] @ T[:3, :3].T + T[:3, 3]
-    fits = []
-    for offset in np.r_[0.0, SLIDE_OFFSETS]:
-        _, hit = tree.query(probe + offset * axis, distance_upper_bound=max_correspondence, workers=1)
-        fits.append(float(target_facing[hit].mean()))  # a miss indexes the trailing False
+    offsets = np.r_[0.0, SLIDE_OFFSETS]
+    _, hits = tree.query(
+        (probe[None] + offsets[:, None, None] * axis).reshape(-1, 3), distance_upper_bound=max_correspondence, workers=1
+    )
+    found = hits < len(target)
+    faces = np.zeros(hits.shape, bool)
+    faces[found] = np.abs(target_normals[hits[found]] @ axis) >= 0.5
+    fits = faces.reshape(len(offsets), -1).mean(axis=1)
     k = int(np.argmax(fits[1:]))
-    out.ambiguity = fits[1 + k] / max(fits[0], 1e-9)
+    out.ambiguity = float(fits[1 + k] / max(fits[0], 1e-9))
     out.ambiguous_offset = float(SLIDE_OFFSETS[k])
     if out.ambiguity >= 0.9:  # fits as well one offset further: that offset is a standard deviation
         _inflate(out, abs(out.ambiguous_offset))
     return out
+
+
+class _NormalCache:
+    """Normals of a cloud's points, each estimated once, on first use (`cache[indices]`)."""
+
+    def __init__(self, points: np.ndarray, tree: cKDTree) -> None:
+        self.points, self.tree = points, tree
+        self.normals = np.full((len(points), 3), np.nan)
+
+    def __getitem__(self, indices: np.ndarray) -> np.ndarray:
+        missing = np.unique(indices[np.isnan(self.normals[indices, 0])])
+        if len(missing):
+            self.normals[missing] = estimate_normals(self.points, self.tree, self.points[missing])
+        return self.normals[indices]
 
 
 def _inflate(out: Degeneracy, sigma: float) -> None:
