@@ -1,8 +1,9 @@
 """Loop-closure gates on repetitive streets: precision, recall, pose-graph ATE and latency, before and after.
 
 Simulates drives (held-out seeds) through a town of long straight streets lined with identical buildings
-(`corridor`: one facade repeated, the failure of issue 18) and, for reference, the `urban` town, then runs the
-pipeline over each drive with two configurations:
+(`corridor`: one facade repeated, the failure of issue 18, defined here from the `urban` preset), the simulator's
+`highway` preset (long straight roads, noise walls of repeated panels, guard rails) and, for reference, the `urban`
+town, then runs the pipeline over each drive with two configurations:
 
 - `today`: the gates before issue 18 (fitness / rmse only, every verified closure published at once, a Huber
   pose graph);

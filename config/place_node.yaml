@@ -116,7 +116,7 @@
       # (Python's default is 0.005); 0 = leave it. [range 0 .. 0.1]
       switch_interval: 0.0005
     descriptor:
-      # Descriptor back end. [one of: 'spherevlad++', 'spherevlad', 'scancontext']
+      # Descriptor back end. [one of: 'spherevlad++', 'spherevlad', 'scancontext', 'histogram']
       backend: "spherevlad++"
       # TorchScript model file; '' = the shipped default for the back end. Model files execute code: load only files
       # from trusted sources.
