@@ -163,6 +163,24 @@ def time_gates(dump: Path, limit: int = 30) -> None:
     )
 
 
+def breakdown(dump: Path) -> None:
+    """The false closures of pickled runs: how far apart the places were, and how wrong the relative pose."""
+    import pickle
+
+    for path in sorted(dump.glob("*.pkl")):
+        with open(path, "rb") as f:
+            run = pickle.load(f)
+        marks = [m for m in run["evaluation"]["per_candidate"] if m is not None]
+        false = [m for m in marks if not m["correct"]]
+        far = sum(m["gt_distance"] > 20.0 for m in false)
+        within10 = sum(m["gt_distance"] <= 10.0 for m in marks)
+        listed = ", ".join(f"{m['gt_distance']:.0f} m apart / pose off {m['translation_error_m']:.1f} m" for m in false)
+        print(
+            f"{path.stem}: {len(marks)} closures, {len(false)} false at 8 m ({listed}); {far} look-alikes more than "
+            f"20 m apart; precision at 10 m {within10 / max(1, len(marks)):.3f}"
+        )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--presets", default="corridor,urban")
@@ -175,10 +193,16 @@ def main() -> int:
     parser.add_argument("--configs", default="today,gated")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     parser.add_argument("--dump", type=Path, default=None, help="pickle each run's closures and clouds here")
-    parser.add_argument("--timing", type=Path, default=None, help="only time the gates on the runs pickled here")
+    parser.add_argument(
+        "--timing",
+        type=Path,
+        default=None,
+        help="only time the gates on the runs pickled here, and list their false closures",
+    )
     args = parser.parse_args()
     if args.timing is not None:
         time_gates(args.timing)
+        breakdown(args.timing)
         return 0
     register_corridor()
     header = (
