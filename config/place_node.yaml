@@ -75,6 +75,9 @@
       # Reject a candidate before ICP when its best bird's-eye overlay covers less than this fraction of occupied 0.5
       # m cells (0 = always run ICP). [range 0 .. 1]
       min_overlap: 0.3
+      # Reject a closure whose relative pose puts the submap centres more than this many metres apart (horizontally):
+      # they overlap less and ICP slides (the replay's default evaluation radius); 0 = off. [range 0 .. 1000]
+      max_offset: 8.0
       # Reject a closure whose ICP is degenerate: the weakest horizontal direction of the point-to-plane normal matrix
       # holds less than this fraction of the matched points' normal energy (a bare corridor's axis). Below 0.04 the
       # published covariance is widened to 10 m along that axis; 0 = never reject. [range 0 .. 0.5]

@@ -102,6 +102,13 @@ def test_verification_accepts_a_true_revisit_on_the_same_street():
     assert result.constraint >= cfg.min_constraint and result.ambiguity < cfg.max_ambiguity
 
 
+def test_a_revisit_12_m_along_the_street_is_beyond_the_offset_gate():
+    cfg = VerificationConfig()
+    result = verify(street_submap(12.0, 3), street_submap(0.0, 4), [0.0], cfg)
+    assert abs(result.relative_pose[0, 3] - 12.0) < 1.0 and _passes_todays_gate(result, cfg)
+    assert not result.accepted and "apart" in result.reason
+
+
 def test_a_bare_corridor_is_degenerate_and_its_covariance_says_along_which_axis():
     """Plain facades and ground: translation along the street is unobservable. Measured with the gates off,
     the covariance is far larger along the street (x) than across it (y); with the gates on it is rejected."""

@@ -318,6 +318,9 @@ FAST_PIPELINE = {
     "matching.exclude_recent_s": 5.0,
     "matching.exclude_recent_m": 30.0,
     "worker.queue_size": 200,
+    # Sweeps 2 m apart with 2 m voxels: KISS-ICP drifts tens of metres over this drive, so the closures are
+    # right but the odometry gate (a few percent of drift) would drop them all.
+    "consistency.odometry_drift": -1.0,
     "input.reliable": True,
     "input.qos_depth": 200,
     "input.queue_size": 200,

@@ -218,6 +218,13 @@ _PIPELINE_DOCS: dict[str, tuple[str, float | None, float | None, tuple[str, ...]
         None,
     ),
     "verification.yaw_candidates": ("How many best yaw hypotheses from the descriptor are tried.", 1.0, 360.0, None),
+    "verification.max_offset": (
+        "Reject a closure whose relative pose puts the submap centres more than this many metres apart "
+        "(horizontally): they overlap less and ICP slides (the replay's default evaluation radius); 0 = off.",
+        0.0,
+        1000.0,
+        None,
+    ),
     "verification.min_constraint": (
         "Reject a closure whose ICP is degenerate: the weakest horizontal direction of the point-to-plane normal "
         "matrix holds less than this fraction of the matched points' normal energy (a bare corridor's axis). "

@@ -84,6 +84,10 @@ class VerificationConfig:
     min_overlap: float = 0.3
     """Candidates whose best bird's-eye overlay covers less than this fraction of occupied cells are rejected
     before ICP (a cheap test: accepted loops overlap 0.47-0.70, rejected ones 0.08-0.20 in bench/pipeline.py)."""
+    max_offset: float = 8.0
+    """Reject a closure whose relative pose puts the two submap centres more than this many metres apart
+    (horizontally): such submaps overlap less, and on the simulated repetitive streets ICP left closures 9-16 m
+    apart off by 1.5-2.5 m (bench/closures.py). The replay's default evaluation radius. 0 = off."""
     min_constraint: float = 0.01
     """Reject when the weakest horizontal direction of the point-to-plane ICP normal matrix holds less than this
     fraction of the matched structure points' normal energy (a corridor's axis: translation along it is unobservable;

@@ -207,6 +207,11 @@ def verify(
     if not best.accepted:
         best.reason = f"fitness {best.fitness:.2f} / rmse {best.rmse:.2f} m outside the gate"
         return best
+    offset = float(np.hypot(*best.relative_pose[:2, 3]))
+    if cfg.max_offset > 0 and offset > cfg.max_offset:
+        best.accepted = False
+        best.reason = f"submaps {offset:.1f} m apart, more than {cfg.max_offset:g}"
+        return best
     shape = analyse_alignment(src, dst, tree, best.relative_pose, structure, cfg.max_correspondence, query_points)
     best.covariance, best.constraint, best.ambiguity = shape.covariance, shape.constraint, shape.ambiguity
     if shape.constraint < cfg.min_constraint:
