@@ -29,9 +29,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from spherevlad_ros.pipeline.config import PipelineConfig
-from spherevlad_ros.pipeline.pipeline import PlaceRecognitionPipeline, Scan
-from spherevlad_ros.pipeline.replay import GroundTruth, evaluate_closures, pose_graph_ate
+from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
+from spherevlad_ros.core.types import Scan
+from spherevlad_ros.evaluation.closures import GroundTruth, evaluate_closures, pose_graph_ate
 from spherevlad_ros.sim import world as sim_world
 from spherevlad_ros.sim.simulation import simulate_drive
 
@@ -136,8 +137,8 @@ def time_gates(dump: Path, limit: int = 30) -> None:
 
     from scipy.spatial import cKDTree
 
-    from spherevlad_ros.pipeline.degeneracy import analyse_alignment
-    from spherevlad_ros.pipeline.verification import structure_mask, verify
+    from spherevlad_ros.core.degeneracy import analyse_alignment
+    from spherevlad_ros.core.verification import structure_mask, verify
 
     config = PipelineConfig().verification
     total, analysis = [], []

@@ -8,12 +8,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from spherevlad_ros.pipeline.config import ConsistencyConfig, PipelineConfig, VerificationConfig
-from spherevlad_ros.pipeline.consistency import ConsistencyFilter, loop_error
-from spherevlad_ros.pipeline.degeneracy import horizontal_sigma
-from spherevlad_ros.pipeline.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
-from spherevlad_ros.pipeline.verification import prepare_cloud, verify
-from spherevlad_ros.submaps import yaw_matrix
+from spherevlad_ros.core.config import ConsistencyConfig, PipelineConfig, VerificationConfig
+from spherevlad_ros.core.consistency import ConsistencyFilter, loop_error
+from spherevlad_ros.core.degeneracy import horizontal_sigma
+from spherevlad_ros.core.geometry import yaw_matrix
+from spherevlad_ros.core.verification import prepare_cloud, verify
+from spherevlad_ros.evaluation.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
 
 PERIOD = 4.0
 """Metres between the pilasters of the repeated facade; 80 m is 20 periods, so the two places look alike."""

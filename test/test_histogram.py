@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from spherevlad_ros.core.geometry import transform_points, yaw_matrix
+from spherevlad_ros.core.submaps import crop_radius
 from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.descriptors.histogram import HistogramDescriptor
 from spherevlad_ros.errors import PointCloudError
 from spherevlad_ros.evaluation.synthetic import synthetic_world
-from spherevlad_ros.submaps import crop_radius, transform_points, yaw_matrix
 
 
 def _cloud(world: np.ndarray, x: float, y: float, yaw: float = 0.0) -> np.ndarray:
@@ -45,8 +46,8 @@ def test_histogram_edge_cases() -> None:
 
 
 def test_histogram_is_a_pipeline_backend() -> None:
-    from spherevlad_ros.pipeline.backend import make_descriptor
-    from spherevlad_ros.pipeline.config import DescriptorConfig
+    from spherevlad_ros.core.backend import make_descriptor
+    from spherevlad_ros.core.config import DescriptorConfig
 
     desc, trained = make_descriptor(DescriptorConfig(backend="histogram"))
     assert isinstance(desc, HistogramDescriptor) and trained

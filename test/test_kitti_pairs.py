@@ -22,9 +22,10 @@ import pytest
 import torch
 from conftest import KITTI, SHARED, require
 
-from spherevlad_ros.datasets import KittiDataset, read_kitti_calib_tr, read_scan
+from spherevlad_ros.core.geometry import gravity_aligned
+from spherevlad_ros.core.submaps import SubmapConfig, accumulate, build_submaps
 from spherevlad_ros.evaluation.protocol import distance_matrix
-from spherevlad_ros.submaps import SubmapConfig, accumulate, build_submaps, gravity_aligned
+from spherevlad_ros.io.datasets import KittiDataset, read_kitti_calib_tr, read_scan
 
 pytestmark = [pytest.mark.shared, pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")]
 PAIR = SHARED / "data" / "kitti_pairs" / "08"

@@ -25,6 +25,7 @@ from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noq
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
+from spherevlad_ros.core.types import LoopCandidate  # noqa: E402
 from spherevlad_ros.node.place_node import PlaceNode  # noqa: E402
 
 
@@ -113,7 +114,7 @@ class Harness:
             stats = node.stats()
             handled = stats["scans_processed"] + stats["rejected"] + stats["intake_dropped"]
             arrived = stats["messages_in"] >= self.published
-            return arrived and len(node._intake) == 0 and handled >= stats["messages_in"]
+            return arrived and len(node.runner.queue) == 0 and handled >= stats["messages_in"]
 
         ok = wait_until(done, timeout)
         with node._lock:
@@ -180,20 +181,11 @@ def process_tester(name: str, proc: subprocess.Popen) -> Iterator[Any]:
 # --------------------------------------------------------------------------------------------------- fake pipeline
 
 
-@dataclass
-class FakeCandidate:
-    query_id: int
-    match_id: int
-    query_stamp: float
-    match_stamp: float
-    descriptor_distance: float = 0.1
-    fitness: float = 0.9
-    rmse: float = 0.2
-    yaw: float = 0.0
-    relative_pose: np.ndarray = field(default_factory=lambda: np.eye(4))
-    covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * 0.01)
-    query_pose: np.ndarray = field(default_factory=lambda: np.eye(4))
-    match_pose: np.ndarray = field(default_factory=lambda: np.eye(4))
+def FakeCandidate(query_id: int, match_id: int, query_stamp: float, match_stamp: float, **kw: Any) -> LoopCandidate:
+    """A LoopCandidate with plausible defaults for what the fake pipeline does not compute."""
+    values = dict(descriptor_distance=0.1, fitness=0.9, rmse=0.2, yaw=0.0, relative_pose=np.eye(4))
+    values.update(covariance=np.eye(6) * 0.01, query_pose=np.eye(4), match_pose=np.eye(4))
+    return LoopCandidate(query_id, match_id, query_stamp, match_stamp, **{**values, **kw})
 
 
 @dataclass
@@ -297,7 +289,7 @@ class FakePipeline:
 
 def place_cloud(place: float, stamp: float, n: int = 200, frame_id: str = "lidar", seed: int = 0) -> Any:
     """A PointCloud2 whose FakePipeline "place" is `place` (mean x)."""
-    from spherevlad_ros.pointcloud import make_cloud
+    from spherevlad_ros.io.pointcloud import make_cloud
 
     rng = np.random.default_rng(seed)
     xyz = rng.normal(size=(n, 3)).astype(np.float32)
@@ -341,7 +333,7 @@ def sim_drive() -> Any:
 
 def frame_cloud(frame: Any, stamp: float | None = None, frame_id: str = "velodyne") -> Any:
     """PointCloud2 of a simulated frame (x, y, z, intensity, Velodyne-style relative `time`)."""
-    from spherevlad_ros.pointcloud import make_cloud
+    from spherevlad_ros.io.pointcloud import make_cloud
 
     return make_cloud(
         frame.points[:, :3],

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spherevlad_ros.errors import PointCloudError
-from spherevlad_ros.pointcloud import (
+from spherevlad_ros.io.pointcloud import (
     DATATYPES,
     FLOAT32,
     build_message,
@@ -22,7 +22,7 @@ from spherevlad_ros.pointcloud import (
     sec_to_stamp,
     stamp_to_sec,
 )
-from spherevlad_ros.scan_io import read_kitti_bin, read_pcd_structured
+from spherevlad_ros.io.scan_io import read_kitti_bin, read_pcd_structured
 
 FLAVOURS = ("rclpy", "rosbags")
 STAMP = 1_700_000_000.25
@@ -336,7 +336,9 @@ def test_random_layouts_match_reference(case: tuple[np.ndarray, int, bool]) -> N
     reference = pointcloud2.read_points(msg)
     flat = grid.reshape(-1)
     with np.errstate(over="ignore"):  # float64 / int coordinates beyond float32 range become inf, as in read_cloud
-        assert same(cloud.xyz, np.stack([flat[a] for a in "xyz"], 1).astype(np.float32))
+        expected = np.stack([flat[a] for a in "xyz"], 1).astype(np.float32)
+        # NaN payload bits carry no meaning (a float64 round trip may quiet a signalling NaN).
+        assert cloud.xyz.dtype == np.float32 and np.array_equal(cloud.xyz, expected, equal_nan=True)
     for name in grid.dtype.names:
         assert same(cloud.fields[name], native(flat[name])), name
         if grid.dtype[name].shape == ():

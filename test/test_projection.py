@@ -178,3 +178,34 @@ def test_matches_official_numpy_formula_on_random_clouds():
         ours = project_numpy(points)
         differing += int(np.count_nonzero(np.abs(ours - official_numpy_projection(points)) > 1e-6))
     assert differing <= 5  # float rounding at pixel borders only
+
+
+def test_voxel_snaps_points_to_voxel_centres():
+    rng = np.random.default_rng(3)
+    centres = (np.floor(rng.uniform(-30, 30, (2000, 3)) / 0.4) + 0.5) * 0.4
+    jitter = rng.uniform(-0.19, 0.19, (2000, 3))
+    cfg = ProjectionConfig(voxel=0.4)
+    snapped = project_numpy((centres + jitter).astype(np.float32), cfg)
+    np.testing.assert_allclose(snapped, project_numpy(centres.astype(np.float32), cfg), atol=1e-6)
+    # a denser copy of the same surfaces (several points per voxel) projects to the same panorama
+    dense = np.concatenate([centres + rng.uniform(-0.19, 0.19, (2000, 3)) for _ in range(4)]).astype(np.float32)
+    np.testing.assert_allclose(project_numpy(dense, cfg), snapped, atol=1e-6)
+    assert not np.allclose(project_numpy((centres + jitter).astype(np.float32)), snapped)
+    with pytest.raises(ValueError, match="voxel"):
+        ProjectionConfig(voxel=-1.0)
+
+
+def test_subcolumns_average_the_nearest_range_of_azimuth_slices():
+    cfg = ProjectionConfig(normalisation="none", subcolumns=4)
+    # two points in one pixel, in different slices: the pixel holds their mean; one slice: their minimum
+    col_width = 2 * np.pi / 64
+    az = np.array([0.3 * col_width, 0.8 * col_width]) - np.pi + 1e-6  # column 63's first and last slice
+    pts = np.stack([np.cos(-az) * [5.0, 9.0], np.sin(-az) * [5.0, 9.0], [0.0, 0.0]], 1).astype(np.float32)
+    image = project_numpy(pts, cfg)
+    assert image.max() == pytest.approx(7.0, abs=1e-4)
+    same_slice = np.stack([np.cos(-az[:1]) * [5.0, 9.0], np.sin(-az[:1]) * [5.0, 9.0], [0.0, 0.0]], 1)
+    assert project_numpy(same_slice.astype(np.float32), cfg).max() == pytest.approx(5.0, abs=1e-4)
+    np.testing.assert_array_equal(project_numpy(pts, ProjectionConfig(normalisation="none", subcolumns=1)),
+                                  project_numpy(pts, RAW))  # fmt: skip
+    with pytest.raises(ValueError, match="subcolumns"):
+        ProjectionConfig(subcolumns=0)

@@ -21,7 +21,7 @@ from hypothesis import strategies as st  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from test_node_support import FAST_PIPELINE, frame_cloud, ros_harness, sim_drive, wait_until  # noqa: E402
 
-from spherevlad_ros.pointcloud import TIME_FIELDS, make_cloud_structured  # noqa: E402
+from spherevlad_ros.io.pointcloud import TIME_FIELDS, make_cloud_structured  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -141,13 +141,13 @@ def _raw_message(spec, stamp, frame_id):
 
 def _send_and_check(h, msg):
     node = h.node
-    before_processed, before_rejected = node.scans_processed, node.rejected
+    before_processed, before_rejected = node.runner.scans_processed, node.runner.rejected
     h.publish(msg)
     assert h.idle(timeout=60.0), node.stats()
-    assert node._thread.is_alive()
+    assert node.runner.is_alive()
     RAN["examples"] += 1
-    RAN["processed"] += node.scans_processed - before_processed
-    RAN["rejected"] += node.rejected - before_rejected
+    RAN["processed"] += node.runner.scans_processed - before_processed
+    RAN["rejected"] += node.runner.rejected - before_rejected
 
 
 STAMP = {"t": 1000.0}

@@ -18,7 +18,7 @@ rclpy = pytest.importorskip("rclpy")
 from nav_msgs.msg import Odometry  # noqa: E402
 from test_node_support import FAST_PIPELINE, frame_cloud, ros_harness, sim_drive, wait_until  # noqa: E402
 
-from spherevlad_ros.pointcloud import make_cloud  # noqa: E402
+from spherevlad_ros.io.pointcloud import make_cloud  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -53,7 +53,7 @@ class Feed:
         before = self.h.node.warnings.counts().get(kind, 0)
         self.h.publish(msg)
         assert self.h.idle(60.0)
-        assert self.h.node._thread.is_alive()
+        assert self.h.node.runner.is_alive()
         counts = self.h.node.warnings.counts()
         assert counts.get(kind, 0) == before + 1, (kind, counts)
 

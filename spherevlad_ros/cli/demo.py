@@ -11,6 +11,15 @@ import sys
 import time
 from pathlib import Path
 
+from spherevlad_ros.cli.replay import print_summary
+from spherevlad_ros.core.backend import UNTRAINED_NOTE
+from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.errors import SphereVladError
+from spherevlad_ros.model.model_file import default_model_path
+from spherevlad_ros.replay import replay
+from spherevlad_ros.sim.simulation import simulate_drive
+from spherevlad_ros.sim.writers import write_rosbag
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -21,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output directory (default demo_out)")
     p.add_argument("--length", type=float, default=350.0, help="metres to drive (default 350)")
     p.add_argument("--sensor", default="vlp16", help="vlp16 (default), hdl64, os1_64, os1_128")
-    p.add_argument("--preset", default="urban", help="town preset: urban (default), suburban, campus")
+    p.add_argument("--preset", default="urban", help="town preset: urban (default), suburban, campus, highway, village")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backend", default="spherevlad++", help="spherevlad++ (default), spherevlad, scancontext")
     p.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"))
@@ -30,14 +39,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from spherevlad_ros.cli.replay import print_summary
-    from spherevlad_ros.errors import SphereVladError
-    from spherevlad_ros.model.model_file import default_model_path
-    from spherevlad_ros.pipeline.config import PipelineConfig
-    from spherevlad_ros.pipeline.replay import replay
-    from spherevlad_ros.sim.simulation import simulate_drive
-    from spherevlad_ros.sim.writers import write_rosbag
-
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -45,9 +46,8 @@ def run(args: argparse.Namespace) -> int:
         print(
             "\n"
             + "!" * 100
-            + f"\n!!! NO SHIPPED MODEL {default_model_path(args.backend)}: this demo runs an UNTRAINED "
-            f"{args.backend} network.\n!!! Closures then come from geometric verification alone; the figures below "
-            "say nothing about SphereVLAD++.\n" + "!" * 100 + "\n",
+            + f"\n!!! NO SHIPPED MODEL {default_model_path(args.backend)}: {UNTRAINED_NOTE}.\n!!! Closures then "
+            "come from geometric verification alone.\n" + "!" * 100 + "\n",
             flush=True,
         )
     t0 = time.perf_counter()
@@ -56,7 +56,12 @@ def run(args: argparse.Namespace) -> int:
     )
     try:
         drive = simulate_drive(
-            args.preset, args.sensor, seed=args.seed, length=args.length, revisit="both", motion_distortion=True
+            args.preset,
+            args.sensor,
+            seed=args.seed,
+            length=args.length,
+            revisit="both",
+            motion_distortion=True,
         )
         bag = out / f"drive_{args.storage}"
         if bag.exists():
@@ -64,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         write_rosbag(drive, bag, storage=args.storage, topic="/points", odom_topic="/ground_truth/odom")
         revisits = drive.revisits()
         print(
-            f"  {len(drive.frames)} scans, {drive.metadata['length_driven_m']:.0f} m, "
+            f"  {len(drive)} scans, {drive.metadata['length_driven_m']:.0f} m, "
             f"{sum(s for *_, s in revisits)} same- and {sum(not s for *_, s in revisits)} reverse-direction revisit "
             f"scans; bag {bag} ({time.perf_counter() - t0:.0f} s)",
             flush=True,

@@ -9,6 +9,13 @@ import os
 import sys
 from pathlib import Path
 
+import torch
+
+from spherevlad_ros.model import ProjectionConfig, build_model, export_model
+from spherevlad_ros.training.default_model import train_default
+from spherevlad_ros.training.recipe import load_recipe
+from spherevlad_ros.training.run import load_data, projection_of, train_model, training_metadata
+
 LOG = logging.getLogger("spherevlad.train")
 
 
@@ -29,9 +36,6 @@ def _overrides(args: argparse.Namespace) -> dict:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train one network on a config's data and export it as a TorchScript model file."""
-    from spherevlad_ros.model import export_model
-    from spherevlad_ros.training.recipe import load_recipe
-    from spherevlad_ros.training.run import load_data, projection_of, train_model, training_metadata
 
     recipe = load_recipe(args.config)
     data = load_data(recipe, "data", log=_log)
@@ -63,16 +67,13 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a training checkpoint (last.pt) as a TorchScript model file with metadata."""
-    import torch
-
-    from spherevlad_ros.model import ProjectionConfig, build_model, export_model
 
     state = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
-    projection = ProjectionConfig(bandwidth=args.bandwidth, radius=args.radius)
-    net = build_model(args.model, projection.bandwidth)
+    projection = ProjectionConfig(bandwidth=args.bandwidth, radius=args.radius, voxel=args.voxel)
+    net = build_model(args.model, projection.bandwidth, variant=args.variant)
     net.load_state_dict(state["model"] if "model" in state else state)
     training = {
-        "command": f"spherevlad export --checkpoint {args.checkpoint} --model {args.model}",
+        "command": f"spherevlad export --checkpoint {args.checkpoint} --model {args.model} --variant {args.variant}",
         "checkpoint": str(args.checkpoint),
         "steps": int(state.get("step", 0)) if isinstance(state, dict) else 0,
         "config": state.get("config", {}) if isinstance(state, dict) else {},
@@ -84,7 +85,6 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def cmd_train_default(args: argparse.Namespace) -> int:
     """Train, evaluate and ship the default models described by the committed recipe."""
-    from spherevlad_ros.training.default_model import train_default
 
     summary = train_default(
         args.config,
@@ -117,6 +117,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--output", required=True, help="model file to write")
     e.add_argument("--bandwidth", type=int, default=32)
     e.add_argument("--radius", type=float, default=50.0)
+    e.add_argument("--voxel", type=float, default=0.4, help="voxel the model snaps input points to (m; 0: none)")
+    e.add_argument(
+        "--variant", default="invariant", choices=["invariant", "official"], help="network variant (default invariant)"
+    )
     e.set_defaults(func=cmd_export)
 
     d = subparsers.add_parser("train-default", help="train, evaluate and ship the default models (make model)")

@@ -40,9 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from spherevlad_ros.descriptors.base import Descriptor
-from spherevlad_ros.evaluation.metrics import MAX_N, horizontal_distances, positives_within, recall_from_distances
-from spherevlad_ros.submaps import (
+from spherevlad_ros.core.geometry import transform_points, yaw_matrix
+from spherevlad_ros.core.submaps import (
     Submap,
     SubmapCache,
     SubmapConfig,
@@ -50,10 +49,13 @@ from spherevlad_ros.submaps import (
     build_submaps,
     crop_radius,
     iter_submaps,
-    transform_points,
     voxel_downsample,
-    yaw_matrix,
 )
+from spherevlad_ros.descriptors.base import Descriptor
+from spherevlad_ros.errors import ConfigError, DatasetError
+from spherevlad_ros.evaluation.metrics import MAX_N, horizontal_distances, positives_within, recall_from_distances
+from spherevlad_ros.model.snr import model_statistics
+from spherevlad_ros.sim.render import render_scan
 
 LOG = logging.getLogger(__name__)
 
@@ -68,10 +70,10 @@ class ProtocolConfig:
     """Settings of the protocol (defaults: the paper's)."""
 
     database_spacing: float = 5.0
-    window: float = 20.0
-    radius: float = 50.0
-    voxel_size: float = 0.4
-    max_scans: int = 40
+    window: float = SubmapConfig.window
+    radius: float = SubmapConfig.radius
+    voxel_size: float = SubmapConfig.voxel_size
+    max_scans: int = SubmapConfig.max_scans
     success_radius: float = 5.0
     """A retrieved submap is correct within this horizontal distance (m); the paper uses 3 m on its Campus set."""
     perturb_translation: float = 3.0
@@ -98,12 +100,12 @@ class ProtocolConfig:
 
     def __post_init__(self) -> None:
         if self.query_source not in QUERY_SOURCES:
-            raise ValueError(f"query_source must be one of {QUERY_SOURCES}, got {self.query_source!r}")
+            raise ConfigError(f"query_source must be one of {QUERY_SOURCES}, got {self.query_source!r}")
         unknown = set(self.sets) - set(QUERY_SETS)
         if unknown:
-            raise ValueError(f"unknown query sets {sorted(unknown)}; choose from {QUERY_SETS}")
+            raise ConfigError(f"unknown query sets {sorted(unknown)}; choose from {QUERY_SETS}")
         if not self.success_radius > 0:
-            raise ValueError("success_radius must be > 0")
+            raise ConfigError("success_radius must be > 0")
         self.sweep_yaws_deg = tuple(float(y) for y in self.sweep_yaws_deg)
         self.sets = tuple(self.sets)
 
@@ -189,8 +191,6 @@ class Renderer:
     seed: int = 0
 
     def query(self, submap: Submap, T_submap_query: np.ndarray, config: SubmapConfig) -> np.ndarray:
-        from spherevlad_ros.sim.render import render_scan
-
         stamps = submap.scan_stamps[_pick(len(submap.scan_stamps), self.scans)]
         T_world_query = submap.pose @ T_submap_query
         delta = T_world_query[:3, 3] - submap.pose[:3, 3]
@@ -290,7 +290,7 @@ def density_sets(
     raw: dict[int, Submap] = {}
     if renderer is None:
         if frames is None:
-            raise ValueError("the density sweep needs the drive's frames")
+            raise ConfigError("the density sweep needs the drive's frames")
         wanted = set(index.tolist())
         raw_cfg = dataclasses.replace(config.submap_config(config.map_margin), voxel_size=0.0)
         for k, submap in enumerate(iter_submaps(frames, raw_cfg)):
@@ -416,6 +416,33 @@ class ProtocolData:
     info: dict[str, Any] = field(default_factory=dict)
 
 
+def _database_and_sources(
+    frames: Iterable[Any] | Callable[[], Iterable[Any]],
+    config: ProtocolConfig,
+    cache_dir: str | Path | None,
+    fingerprint: str | None,
+    progress: bool,
+) -> tuple[list[Submap], list[Submap], list[Any] | None]:
+    """The database submaps, for map-cut queries the larger source maps at the same key poses, and the frames
+    when they were read (None on a cache hit)."""
+    need_sources = config.query_source == "map" and (_PERTURBED_SETS - {"density"}) & set(config.sets)
+    cfg_db, cfg_src = config.submap_config(), config.submap_config(config.map_margin)
+    frame_list = None
+    if cache_dir is not None:
+        cache = SubmapCache(Path(cache_dir))
+        database = cache.get_or_build(frames, cfg_db, fingerprint=fingerprint, progress=progress)
+        sources = (
+            cache.get_or_build(frames, cfg_src, fingerprint=fingerprint, progress=progress) if need_sources else []
+        )
+    else:
+        frame_list = list(frames() if callable(frames) else frames)
+        database = build_submaps(frame_list, cfg_db, progress=progress)
+        sources = build_submaps(frame_list, cfg_src, progress=progress) if need_sources else []
+    if need_sources and [s.stamp for s in sources] != [s.stamp for s in database]:
+        raise RuntimeError("source maps and database submaps have different key poses")
+    return database, sources, frame_list
+
+
 def prepare(
     frames: Iterable[Any] | Callable[[], Iterable[Any]],
     config: ProtocolConfig,
@@ -431,25 +458,12 @@ def prepare(
     hit reads no scan. `renderer_factory` is required for query_source "render".
     """
     if config.query_source == "render" and renderer_factory is None and (_PERTURBED_SETS & set(config.sets)):
-        raise ValueError('query_source "render" needs a simulated drive (its world and sensor)')
+        raise ConfigError('query_source "render" needs a simulated drive (its world and sensor)')
     t0 = time.perf_counter()
-    need_sources = config.query_source == "map" and (_PERTURBED_SETS - {"density"}) & set(config.sets)
-    cfg_db, cfg_src = config.submap_config(), config.submap_config(config.map_margin)
-    if cache_dir is not None:
-        cache = SubmapCache(Path(cache_dir))
-        database = cache.get_or_build(frames, cfg_db, fingerprint=fingerprint, progress=progress)
-        sources = (
-            cache.get_or_build(frames, cfg_src, fingerprint=fingerprint, progress=progress) if need_sources else []
-        )
-    else:
-        frame_list = list(frames() if callable(frames) else frames)
-        database = build_submaps(frame_list, cfg_db, progress=progress)
-        sources = build_submaps(frame_list, cfg_src, progress=progress) if need_sources else []
-    if need_sources and [s.stamp for s in sources] != [s.stamp for s in database]:
-        raise RuntimeError("source maps and database submaps have different key poses")
+    database, sources, frame_list = _database_and_sources(frames, config, cache_dir, fingerprint, progress)
     t_submaps = time.perf_counter() - t0
     if not database:
-        raise ValueError("the drive produced no submap")
+        raise DatasetError("the drive produced no submap")
     renderer = None
     if config.query_source == "render" and (_PERTURBED_SETS & set(config.sets)):
         renderer = renderer_factory()  # type: ignore[misc]
@@ -487,7 +501,7 @@ def prepare(
     if "density" in config.sets:
         again = None
         if renderer is None:
-            again = frame_list if cache_dir is None else (frames() if callable(frames) else frames)
+            again = frame_list if frame_list is not None else (frames() if callable(frames) else frames)
         sets.extend(density_sets(database, again, config, rng, renderer))
     revisits = None
     if "revisits" in config.sets:
@@ -511,8 +525,6 @@ def snr_report(descriptor: Descriptor, database: Sequence[Submap], config: Proto
     model = getattr(descriptor, "model", None)
     if config.snr_submaps <= 0 or model is None or not hasattr(model, "soft_assignments"):
         return None
-    from spherevlad_ros.model.snr import model_statistics
-
     idx = _pick(len(database), config.snr_submaps)
     return model_statistics(model, [database[i].points for i in idx], batch_size=config.batch_size)
 

@@ -27,15 +27,16 @@ from typing import Any
 import numpy as np
 import torch
 
+from spherevlad_ros.core.submaps import Submap, SubmapCache, SubmapConfig, build_submaps, crop_radius, voxel_downsample
 from spherevlad_ros.model.projection import ProjectionConfig, project_numpy
-from spherevlad_ros.submaps import Submap, SubmapCache, SubmapConfig, build_submaps, crop_radius, voxel_downsample
 
 LOG = logging.getLogger(__name__)
 
 DEFAULT_RECIPE: dict[str, Any] = {
     "seed": 0,
     "models": ["spherevlad++", "spherevlad"],
-    "projection": {"bandwidth": 32, "radius": 50.0, "normalisation": "official"},
+    "projection": {"bandwidth": 32, "radius": 50.0, "normalisation": "official", "voxel": 0.4},
+    "network": {"variant": "invariant"},
     "submap": {"spacing": 3.0, "window": 20.0, "radius": 50.0, "voxel_size": 0.4, "max_scans": 40},
     "data": {
         "sim": [],
@@ -112,8 +113,8 @@ def kitti_sources(spec: dict, submap_cfg: SubmapConfig) -> list[Source]:
         if sequences:
             LOG.warning("KITTI root %s is absent: training without real scans", root)
         return []
-    from spherevlad_ros.datasets import KittiDataset
-    from spherevlad_ros.submaps import gravity_aligned, transform_points
+    from spherevlad_ros.core.geometry import gravity_aligned, transform_points
+    from spherevlad_ros.io.datasets import KittiDataset
 
     out = []
     for seq in sequences:
@@ -134,7 +135,7 @@ def kitti_sources(spec: dict, submap_cfg: SubmapConfig) -> list[Source]:
 
 def dataset_source(spec: dict, submap_cfg: SubmapConfig, cache: SubmapCache | None) -> Source:
     """Submaps of a user's dataset: {"kitti": root, "sequence": ..}, {"folder": .., "poses": ..} or {"bag": ..}."""
-    from spherevlad_ros.datasets import open_dataset
+    from spherevlad_ros.io.datasets import open_dataset
 
     dataset = open_dataset(spec)
     if cache is None:

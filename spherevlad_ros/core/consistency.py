@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from spherevlad_ros.pipeline.config import ConsistencyConfig
+from spherevlad_ros.core.config import ConsistencyConfig
 
 
 def loop_error(

@@ -2,7 +2,7 @@
 
 Written here rather than taken from Open3D: a vectorised point-to-point ICP over a scipy cKDTree is ~60 lines,
 needs no extra native dependency in the node, and gives the correspondences the degeneracy analysis and the
-covariance are built from (spherevlad_ros/pipeline/degeneracy.py).
+covariance are built from (spherevlad_ros/core/degeneracy.py).
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from spherevlad_ros.pipeline.config import VerificationConfig
-from spherevlad_ros.pipeline.degeneracy import analyse_alignment
-from spherevlad_ros.pipeline.pose_graph import align_rigid
-from spherevlad_ros.submaps import voxel_downsample, yaw_matrix
+from spherevlad_ros.core.config import VerificationConfig
+from spherevlad_ros.core.degeneracy import analyse_alignment
+from spherevlad_ros.core.geometry import align_rigid, yaw_matrix
+from spherevlad_ros.core.submaps import voxel_downsample
 
 
 @dataclass

@@ -1,1 +1,0 @@
-"""ROS-free place-recognition pipeline: guarded odometry, submaps, database, matching, verification."""
