@@ -60,7 +60,13 @@ class LoopCandidate:
     verified: bool = True
     match_session: str = ""
     latency_ms: float = 0.0
-    """Time from the submap's completion to this candidate, milliseconds."""
+    """Time from the submap's completion to this candidate, milliseconds (including any wait for consistency)."""
+    constraint: float = float("nan")
+    """Weakest horizontal constraint of the ICP alignment (VerificationResult.constraint)."""
+    ambiguity: float = float("nan")
+    """Fitness kept when the alignment slides along its weakest axis (VerificationResult.ambiguity)."""
+    travelled: float = float("nan")
+    """Metres travelled between the match and the query submap (NaN when the match is of another session)."""
 
     def to_dict(self, fields: tuple[str, ...] | None = None, *, flat: bool = False) -> dict[str, Any]:
         """JSON-ready dict of `fields` (all by default): matrices as nested lists (row-major flat lists when
