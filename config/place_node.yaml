@@ -102,6 +102,44 @@
       # m cells (0 = always run ICP; accepted loops overlap 0.47-0.70, rejected ones 0.08-0.20 in bench/pipeline.py).
       # [range 0 .. 1]
       min_overlap: 0.3
+      # Reject a closure whose relative pose puts the submap centres more than this many metres apart (horizontally):
+      # such submaps overlap less, and on the simulated repetitive streets ICP left closures 9-16 m apart off by
+      # 1.5-2.5 m (bench/closures.py); the replay's default evaluation radius. 0 = off. [range 0 .. 1000]
+      max_offset: 8.0
+      # Reject a closure whose ICP is degenerate: the weakest horizontal direction of the point-to-plane normal matrix
+      # holds less than this fraction of the matched points' normal energy (a bare corridor's axis,
+      # spherevlad_ros/core/degeneracy.py). Below 0.04 the published covariance is widened to 10 m along that axis; 0
+      # = never reject. [range 0 .. 0.5]
+      min_constraint: 0.01
+      # Reject a closure when the query points facing that weakest direction fit, slid 2-12 m along it, at least this
+      # fraction as well as at ICP's alignment (repeated facades: ICP stopped a period off); from 0.9 the covariance
+      # is widened along the axis by the offset. 0 = off. [range 0 .. 100]
+      max_ambiguity: 1.0
+    consistency:
+      # 'pairwise': a closure is published once `min_support` closures of neighbouring query submaps agree with it and
+      # odometry, and it fits the odometry's drift budget; 'off': every verified closure is published at once. [one
+      # of: 'pairwise', 'off']
+      mode: "pairwise"
+      # Agreeing closures a closure needs before it is published. [range 1 .. 100]
+      min_support: 1
+      # Closures of query submaps at most this many ids apart support each other; a closure still unsupported this
+      # many submaps later is dropped (counted as `consistency_rejected`). The latency cost: a closure waits for its
+      # neighbour's. [range 1 .. 1000]
+      window: 6
+      # Two closures agree when the loop they close with odometry is within this many metres... [range 0 .. 100]
+      max_translation: 1.0
+      # ...and this many degrees... [range 0 .. 180]
+      max_rotation: 3.0
+      # ...plus this fraction of the odometry distance inside that loop (m per m). [range 0 .. 1]
+      drift: 0.02
+      # A closure of this session is dropped (counted as `odometry_implausible`) when the correction it asks of
+      # odometry (where odometry puts the query submap versus where the closure does) exceeds this many metres...
+      # [range 0 .. 10000]
+      odometry_slack: 3.0
+      # ...plus this fraction of the distance travelled between its two submaps (KISS-ICP drifts 1-2 % on streets, up
+      # to 5 % on the simulated bare corridors; a look-alike one block away asks for tens of metres); negative = no
+      # odometry check (matches of a loaded database never have one). [range -1 .. 1]
+      odometry_drift: 0.05
     worker:
       # Submaps waiting for encoding; when full the oldest is dropped (counted in /diagnostics)... [range 1 .. 1000]
       queue_size: 4

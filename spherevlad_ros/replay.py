@@ -30,7 +30,7 @@ from spherevlad_ros.evaluation.closures import GT_RADIUS, GroundTruth, evaluate_
 from spherevlad_ros.evaluation.lio_sam import lio_sam_summary
 from spherevlad_ros.evaluation.plots import plot_replay
 from spherevlad_ros.evaluation.trajectory import write_tum
-from spherevlad_ros.io.bags import BagInfo, bag_info, iter_messages
+from spherevlad_ros.io.bags import BagCorruptError, BagInfo, bag_info, iter_messages
 from spherevlad_ros.io.pointcloud import cloud_header, message_to_scan
 
 LOG = logging.getLogger("spherevlad_ros.replay")
@@ -51,6 +51,8 @@ class ReplayResult:
     pose_topics: list[str] = field(default_factory=list)
     truth: tuple[np.ndarray, np.ndarray] | None = None
     """(stamps, poses) of the ground truth where the submap key poses hold."""
+    corrupt: str | None = None
+    """Why the bag ended early (its storage is damaged); the results cover the messages read before."""
 
 
 @dataclass
@@ -93,6 +95,7 @@ def replay(
     config.worker.block_when_full = rate is None
     log = logger or LOG
     info = bag_info(bag, topic)
+    info.require_clouds()
     truth = GroundTruth.from_spec(poses, info.bag) if poses else None
     record = _Recorder()
     pipeline = PlaceRecognitionPipeline(config, descriptor=descriptor, on_submap=record.submap, logger=log)
@@ -104,7 +107,10 @@ def replay(
         if database is not None:
             pipeline.load_database(database, localisation_only=localisation_only)
         start = time.perf_counter()
-        unreadable = _feed(runner, info, record, rate, progress, start)
+        try:
+            unreadable, corrupt = _feed(runner, info, record, rate, progress, start), None
+        except BagCorruptError as exc:  # keep what was read before the damage: the result says why it ended
+            unreadable, corrupt = exc.unreadable, str(exc)
         runner.wait_idle()
         pipeline.flush()
         pipeline.wait_idle(None)
@@ -115,6 +121,7 @@ def replay(
         result = ReplayResult(
             candidates, submaps, stats, scans=len(record.stamps), wall_s=wall, pose_topics=info.pose_topics
         )
+        result.corrupt = corrupt
         result.unreadable = unreadable + sum(warnings.counts().get(k, 0) for k in ("bad_cloud", "empty_cloud"))
         if truth is not None:
             _evaluate(result, truth, record, config, gt_radius)
@@ -129,28 +136,35 @@ def replay(
 def _feed(
     runner: ScanRunner, info: BagInfo, record: _Recorder, rate: float | None, progress: bool, start: float
 ) -> int:
-    """Hand every cloud of the bag to the runner (paced by `rate`); returns how many could not be decoded."""
+    """Hand every cloud of the bag to the runner (paced by `rate`); returns how many could not be decoded.
+
+    A BagCorruptError (storage damaged part-way) passes through, carrying that count as `unreadable`.
+    """
     unreadable = 0
     first: float | None = None
     messages = iter_messages(info.bag, info.topic)
     if progress:
         messages = tqdm(messages, total=info.count, desc="replay", unit="scan")
-    for _, msg in messages:
-        if msg is None:
-            unreadable += 1
-            continue
-        try:
-            stamp, _frame = cloud_header(msg)
-        except Rejected:  # the runner counts it below
-            stamp = math.nan
-        if math.isfinite(stamp):
-            record.stamps.append(stamp)
-        if rate is not None and math.isfinite(stamp):
-            first = stamp if first is None else first
-            delay = (stamp - first) / rate - (time.perf_counter() - start)
-            if delay > 0:
-                time.sleep(delay)
-        runner.submit(lambda msg=msg: cloud_header(msg), lambda msg=msg: message_to_scan(msg))
+    try:
+        for _, msg in messages:
+            if msg is None:
+                unreadable += 1
+                continue
+            try:
+                stamp, _frame = cloud_header(msg)
+            except Rejected:  # the runner counts it below
+                stamp = math.nan
+            if math.isfinite(stamp):
+                record.stamps.append(stamp)
+            if rate is not None and math.isfinite(stamp):
+                first = stamp if first is None else first
+                delay = (stamp - first) / rate - (time.perf_counter() - start)
+                if delay > 0:
+                    time.sleep(delay)
+            runner.submit(lambda msg=msg: cloud_header(msg), lambda msg=msg: message_to_scan(msg))
+    except BagCorruptError as exc:
+        exc.unreadable = unreadable
+        raise
     return unreadable
 
 
@@ -200,6 +214,7 @@ def _write_outputs(
         "topic": info.topic,
         "scans": result.scans,
         "unreadable": result.unreadable,
+        "corrupt": result.corrupt,
         "wall_s": result.wall_s,
         "model_trained": pipeline.trained,
         "stats": result.stats,

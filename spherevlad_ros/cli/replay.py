@@ -102,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print_summary(result)
+    if result.corrupt:
+        print(f"error: {result.corrupt}; the results above cover the {result.scans} clouds before it", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -150,7 +153,12 @@ def print_summary(result: ReplayResult) -> None:
             + (f" (discarded: {why}; config/lio_sam.yaml, docs/node.md)" if why else "")
         )
     if result.ate:
-        print(f"ATE odometry {result.ate['ate_before_m']:.3f} m -> pose graph {result.ate['ate_after_m']:.3f} m")
+        ate = result.ate
+        print(f"ATE odometry {ate['ate_before_m']:.3f} m -> pose graph {ate['ate_after_m']:.3f} m", end="")
+        if "ate_after_plain_m" in ate:
+            print(f" (GNC; no robust kernel {ate['ate_after_plain_m']:.3f} m, Huber {ate['ate_after_huber_m']:.3f} m)")
+        else:
+            print()
     counts = {k[9:]: v for k, v in st.items() if k.startswith("warnings.")}
     checks = {k: v for k, v in counts.items() if k in CHECK_COUNTS}
     problems = {k: v for k, v in counts.items() if k not in CHECK_COUNTS}

@@ -21,6 +21,7 @@ from spherevlad_ros.core.submaps import SubmapConfig
 from spherevlad_ros.errors import ConfigError
 
 BACKENDS = ("spherevlad++", "spherevlad", "scancontext", "histogram")
+CONSISTENCY_MODES = ("pairwise", "off")
 
 
 @dataclass
@@ -170,6 +171,73 @@ class VerificationConfig:
         0.0,
         1.0,
     )
+    max_offset: float = param(
+        8.0,
+        "Reject a closure whose relative pose puts the submap centres more than this many metres apart "
+        "(horizontally): such submaps overlap less, and on the simulated repetitive streets ICP left closures "
+        "9-16 m apart off by 1.5-2.5 m (bench/closures.py); the replay's default evaluation radius. 0 = off.",
+        0.0,
+        1000.0,
+    )
+    min_constraint: float = param(
+        0.01,
+        "Reject a closure whose ICP is degenerate: the weakest horizontal direction of the point-to-plane normal "
+        "matrix holds less than this fraction of the matched points' normal energy (a bare corridor's axis, "
+        "spherevlad_ros/core/degeneracy.py). Below 0.04 the published covariance is widened to 10 m along that "
+        "axis; 0 = never reject.",
+        0.0,
+        0.5,
+    )
+    max_ambiguity: float = param(
+        1.0,
+        "Reject a closure when the query points facing that weakest direction fit, slid 2-12 m along it, at least "
+        "this fraction as well as at ICP's alignment (repeated facades: ICP stopped a period off); from 0.9 the "
+        "covariance is widened along the axis by the offset. 0 = off.",
+        0.0,
+        100.0,
+    )
+
+
+@dataclass
+class ConsistencyConfig:
+    """Closures are published only once other closures nearby agree with them and with odometry (PCM-style)."""
+
+    mode: str = param(
+        "pairwise",
+        "'pairwise': a closure is published once `min_support` closures of neighbouring query submaps agree with "
+        "it and odometry, and it fits the odometry's drift budget; 'off': every verified closure is published "
+        "at once.",
+        choices=CONSISTENCY_MODES,
+    )
+    min_support: int = param(1, "Agreeing closures a closure needs before it is published.", 1, 100)
+    window: int = param(
+        6,
+        "Closures of query submaps at most this many ids apart support each other; a closure still unsupported "
+        "this many submaps later is dropped (counted as `consistency_rejected`). The latency cost: a closure "
+        "waits for its neighbour's.",
+        1,
+        1000,
+    )
+    max_translation: float = param(
+        1.0, "Two closures agree when the loop they close with odometry is within this many metres...", 0.0, 100.0
+    )
+    max_rotation: float = param(3.0, "...and this many degrees...", 0.0, 180.0)
+    drift: float = param(0.02, "...plus this fraction of the odometry distance inside that loop (m per m).", 0.0, 1.0)
+    odometry_slack: float = param(
+        3.0,
+        "A closure of this session is dropped (counted as `odometry_implausible`) when the correction it asks of "
+        "odometry (where odometry puts the query submap versus where the closure does) exceeds this many metres...",
+        0.0,
+        10000.0,
+    )
+    odometry_drift: float = param(
+        0.05,
+        "...plus this fraction of the distance travelled between its two submaps (KISS-ICP drifts 1-2 % on "
+        "streets, up to 5 % on the simulated bare corridors; a look-alike one block away asks for tens of "
+        "metres); negative = no odometry check (matches of a loaded database never have one).",
+        -1.0,
+        1.0,
+    )
 
 
 @dataclass
@@ -216,6 +284,7 @@ class PipelineConfig:
     submap: SubmapConfig = field(default_factory=SubmapConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     verification: VerificationConfig = field(default_factory=VerificationConfig)
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
     worker: WorkerConfig = field(default_factory=WorkerConfig)
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from spherevlad_ros.core.backend import make_descriptor
 from spherevlad_ros.core.config import PipelineConfig
+from spherevlad_ros.core.consistency import ConsistencyFilter
 from spherevlad_ros.core.database import DatabaseEntry, DescriptorDatabase
 from spherevlad_ros.core.geometry import yaw_matrix
 from spherevlad_ros.core.matching import find_matches
@@ -98,6 +99,7 @@ class PlaceRecognitionPipeline:
         self._session_start = len(self.db)
         self._id_offset = self.db.next_id
         self._candidates: list[LoopCandidate] = []
+        self._consistency = ConsistencyFilter(self.config.consistency)
         self._submaps: list[tuple[int, float, np.ndarray]] = []
         self._frames_in = 0
         self._frames_dropped = 0
@@ -233,6 +235,10 @@ class PlaceRecognitionPipeline:
         candidate = None
         for match, entry in hits[: self.config.verification.max_candidates]:
             candidate = self._verify(submap, cloud, match, entry, job)
+            if candidate is not None and not self._consistency.plausible(candidate):
+                with self._lock:  # a look-alike too far from where odometry is: try the next hit
+                    self._warnings["odometry_implausible"] += 1
+                candidate = None
             if candidate is not None:
                 break
         with self._lock:
@@ -251,15 +257,20 @@ class PlaceRecognitionPipeline:
                     cloud=cloud,
                 )
                 self.db.add(desc, entry)
-            if candidate is not None:
-                self._candidates.append(candidate)
-                self._latency_ms.append(candidate.latency_ms)
-                del self._latency_ms[:-1000]
-        if candidate is not None and self.on_candidate is not None:
-            try:
-                self.on_candidate(candidate)
-            except Exception:
-                self.log.exception("on_candidate callback failed")
+            rejected = self._consistency.rejected
+            published = self._consistency.submit(candidate, submap.id)
+            if self._consistency.rejected > rejected:
+                self._warnings["consistency_rejected"] += self._consistency.rejected - rejected
+            for accepted in published:
+                self._candidates.append(accepted)
+                self._latency_ms.append(accepted.latency_ms)
+            del self._latency_ms[:-1000]
+        for accepted in published:
+            if self.on_candidate is not None:
+                try:
+                    self.on_candidate(accepted)
+                except Exception:
+                    self.log.exception("on_candidate callback failed")
 
     def _yaw_hypotheses(self, query: np.ndarray, match: np.ndarray, hint: float | None) -> list[float]:
         if hint is not None:
@@ -298,6 +309,9 @@ class PlaceRecognitionPipeline:
             relative_pose=result.relative_pose,
             covariance=result.covariance,
             yaw=result.yaw,
+            constraint=result.constraint,
+            ambiguity=result.ambiguity,
+            travelled=submap.distance - entry.distance if entry.session == self.session else float("nan"),
             query_pose=submap.pose.copy(),
             match_pose=np.asarray(entry.pose).copy(),
             verified=cfg.enabled,

@@ -154,7 +154,8 @@ def evaluate_closures(
 def pose_graph_ate(
     candidates: list[LoopCandidate], submaps: list[SubmapRow], truth_poses: np.ndarray
 ) -> dict[str, Any]:
-    """ATE of the submap key poses from odometry alone and after the GTSAM pose graph with the closures."""
+    """ATE of the submap key poses from odometry alone and after the GTSAM pose graph with the closures: robust
+    (GNC, `ate_after_m`), without a robust kernel (`ate_after_plain_m`) and with a Huber kernel."""
     poses = np.stack([s[2] for s in submaps]) if submaps else np.zeros((0, 4, 4))
     row = {int(s[0]): k for k, s in enumerate(submaps)}
     loops = [
@@ -165,11 +166,17 @@ def pose_graph_ate(
     before = ate(poses, truth_poses)
     try:
         optimised = optimise_pose_graph(poses, loops) if loops else poses
+        # The same graph with today's alternatives: no robust kernel, and a Huber kernel.
+        plain = optimise_pose_graph(poses, loops, robust=False) if loops else poses
+        huber = optimise_pose_graph(poses, loops, kernel="huber") if loops else poses
     except ImportError:
         return {"ate_before_m": before, "ate_after_m": float("nan"), "loops": len(loops), "note": "gtsam missing"}
     return {
         "ate_before_m": before,
         "ate_after_m": ate(optimised, truth_poses),
+        "ate_after_plain_m": ate(plain, truth_poses),
+        "ate_after_huber_m": ate(huber, truth_poses),
+        "kernel": "gnc",
         "loops": len(loops),
         "optimised": optimised,
     }

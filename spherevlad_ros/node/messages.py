@@ -5,6 +5,7 @@ cannot define messages; JSON keeps the fields named and lets new ones be added w
 
     {"version": 1, "query_id": int, "match_id": int, "query_stamp": float s, "match_stamp": float s,
      "descriptor_distance": float, "fitness": float, "rmse": float m, "yaw": float rad,
+     "constraint": float, "ambiguity": float,
      "relative_pose": [16 floats, row-major 4x4 T_match_query], "covariance": [36 floats, row-major 6x6]}
 """
 
@@ -61,6 +62,8 @@ MESSAGE_FIELDS = (
     "fitness",
     "rmse",
     "yaw",
+    "constraint",
+    "ambiguity",
     "relative_pose",
     "covariance",
 )
