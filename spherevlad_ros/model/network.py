@@ -28,6 +28,7 @@ from torch import nn
 
 from spherevlad_ros.model.attention import SpatialAttention
 from spherevlad_ros.model.netvlad import NetVLAD
+from spherevlad_ros.sphere.blocks import batch_norm_affine
 
 MODEL_NAMES = ("spherevlad++", "spherevlad")
 VARIANTS = ("invariant", "official")
@@ -93,11 +94,7 @@ class SphereVLADNet(nn.Module):
         for block in (net.conv1, net.conv2, net.conv3, net.conv4):
             conv, norm = block[0], block[1]
             if isinstance(norm, nn.BatchNorm3d) and norm.running_var is not None and norm.running_mean is not None:
-                scale = torch.rsqrt(norm.running_var + norm.eps)
-                shift = -norm.running_mean * scale
-                if norm.affine:
-                    scale, shift = scale * norm.weight, shift * norm.weight + norm.bias
-                conv.freeze(scale, shift)
+                conv.freeze(*batch_norm_affine(norm))
                 folded = FoldedBatchNorm3d(norm.num_features, norm.eps, norm.momentum, norm.affine)
                 folded.load_state_dict(norm.state_dict())
                 block[1] = folded.eval()

@@ -51,22 +51,30 @@ def official_conv_blocks(bandwidth: int = 32, batch_norm: bool = True) -> nn.Mod
     return nn.ModuleList(blocks)
 
 
+def batch_norm_affine(bn: nn.BatchNorm3d) -> tuple[torch.Tensor, torch.Tensor]:
+    """(scale, shift) per channel with bn(x) == scale * x + shift in eval mode (needs running statistics)."""
+    if not isinstance(bn, nn.BatchNorm3d) or bn.running_mean is None or bn.running_var is None:
+        raise ValueError("folding needs a BatchNorm3d with running statistics")
+    with torch.no_grad():
+        scale = torch.rsqrt(bn.running_var + bn.eps)
+        shift = -bn.running_mean * scale
+        if bn.affine:
+            scale, shift = scale * bn.weight, shift * bn.weight + bn.bias
+    return scale, shift
+
+
 def fold_batch_norm(conv: S2Convolution | SO3Convolution, bn: nn.BatchNorm3d) -> S2Convolution | SO3Convolution:
     """A copy of conv with an eval-mode BatchNorm3d folded in: bn(conv(x)) == fold_batch_norm(conv, bn)(x).
 
     Exact because the layers are linear in their kernel: BN's per-channel scale multiplies the kernel's output
     channel and its shift joins the bias. Saves a full pass over the output at inference.
     """
-    if not isinstance(bn, nn.BatchNorm3d) or bn.running_mean is None or bn.running_var is None:
-        raise ValueError("fold_batch_norm needs a BatchNorm3d with running statistics")
+    scale, shift = batch_norm_affine(bn)
     if bn.num_features != conv.nfeature_out:
         raise ValueError(f"BatchNorm3d has {bn.num_features} features, the convolution {conv.nfeature_out}")
     folded = copy.deepcopy(conv).unfreeze()
+    scale, shift = scale.to(conv.kernel.dtype), shift.to(conv.kernel.dtype)
     with torch.no_grad():
-        scale = torch.rsqrt(bn.running_var.to(conv.kernel.dtype) + bn.eps)
-        shift = -bn.running_mean.to(conv.kernel.dtype) * scale
-        if bn.affine:
-            scale, shift = scale * bn.weight, shift * bn.weight + bn.bias
         folded.kernel.mul_(scale.reshape(1, -1, 1))
         folded.bias.copy_(conv.bias * scale.reshape(1, -1, 1, 1, 1) + shift.reshape(1, -1, 1, 1, 1))
     return folded
@@ -92,4 +100,4 @@ def inference_blocks(blocks: nn.ModuleList) -> nn.ModuleList:
     return nn.ModuleList(out)
 
 
-__all__ = ["fold_batch_norm", "inference_blocks", "official_block_specs", "official_conv_blocks"]
+__all__ = ["batch_norm_affine", "fold_batch_norm", "inference_blocks", "official_block_specs", "official_conv_blocks"]

@@ -197,13 +197,6 @@ def _so3_synthesis(
     return torch.matmul(a_syn, h).reshape(batch, nf, b2, b2, b2)
 
 
-def _complex_mm(x: torch.Tensor, y: torch.Tensor, outer: bool) -> torch.Tensor:
-    """Batched complex matmul [l, M, K] @ [l, K, N]; an outer product when K = 1 (complex bmm is slow on CPU)."""
-    if outer:
-        return x * y
-    return torch.bmm(x, y)
-
-
 def _add_bias(z: torch.Tensor, bias: torch.Tensor, batch: int, nf: int) -> torch.Tensor:
     """Add bias [1, F, 1, 1, 1] to the signal through its (l, m, n) = (0, 0, 0) coefficient (d^0 = 1).
 
@@ -406,7 +399,7 @@ class SO3Convolution(_SphericalConvolution):
         xh = torch.cat([xh, torch.zeros_like(xh[:1]), neg], 0).permute(2, 0, 3, 1, 4)
         xh = xh.reshape(n_l, 2 * n_l * nb, 2 * n_l * fi)  # [l, m*B, p*I]
         ys = torch.view_as_complex(self.frozen_spectrum) if self.frozen else self.kernel_spectrum()
-        z = _complex_mm(xh, ys, False)  # [l, m*B, n*O]
+        z = torch.bmm(xh, ys)  # [l, m*B, n*O], complex
         z = _add_bias(z, self.frozen_bias if self.frozen else self.bias, nb, fo)
         return _so3_synthesis(z, self.d_synthesis, self.g_synthesis, self.a_synthesis, n_l, nb, fo)
 
