@@ -28,7 +28,6 @@ from torch import nn
 
 from spherevlad_ros.model.attention import SpatialAttention
 from spherevlad_ros.model.netvlad import NetVLAD
-from spherevlad_ros.sphere.blocks import batch_norm_affine
 
 MODEL_NAMES = ("spherevlad++", "spherevlad")
 VARIANTS = ("invariant", "official")
@@ -90,6 +89,8 @@ class SphereVLADNet(nn.Module):
     def for_inference(self) -> SphereVLADNet:
         """An eval-mode copy for deployment: kernel spectra cached, each BatchNorm folded into its convolution,
         ReLUs in place. Same state_dict and outputs; training it again is not supported (train() raises)."""
+        from spherevlad_ros.sphere.blocks import batch_norm_affine  # lazily: loading a model file needs no layer code
+
         net = copy.deepcopy(self).eval()
         for block in (net.conv1, net.conv2, net.conv3, net.conv4):
             conv, norm = block[0], block[1]
