@@ -340,12 +340,12 @@ def test_export_command_writes_a_loadable_model(tmp_path) -> None:
         assert torch.allclose(loaded.encode_panoramas(pano), net.eval()(pano), atol=1e-5)
 
 
-def _random_training_data():
+def _random_training_data(seed: int = 0):
     """Two loops of 30 submaps of random points, projected at bandwidth 8 (a recipe's TrainingData)."""
     from spherevlad_ros.training.recipe import TrainingData
 
     pos, groups = _two_loops(30)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     points = [rng.uniform(-20, 20, (500, 3)).astype(np.float32) for _ in pos]
     pano = torch.from_numpy(np.stack([project_numpy(p, ProjectionConfig(bandwidth=8)) for p in points]))
     return TrainingData(pano, pos, np.zeros(len(pos)), groups, np.arange(len(pos)) * 3.0,
@@ -442,3 +442,29 @@ def test_recipe_stages_switch_the_network_variant(tmp_path) -> None:
     assert net.invariant and record["variant"] == "invariant" and record["steps"] == 3
     assert [s["steps"] for s in record["stages"]] == [1, 2]
     assert (tmp_path / "spherevlad-finetune2" / "last.pt").exists()
+
+
+def test_recipe_stage_trains_on_its_own_data_section(tmp_path, monkeypatch) -> None:
+    from spherevlad_ros.training import run
+    from spherevlad_ros.training.recipe import DEFAULT_RECIPE, merge
+
+    data, own = _random_training_data(), _random_training_data(1)
+    loaded = []
+
+    def fake_load(recipe: dict, key: str = "data", log=None):
+        loaded.append((key, recipe["submap"]["voxel_size"], recipe["projection"]["subcolumns"]))
+        return own if key == "data" else None
+
+    monkeypatch.setattr(run, "load_data", fake_load)
+    recipe = merge(DEFAULT_RECIPE, {
+        "projection": {"bandwidth": 8},
+        "train": {"lr": 1e-3, "batch_tuples": 2, "max_steps": 1, "mining": "cached", "checkpoint_every": 0},
+        "augment": {"reproject_probability": 0.0},
+        "finetune": {"spherevlad": [{"recipe": {"submap": {"voxel_size": 0.2}, "projection": {"subcolumns": 4}},
+                                     "train": {"max_steps": 2}}]},
+        "output": {"checkpoint_dir": str(tmp_path)},
+    })  # fmt: skip
+    net, record = run.train_model("spherevlad", recipe, data)
+    assert loaded == [("data", 0.2, 4), ("validation", 0.2, 4)]
+    assert record["data"]["fingerprint"] == own.fingerprint() != data.fingerprint()
+    assert record["steps"] == 2 and record["stages"][0]["steps"] == 1

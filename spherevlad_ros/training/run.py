@@ -82,7 +82,9 @@ def train_model(
     fresh optimiser and learning-rate schedule, initialised from the previous stage's last checkpoint, with its
     own `train` and `augment` settings over the recipe's, its own `augment_schedule` (none by default), network
     `variant` (default: the recipe's) and checkpoint folder (`checkpoint`, default `<name>-finetune` for the
-    first, `<name>-finetune<k>` after). The record is the last stage's, with the earlier ones under `stages`.
+    first, `<name>-finetune<k>` after). A stage's `recipe` section (e.g. its own `data`, `submap`,
+    `projection`, `validation`) is merged over the recipe for that stage and the ones after it, which then
+    train on data loaded for it. The record is the last stage's, with the earlier ones under `stages`.
     """
     seed = int(recipe["seed"])
     train_cfg = merge(recipe["train"], recipe.get("train_per_model", {}).get(name, {}))
@@ -110,12 +112,16 @@ def train_model(
         folder = stage.get("checkpoint", f"{name}-finetune" + (str(k + 1) if k else ""))
         ft_cfg["checkpoint_dir"] = str(Path(ckpt_root) / folder)
         ft_cfg["init_from"] = str(Path(previous["checkpoint_dir"]) / "last.pt")
+        if stage.get("recipe"):
+            recipe = merge(recipe, stage["recipe"])
+            data, val = _stage_data(recipe, log)
         augment = merge(recipe["augment"], stage.get("augment", {}))
         variant = str(stage.get("variant", variant))
         log(f"{name}: fine-tuning stage {k + 1} ({variant}) from {ft_cfg['init_from']}")
         net, record = _train_stage(
             name, recipe, data, val, ft_cfg, augment, stage.get("augment_schedule", []), resume, log, seed, variant
         )
+        record["data"] = {"sources": data.sources, "submaps": len(data), "fingerprint": data.fingerprint()}
         if k < len(stages) - 1:
             done.append(
                 {"stage": folder, "variant": variant, **{a: b for a, b in record.items() if a != "validation_curve"}}
@@ -124,6 +130,14 @@ def train_model(
     record["stages"] = done
     record["variant"] = variant
     return net, record
+
+
+def _stage_data(recipe: dict, log: Callable[[str], None]) -> tuple[TrainingData, TrainingData | None]:
+    """Training and validation data of a stage with its own recipe section."""
+    data = load_data(recipe, "data", log=log)
+    if data is None:
+        raise ValueError("a fine-tuning stage's recipe yields no training submaps")
+    return data, load_data(recipe, "validation", log=log) if recipe.get("validation") else None
 
 
 def _train_stage(
