@@ -464,7 +464,7 @@ def test_recipe_stage_trains_on_its_own_data_section(tmp_path, monkeypatch) -> N
                                      "train": {"max_steps": 2}}]},
         "output": {"checkpoint_dir": str(tmp_path)},
     })  # fmt: skip
-    net, record = run.train_model("spherevlad", recipe, data)
+    _, record = run.train_model("spherevlad", recipe, data)
     assert loaded == [("data", 0.2, 4), ("validation", 0.2, 4)]
     assert record["data"]["fingerprint"] == own.fingerprint() != data.fingerprint()
     assert record["steps"] == 2 and record["stages"][0]["steps"] == 1
