@@ -229,3 +229,14 @@ def test_so3_convolution_with_roll_equals_the_rolled_input() -> None:
         expected = torch.cat([conv(x), conv(torch.roll(x, 1, dims=3))])
     assert both.shape == (4, 2, 8, 8, 8)
     assert _rel(both, expected) < 1e-5
+
+
+def test_layer_constants_hold_no_denormal_floats() -> None:
+    """Wigner-d values near the poles underflow to denormals, which CPUs multiply 10-100x slower."""
+    from spherevlad_ros.model import build_model
+
+    net = build_model("spherevlad++", variant="invariant").eval().for_inference()
+    smallest_normal = torch.finfo(torch.float32).tiny
+    for name, buf in net.named_buffers():
+        if buf.is_floating_point():
+            assert not ((buf != 0) & (buf.abs() < smallest_normal)).any(), name

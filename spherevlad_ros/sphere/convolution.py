@@ -178,10 +178,18 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
     }
 
 
+def _flush_tiny(value: np.ndarray) -> np.ndarray:
+    """Entries below 1e-20 of the largest set to 0: they change no float32 result, but Wigner-d values near the
+    poles reach float32's denormal range, and CPUs multiply denormals (and the denormals they produce downstream)
+    10-100x slower than normal floats."""
+    largest = float(np.max(np.abs(value))) if value.size else 0.0
+    return np.where(np.abs(value) < 1e-20 * largest, 0.0, value)
+
+
 def _as_buffer(value: np.ndarray, dtype: torch.dtype, device: torch.device | None = None) -> torch.Tensor:
     # A copy (never aliasing the cached constants), contiguous: numpy reshapes of transposes can be strided views,
     # and strided buffers make bmm copy every matrix.
-    return torch.tensor(np.ascontiguousarray(value), dtype=dtype, device=device).contiguous()
+    return torch.tensor(np.ascontiguousarray(_flush_tiny(value)), dtype=dtype, device=device).contiguous()
 
 
 def _so3_synthesis(
