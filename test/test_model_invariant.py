@@ -118,3 +118,35 @@ def test_shipped_model_is_the_invariant_variant_and_exactly_roll_invariant(name:
     for k in (1, 3, 8, 21, 63):
         moved = loaded.encode_panoramas(torch.roll(pano, k, dims=3))
         assert float((moved - base).norm() / base.norm()) < 1e-5, k
+
+
+def test_canonical_yaw_makes_the_model_file_invariant_at_every_yaw(tmp_path) -> None:
+    from spherevlad_ros.core.geometry import yaw_matrix
+
+    net = _trained_like("spherevlad++", "invariant")
+    rng = np.random.default_rng(3)
+    cloud = np.concatenate([rng.uniform(-30, 30, (4000, 3)), rng.normal([12, -5, 2], 1.5, (800, 3))]).astype(np.float32)
+    moved = {}
+    for canonical in (False, True):
+        path = tmp_path / f"c{int(canonical)}.pt"
+        export_model(net, path, name="spherevlad++", projection=ProjectionConfig(16, 50.0, canonical_yaw=canonical))
+        model = load_model(path, device="cpu")
+        assert model.projection.canonical_yaw is canonical
+        base = model.encode_points(cloud)
+        worst = 0.0
+        for yaw in (0.7, 3.1, 17.0, 44.9, 123.4, 271.8):
+            turned = (cloud.astype(np.float64) @ yaw_matrix(np.deg2rad(yaw))[:3, :3].T).astype(np.float32)
+            worst = max(worst, float(np.linalg.norm(model.encode_points(turned) - base) / np.linalg.norm(base)))
+        moved[canonical] = worst
+    assert moved[True] < 1e-5 < 1e-2 < moved[False]
+
+
+def test_canonical_yaw_projection_ignores_bad_points() -> None:
+    rng = np.random.default_rng(4)
+    cloud = rng.uniform(-20, 20, (3000, 3)).astype(np.float32)
+    bad = np.array([[np.nan, 1, 1], [np.inf, 0, 0], [0, 0, 0], [500, 0, 0]], np.float32)
+    with_bad = project_numpy(np.concatenate([cloud, bad]), ProjectionConfig(16, 50.0, canonical_yaw=True))
+    assert np.array_equal(with_bad, project_numpy(cloud, ProjectionConfig(16, 50.0, canonical_yaw=True)))
+    assert np.isfinite(with_bad).all()
+    with pytest.raises(ValueError, match="canonical_yaw"):
+        ProjectionConfig(canonical_yaw=1)

@@ -335,6 +335,7 @@ def test_export_command_writes_a_loadable_model(tmp_path) -> None:
     loaded = load_model(out, device="cpu")
     assert loaded.metadata["training"]["steps"] == 3 and loaded.metadata["bandwidth"] == 8
     assert loaded.variant == "official" and loaded.projection.voxel == 0.0
+    assert loaded.projection.canonical_yaw and loaded.projection.subcolumns == 4  # what ships, by default
     pano = torch.zeros(2, 1, 16, 16)
     with torch.no_grad():
         assert torch.allclose(loaded.encode_panoramas(pano), net.eval()(pano), atol=1e-5)

@@ -70,7 +70,11 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     state = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
     projection = ProjectionConfig(
-        bandwidth=args.bandwidth, radius=args.radius, voxel=args.voxel, subcolumns=args.subcolumns
+        bandwidth=args.bandwidth,
+        radius=args.radius,
+        voxel=args.voxel,
+        subcolumns=args.subcolumns,
+        canonical_yaw=args.canonical_yaw,
     )
     net = build_model(args.model, projection.bandwidth, variant=args.variant)
     net.load_state_dict(state["model"] if "model" in state else state)
@@ -121,6 +125,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--radius", type=float, default=50.0)
     e.add_argument("--voxel", type=float, default=0.0, help="voxel the model snaps input points to (m; 0: none)")
     e.add_argument("--subcolumns", type=int, default=4, help="azimuth slices per panorama pixel (1: official)")
+    e.add_argument(
+        "--canonical-yaw",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="turn each cloud by the phase of its azimuthal harmonic first (model/projection.py; default on)",
+    )
     e.add_argument(
         "--variant", default="invariant", choices=["invariant", "official"], help="network variant (default invariant)"
     )

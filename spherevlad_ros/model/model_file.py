@@ -70,12 +70,19 @@ class ScriptedSphereVlad(nn.Module):
         self.normalisation = str(projection.normalisation)
         self.voxel = float(projection.voxel)
         self.subcolumns = int(projection.subcolumns)
+        self.canonical_yaw = bool(projection.canonical_yaw)
 
     @torch.jit.export
     def project(self, points: torch.Tensor) -> torch.Tensor:
         """Panorama (2b, 2b) of points (N, >=3) (extra columns ignored, float32)."""
         return project_tensor(
-            points.to(torch.float32), self.bandwidth, self.radius, self.normalisation, self.voxel, self.subcolumns
+            points.to(torch.float32),
+            self.bandwidth,
+            self.radius,
+            self.normalisation,
+            self.voxel,
+            self.subcolumns,
+            self.canonical_yaw,
         )
 
     @torch.jit.export
@@ -146,6 +153,7 @@ def export_model(
         "normalisation": projection.normalisation,
         "voxel": projection.voxel,
         "subcolumns": projection.subcolumns,
+        "canonical_yaw": projection.canonical_yaw,
         "variant": str(getattr(net, "variant", "official")),
         "descriptor_dim": int(getattr(net, "descriptor_dim", 512)),
         "attention": bool(getattr(net, "use_attention", name == "spherevlad++")),
@@ -252,8 +260,11 @@ def projection_from_metadata(metadata: dict) -> ProjectionConfig:
     subcolumns = metadata.get("subcolumns", 1)
     if isinstance(subcolumns, bool) or not isinstance(subcolumns, int):
         raise ValueError(f"subcolumns should be an integer, got {subcolumns!r}")
+    canonical_yaw = metadata.get("canonical_yaw", False)
+    if not isinstance(canonical_yaw, bool):
+        raise ValueError(f"canonical_yaw should be true or false, got {canonical_yaw!r}")
     return ProjectionConfig(
-        metadata["bandwidth"], metadata["radius"], metadata["normalisation"], float(voxel), subcolumns
+        metadata["bandwidth"], metadata["radius"], metadata["normalisation"], float(voxel), subcolumns, canonical_yaw
     )
 
 
@@ -276,6 +287,8 @@ class LoadedModel:
         settings = f"{self.sha256}|b={p.bandwidth}|r={p.radius!r}|{p.normalisation}"
         if p.voxel or self.variant != "official" or p.subcolumns != 1:  # older files keep their identity
             settings += f"|v={p.voxel!r}|{self.variant}|s={p.subcolumns}"
+        if p.canonical_yaw:
+            settings += "|canonical_yaw"
         self.identity: str = hashlib.sha256(settings.encode()).hexdigest()
 
     def __repr__(self) -> str:
@@ -356,8 +369,8 @@ def load_model(
     for method in ("project", "encode_panoramas", "soft_assignments"):
         if not hasattr(module, method):
             raise ModelFileError(f"{path}: archive lacks the {method}() method")
-    defaults = {"voxel": 0.0, "subcolumns": 1}
-    for key in ("bandwidth", "radius", "normalisation", "voxel", "subcolumns"):
+    defaults = {"voxel": 0.0, "subcolumns": 1, "canonical_yaw": False}
+    for key in ("bandwidth", "radius", "normalisation", "voxel", "subcolumns", "canonical_yaw"):
         stored = getattr(module, key, defaults.get(key))
         wanted = metadata.get(key, defaults.get(key))
         if key in ("radius", "voxel"):

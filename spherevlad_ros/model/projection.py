@@ -26,6 +26,14 @@ the nearest range in each non-empty slice. A turn by a fraction of a column then
 that fraction of a slice's worth, where the nearest-point pixel would jump; 1 (the official setting) is the
 nearest point of the whole pixel.
 
+Yaw canonicalisation: with ``canonical_yaw`` the cloud is first turned about z by the phase of its 2b-th
+azimuthal harmonic, ``arg(sum_i r_i^2 exp(i 2b phi_i)) / 2b``. That angle turns with the cloud modulo one
+column (2 pi / 2b), so after the turn a cloud turned by any yaw differs from the unturned one by a whole number
+of columns, which the invariant network's column-roll invariance absorbs: together, the descriptor is the same
+at every yaw, not only at multiples of a column. Weights r^2: the azimuth of far points moves least under a
+translation of the sensor (by t / r) and under voxel or beam sampling; under a translation the phase is no
+better than a random turn within a column, which is what the plain projection gets at every yaw.
+
 Defined degenerate results: an empty cloud, or one with no point inside the radius, gives an image of all -1
 (``"official"``) or all 0 (``"none"``); if every pixel holds the same range (max == min) the official image is
 all -1 too, instead of the NaN the official code would produce.
@@ -53,6 +61,7 @@ class ProjectionConfig:
     normalisation: str = "official"
     voxel: float = 0.0
     subcolumns: int = 1
+    canonical_yaw: bool = False
 
     def __post_init__(self) -> None:
         if int(self.bandwidth) != self.bandwidth or self.bandwidth < 1:
@@ -69,6 +78,8 @@ class ProjectionConfig:
         if isinstance(self.subcolumns, bool) or int(self.subcolumns) != self.subcolumns or self.subcolumns < 1:
             raise ValueError(f"subcolumns must be a positive integer, got {self.subcolumns!r}")
         self.subcolumns = int(self.subcolumns)
+        if not isinstance(self.canonical_yaw, bool):
+            raise ValueError(f"canonical_yaw must be true or false, got {self.canonical_yaw!r}")
 
     def to_dict(self) -> dict:
         """Plain dict (for model file metadata)."""
@@ -91,6 +102,7 @@ def project_tensor(
     normalisation: str,
     voxel: float = 0.0,
     subcolumns: int = 1,
+    canonical_yaw: bool = False,
 ) -> torch.Tensor:
     """TorchScript-friendly core of `project_points`: (N, >=3) float tensor -> (2b, 2b) tensor, same device.
 
@@ -116,6 +128,14 @@ def project_tensor(
     signed_pi = torch.copysign(torch.full([1], math.pi, dtype=y.dtype, device=y.device), y)
     azimuth = torch.nan_to_num(torch.atan(y / x), nan=0.0) + torch.relu(-torch.sign(x)) * signed_pi
     colatitude = torch.acos(torch.clamp(z / depth, -1.0, 1.0))
+    if canonical_yaw:
+        harmonic = float(size)
+        weight = valid * sq
+        c = torch.nan_to_num(weight * torch.cos(harmonic * azimuth), nan=0.0, posinf=0.0, neginf=0.0).sum()
+        s = torch.nan_to_num(weight * torch.sin(harmonic * azimuth), nan=0.0, posinf=0.0, neginf=0.0).sum()
+        azimuth = azimuth - torch.atan2(s, c) / harmonic
+        # back into (-pi, pi], where the column formula below expects it
+        azimuth = azimuth - (2.0 * math.pi) * torch.ceil((azimuth - math.pi) / (2.0 * math.pi))
     # official: col = floor(0.5 * (-atan2(y, x) / pi + 1) * 2b), row = floor((1 - (asin(z / r) + pi/2) / pi) * 2b)
     cols = size * subcolumns
     col = torch.clamp(torch.floor(azimuth * (-0.5 * cols / math.pi) + 0.5 * cols), 0.0, float(cols - 1))
@@ -158,6 +178,7 @@ def project_points(points: torch.Tensor, config: ProjectionConfig | None = None)
         config.normalisation,
         config.voxel,
         config.subcolumns,
+        config.canonical_yaw,
     )
 
 
