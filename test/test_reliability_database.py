@@ -4,6 +4,7 @@ any corrupt file is a DatabaseError naming the problem."""
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -213,14 +214,17 @@ def test_bad_values_with_valid_checksums_are_refused_naming_the_field(tmp_path, 
         DescriptorDatabase.load(path)
 
 
-def test_save_refuses_what_load_would_refuse(tmp_path):
+@pytest.mark.parametrize("case", ["negative_next_id", "huge_next_id", "inf_stamp"])
+def test_save_refuses_what_load_would_refuse(tmp_path, case):
+    """A next_id of -5 was saved, then refused on load: with load_on_start the node could not start again."""
     db = small_db()
-    db._next_id = 2**70
-    with pytest.raises(DatabaseError, match="next_id"):
-        db.save(tmp_path / "db")
-    db = small_db()
-    db.entries[1].stamp = float("inf")
-    with pytest.raises(DatabaseError, match="stamp"):
+    if case == "negative_next_id":
+        db._next_id = -5
+    elif case == "huge_next_id":
+        db._next_id = 2**70
+    else:
+        db.entries[1].stamp = float("inf")
+    with pytest.raises(DatabaseError, match="stamp" if case == "inf_stamp" else "next_id"):
         db.save(tmp_path / "db")
     assert not (tmp_path / "db").exists()
 
@@ -237,8 +241,46 @@ def test_deep_json_and_huge_numbers_are_database_errors(tmp_path, case):
     elif case == "digits":
         meta = json.loads((path / "meta.json").read_text())
         text = json.dumps(meta).replace('"count": 5', '"count": ' + "9" * 5000)
-    else:
-        text = '{"pad": "' + "x" * (2 << 20) + '"}'
+    else:  # a valid meta.json padded beyond 1 MB: refused by its size, before it is parsed
+        meta = json.loads((path / "meta.json").read_text())
+        text = json.dumps({**meta, "pad": "x" * (2 << 20)})
     (path / "meta.json").write_text(text)
-    with pytest.raises(DatabaseError):
+    with pytest.raises(DatabaseError, match=r"meta\.json is \d+ bytes" if case == "huge_meta" else "corrupt"):
         DescriptorDatabase.load(path)
+
+
+# ------------------------------------------------------------------------------- red-team cases that held before
+
+
+@pytest.mark.parametrize("fault", ["disk_full", "read_only"])
+def test_a_save_that_the_filesystem_refuses_keeps_the_old_database(tmp_path, monkeypatch, fault):
+    """Disk full part-way through the files, or a read-only filesystem: the error says so, the old database is
+    still there and loads, and no temporary directory is left behind."""
+    from spherevlad_ros.core import database_store
+
+    path = tmp_path / "db"
+    small_db(3).save(path)
+    if fault == "disk_full":
+        write = database_store._write_synced
+
+        def full(target: Path, data: bytes) -> None:
+            if target.name == "clouds.npy":
+                target.write_bytes(data[: len(data) // 2])
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(target))
+            write(target, data)
+
+        monkeypatch.setattr(database_store, "_write_synced", full)
+    else:
+        mkdir = Path.mkdir
+
+        def read_only(self: Path, *args, **kwargs) -> None:
+            if ".tmp-" in self.name:
+                raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self))
+            mkdir(self, *args, **kwargs)
+
+        monkeypatch.setattr(Path, "mkdir", read_only)
+    with pytest.raises(OSError, match="No space left" if fault == "disk_full" else "Read-only file system"):
+        small_db(6).save(path)
+    monkeypatch.undo()
+    assert len(DescriptorDatabase.load(path)) == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["db"]

@@ -58,6 +58,49 @@ def test_repeated_signals_during_shutdown_do_not_interrupt_the_autosave(tmp_path
     assert sent > 0 and "ignored: shutting down" in out.text
 
 
+def test_signals_while_submaps_are_encoded_finish_the_encoding_and_the_autosave(tmp_path):
+    """Held before issue 17 (keep it so): SIGTERM, then SIGINT, while SphereVLAD++ encodes submaps of a real drive."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    from test_node_support import FAST_PIPELINE, frame_cloud, sim_drive
+
+    from spherevlad_ros.core.database import DescriptorDatabase
+
+    db = tmp_path / "db"
+    args = [*_node_command(), "--ros-args", "-p", "diagnostics.period:=0.2", "-p", "submap.spacing:=1.0"]
+    for key, value in {**FAST_PIPELINE, "descriptor.backend": "spherevlad++"}.items():
+        args += ["-p", f"{key}:={str(value).lower() if isinstance(value, bool) else value}"]
+    args += ["-p", f"database.path:={db}", "-p", "database.autosave:=true"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_env())
+    out = _Output(proc)
+    assert wait_until(lambda: "ready: listening" in out.text or proc.poll() is not None, 120.0), out.text
+    with process_tester("encode_signal_tester", proc) as tester:
+        diags = Recorder(tester, DiagnosticArray, "/diagnostics")
+        pub = tester.create_publisher(
+            PointCloud2, "/points", QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+        )
+        assert wait_until(lambda: pub.get_subscription_count() > 0 or proc.poll() is not None, 30.0)
+
+        def encoded() -> int:
+            for msg in reversed(list(diags.messages)):
+                if msg.status and msg.status[0].name.startswith("/place_node"):
+                    return int({kv.key: kv.value for kv in msg.status[0].values}.get("database_size", 0))
+            return 0
+
+        drive = sim_drive()
+        for k in range(24):
+            pub.publish(frame_cloud(drive.scan(k)))
+        assert wait_until(lambda: encoded() >= 1 or proc.poll() is not None, 120.0), out.text[-3000:]
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=180)
+    time.sleep(0.2)
+    assert code == 0, out.text[-3000:]
+    assert "autosaved the database" in out.text and "Traceback" not in out.text
+    assert len(DescriptorDatabase.load(db)) >= 1
+
+
 def test_a_failed_autosave_exits_non_zero(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a directory")

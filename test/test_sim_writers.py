@@ -115,6 +115,29 @@ def test_frames_are_streamed_not_kept(tmp_path):
     assert len(list((tmp_path / "k" / "velodyne").iterdir())) == len(d)
 
 
+def test_the_cli_holds_at_most_two_frames_at_once(tmp_path, monkeypatch):
+    """Issue 17, item 15: `spherevlad simulate` streams each sweep to the writers instead of keeping the drive."""
+    import weakref
+
+    from spherevlad_ros.sim import simulation
+
+    refs: list[weakref.ref] = []
+    most = [0]
+
+    class Counted(simulation.SimFrame):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            refs.append(weakref.ref(self))
+            most[0] = max(most[0], sum(r() is not None for r in refs))
+
+    monkeypatch.setattr(simulation, "SimFrame", Counted)
+    rc = cli_main(["simulate", "--sensor", "vlp16", "--length", "12", "--world-size", "150", "--revisit", "none",
+                   "--format", "kitti,mcap", "--out", str(tmp_path / "o"), "--no-progress"])  # fmt: skip
+    scans = list((tmp_path / "o").rglob("velodyne/*.bin"))
+    assert rc == 0 and len(scans) >= 8, (rc, len(scans))
+    assert 1 <= most[0] <= 2, f"{most[0]} of {len(scans)} frames were in memory at once"
+
+
 def test_cli_refuses_absurd_lengths_and_unwritable_output_before_simulating(tmp_path, capsys):
     rc = cli_main(["simulate", "--length", "1e9", "--out", str(tmp_path / "x"), "--no-progress"])
     err = capsys.readouterr().err
