@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pointcloud2
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -286,9 +285,11 @@ def test_count_greater_than_one_and_unnamed_fields() -> None:
     msg = make_cloud_structured(points)
     assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields][-1] == ("normal", 16, FLOAT32, 3)
     cloud = read_cloud(msg)
-    np.testing.assert_array_equal(cloud.fields["normal"], points["normal"])
+    # pointcloud2.read_points splits a field with count > 1 into name_0, name_1, ... (sensor_msgs_py's convention)
+    for k in range(3):
+        np.testing.assert_array_equal(cloud.fields[f"normal_{k}"], points["normal"][:, k])
     msg.fields[3].name = ""
-    assert "unnamed_field_3" in read_cloud(msg).fields
+    assert "unnamed_field_3_0" in read_cloud(msg).fields
 
 
 def test_stamp_conversion() -> None:
@@ -306,7 +307,7 @@ def test_stamp_conversion() -> None:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Random layouts against the reference implementation (PyPI pointcloud2, a port of sensor_msgs_py)
+# Random layouts, every byte order, padding and count
 
 
 @st.composite
@@ -333,16 +334,17 @@ def test_random_layouts_match_reference(case: tuple[np.ndarray, int, bool]) -> N
     grid, row_padding, flavour = case
     msg = make_cloud_structured(grid, flavour=flavour, row_padding=row_padding)
     cloud = read_cloud(msg, remove_nonfinite=False)
-    reference = pointcloud2.read_points(msg)
     flat = grid.reshape(-1)
     with np.errstate(over="ignore"):  # float64 / int coordinates beyond float32 range become inf, as in read_cloud
         expected = np.stack([flat[a] for a in "xyz"], 1).astype(np.float32)
         # NaN payload bits carry no meaning (a float64 round trip may quiet a signalling NaN).
         assert cloud.xyz.dtype == np.float32 and np.array_equal(cloud.xyz, expected, equal_nan=True)
     for name in grid.dtype.names:
-        assert same(cloud.fields[name], native(flat[name])), name
         if grid.dtype[name].shape == ():
-            assert same(cloud.fields[name], native(reference[name])), name
+            assert same(cloud.fields[name], native(flat[name])), name
+        else:  # split into name_0, name_1, ... as sensor_msgs_py does
+            for k in range(grid.dtype[name].shape[0]):
+                assert same(cloud.fields[f"{name}_{k}"], native(flat[name][:, k])), name
     finite = read_cloud(msg) if np.isfinite(cloud.xyz).all(1).any() else None
     if finite is not None:
         assert same(finite.xyz, cloud.xyz[np.isfinite(cloud.xyz).all(1)])
@@ -417,17 +419,20 @@ def raw_message(**overrides):
         ({"fields": [("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, 9, 1)]}, "unknown datatype 9"),
         ({"fields": [("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, 0, 1)]}, "unknown datatype 0"),
         ({"fields": [("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, FLOAT32, 0)]}, "count 0"),
-        ({"fields": [("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, FLOAT32, 1), ("y", 8, FLOAT32, 1)]}, "twice"),
+        (
+            {"fields": [("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, FLOAT32, 1), ("y", 8, FLOAT32, 1)]},
+            "Duplicate field names",
+        ),
         (
             {"point_step": 8, "row_step": 32, "data": bytes(32)},
             "point_step 8 is smaller than the fields: 'z' ends at byte 12",
         ),
         ({"fields": [("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, 8, 1)]}, "smaller than the fields"),
         ({"point_step": 0, "row_step": 0, "data": b""}, "point_step 0 is not positive"),
-        ({"data": bytes(47)}, "data length 47 does not match"),
-        ({"data": bytes(60)}, "data length 60 does not match"),
-        ({"height": 2}, "data length 48 does not match row_step\\*height = 48\\*2"),
-        ({"row_step": 40, "data": bytes(40)}, "row_step 40 is smaller than width\\*point_step = 48"),
+        ({"data": bytes(47)}, "data length \\(47\\) does not match"),
+        ({"data": bytes(60)}, "data length \\(60\\) does not match"),
+        ({"height": 2}, "data length \\(48\\) does not match row_step \\* height \\(96\\)"),
+        ({"row_step": 40, "data": bytes(40)}, "row_step \\(40\\) is smaller than packed row size \\(48\\)"),
         ({"width": 0, "row_step": 0, "data": b""}, "zero points"),
         ({"height": 0, "data": b""}, "zero points"),
         ({"data": np.full(12, np.nan, dtype=np.float32).tobytes()}, "no finite point"),

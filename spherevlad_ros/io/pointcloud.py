@@ -1,13 +1,16 @@
 """sensor_msgs/PointCloud2 <-> numpy for rclpy and rosbags messages (duck typed), with per-point time detection.
 
-Own code rather than PyPI `pointcloud2`: it raises KeyError on unknown datatypes, does not check fields against
-point_step, byte-swaps a full copy for big-endian clouds, drops only NaN (not Inf), knows no driver time
-conventions and builds its own dataclass instead of rclpy / rosbags messages. It serves as a test oracle.
-pypcd4's from_msg/to_msg ignore row_step padding, byte order and organized layout; we use pypcd4 for PCD files.
+The layouts go through the pinned `pointcloud2` package (read_points, dtype_from_fields, create_cloud). Ours
+around it, each for a reason given where it is: the field checks that turn a malformed cloud into a
+PointCloudError (the library raises KeyError or numpy's errors there), removal of Inf as well as NaN points,
+the drivers' per-point time conventions, row padding, and messages of the rclpy / rosbags flavour (the library
+builds its own dataclass). pypcd4's from_msg/to_msg ignore row_step padding, byte order and organized layout;
+we use pypcd4 for PCD files.
 
-Reading is zero-copy where the layout allows: the message buffer is viewed as a structured array with the
-message's offsets, byte order, point_step and row_step; only x/y/z (as a contiguous float32 (N, 3) array),
-intensity and times are converted. Nothing here imports rclpy or rosbags until a message of that flavour is built.
+Reading is zero-copy for little-endian clouds without row padding (read_points then returns a view of the
+message buffer); only x/y/z (as a contiguous float32 (N, 3) array), intensity and times are converted. Fields
+with count > 1 come as `name_0, name_1, ...` (sensor_msgs_py's convention). Nothing here imports rclpy or
+rosbags until a message of that flavour is built.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
+import pointcloud2
 
 from spherevlad_ros.core.guard import IntakeNote, Rejected
 from spherevlad_ros.core.types import Scan
@@ -95,15 +99,12 @@ def sec_to_stamp(t: float, flavour: str = "rclpy") -> Any:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Reading
+# Reading: pointcloud2.read_points, with the checks it leaves out done first
 
 
-def _message_dtype(fields: Any, point_step: int, bigendian: bool) -> np.dtype:
-    """Structured dtype of one point from the message's PointFields, validated against point_step."""
-    order = ">" if bigendian else "<"
-    names: list[str] = []
-    formats: list[Any] = []
-    offsets: list[int] = []
+def _check_fields(fields: Any, point_step: int) -> None:
+    """What dtype_from_fields leaves to a KeyError or numpy's itemsize error: each field fits a known layout."""
+    names = []
     for i, f in enumerate(fields):
         name = str(f.name) or f"unnamed_field_{i}"
         datatype, offset, count = int(f.datatype), int(f.offset), int(f.count)
@@ -113,77 +114,54 @@ def _message_dtype(fields: Any, point_step: int, bigendian: bool) -> np.dtype:
             raise PointCloudError(f"field '{name}' has count {count}; it must be at least 1")
         if offset < 0:
             raise PointCloudError(f"field '{name}' has negative offset {offset}")
-        base = DATATYPES[datatype].newbyteorder(order)
-        end = offset + base.itemsize * count
+        end = offset + DATATYPES[datatype].itemsize * count
         if end > point_step:
             raise PointCloudError(f"point_step {point_step} is smaller than the fields: '{name}' ends at byte {end}")
-        if name in names:
-            raise PointCloudError(f"field '{name}' appears twice")
         names.append(name)
-        formats.append(base if count == 1 else (base, (count,)))
-        offsets.append(offset)
     for axis in ("x", "y", "z"):
         if axis not in names:
             raise PointCloudError(f"cloud has no '{axis}' field (fields: {names})")
-    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
 
 
-def _buffer(data: Any) -> np.ndarray:
-    """The message's data as a flat uint8 array, without a copy for ndarray / array.array / bytes."""
-    if isinstance(data, np.ndarray):
-        buf = data.reshape(-1) if data.dtype == np.uint8 else data.view(np.uint8).reshape(-1)
-        return np.ascontiguousarray(buf)
-    try:
-        return np.frombuffer(data, dtype=np.uint8)
-    except TypeError:
-        return np.asarray(data, dtype=np.uint8).reshape(-1)
+def _read_points(msg: Any) -> np.ndarray:
+    """All points of the message as a flat structured array (native byte order), after layout checks.
 
-
-def _structured_view(msg: Any) -> tuple[np.ndarray, np.ndarray]:
-    """(height, width) structured view of the message buffer (zero copy) and the buffer, after layout checks."""
-    height, width = int(msg.height), int(msg.width)
-    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    A view of the message buffer for little-endian clouds without row padding; fields with count > 1 come as
+    `name_0, name_1, ...` (sensor_msgs_py's convention).
+    """
+    height, width, point_step = int(msg.height), int(msg.width), int(msg.point_step)
     if height < 0 or width < 0:
         raise PointCloudError(f"negative cloud size {height}x{width}")
     if height * width == 0:
         raise PointCloudError(f"cloud has zero points (height={height}, width={width})")
     if point_step <= 0:
         raise PointCloudError(f"point_step {point_step} is not positive")
-    dtype = _message_dtype(msg.fields, point_step, bool(msg.is_bigendian))
-    if row_step < width * point_step:
-        raise PointCloudError(f"row_step {row_step} is smaller than width*point_step = {width * point_step}")
-    buf = _buffer(msg.data)
-    if buf.size != row_step * height:
-        raise PointCloudError(
-            f"data length {buf.size} does not match row_step*height = {row_step}*{height} = {row_step * height}"
-            f" (width*point_step = {width * point_step})"
-        )
-    return np.ndarray(shape=(height, width), dtype=dtype, buffer=buf, strides=(row_step, point_step)), buf
+    _check_fields(msg.fields, point_step)
+    try:
+        return pointcloud2.read_points(msg)
+    except ValueError as exc:  # row_step, data length, duplicate names
+        raise PointCloudError(str(exc)) from exc
 
 
-def _xyz(points: np.ndarray, buf: np.ndarray) -> np.ndarray:
-    """Contiguous float32 (N, 3) from the structured (H, W) view; one strided copy when x,y,z are packed floats."""
+def _xyz(points: np.ndarray) -> np.ndarray:
+    """Contiguous float32 (N, 3) from the flat structured points; one strided copy when x,y,z are packed floats."""
     dt = points.dtype
     (tx, ox), (ty, oy), (tz, oz) = (dt.fields[a][:2] for a in ("x", "y", "z"))
     n = points.size
     if tx == ty == tz and tx.kind == "f" and oy == ox + tx.itemsize and oz == oy + tx.itemsize:
-        rows, cols = points.strides
-        if tx == np.float32 and tx.isnative:
+        raw = points.view(np.uint8)
+        if tx == np.float32:
             # Copying 12-byte void records is ~2x faster than a strided float copy for unaligned point_steps.
-            triples = np.ndarray(shape=points.shape, dtype="V12", buffer=buf, offset=ox, strides=(rows, cols))
+            triples = np.ndarray(shape=(n,), dtype="V12", buffer=raw, offset=ox, strides=points.strides)
             return np.ascontiguousarray(triples).view(np.float32).reshape(n, 3)
-        view = np.ndarray(shape=(*points.shape, 3), dtype=tx, buffer=buf, offset=ox, strides=(rows, cols, tx.itemsize))
+        view = np.ndarray(shape=(n, 3), dtype=tx, buffer=raw, offset=ox, strides=(*points.strides, tx.itemsize))
         with np.errstate(over="ignore"):
-            return np.ascontiguousarray(view, dtype=np.float32).reshape(n, 3)
+            return np.ascontiguousarray(view, dtype=np.float32)
     out = np.empty((n, 3), dtype=np.float32)
     with np.errstate(over="ignore"):  # float64 beyond float32 range becomes inf and is removed as non-finite
         for k, axis in enumerate(("x", "y", "z")):
-            out[:, k] = points[axis].reshape(-1)
+            out[:, k] = points[axis]
     return out
-
-
-def _native(a: np.ndarray) -> np.ndarray:
-    return a if a.dtype.isnative else a.astype(a.dtype.newbyteorder("="))
 
 
 class CloudFields(Mapping[str, np.ndarray]):
@@ -202,8 +180,7 @@ class CloudFields(Mapping[str, np.ndarray]):
             if name not in self._points.dtype.names:
                 raise KeyError(name)
             a = self._points[name]
-            a = a.reshape(self._points.size, *a.shape[2:])  # a view unless an organized cloud has row padding
-            self._cache[name] = _native(a if self._keep is None else a[self._keep])
+            self._cache[name] = a if self._keep is None else a[self._keep]
         return self._cache[name]
 
     def __iter__(self) -> Iterator[str]:
@@ -252,10 +229,9 @@ def _normalise_times(t: np.ndarray, kind: str, stamp: float, warnings: list[str]
     return t
 
 
-def _scalar_field(dtype: np.dtype, candidates: tuple[str, ...]) -> str | None:
-    """The first of `candidates` the cloud has, when it is a scalar (count 1) field."""
-    name = next((c for c in candidates if c in dtype.names), None)
-    return name if name is not None and dtype[name].shape == () else None
+def _first_field(dtype: np.dtype, candidates: tuple[str, ...]) -> str | None:
+    """The first of `candidates` the cloud has."""
+    return next((c for c in candidates if c in dtype.names), None)
 
 
 def _finite_rows(xyz: np.ndarray) -> np.ndarray:
@@ -279,11 +255,11 @@ def read_cloud(msg: Any, *, remove_nonfinite: bool = True) -> CloudArrays:
     Organized clouds are flattened row-major. With `remove_nonfinite`, points whose x, y or z is NaN/Inf are
     dropped from every array (times stay aligned); a cloud with no finite point is an error.
     """
-    points, buf = _structured_view(msg)
+    points = _read_points(msg)
     stamp = stamp_to_sec(msg.header.stamp)
-    xyz = _xyz(points, buf)
-    intensity_name = _scalar_field(points.dtype, INTENSITY_FIELDS)
-    time_field = _scalar_field(points.dtype, TIME_FIELDS)
+    xyz = _xyz(points)
+    intensity_name = _first_field(points.dtype, INTENSITY_FIELDS)
+    time_field = _first_field(points.dtype, TIME_FIELDS)
     keep: np.ndarray | None = None
     kept = points.size
     if remove_nonfinite and not np.isfinite(xyz).all():
@@ -300,9 +276,8 @@ def read_cloud(msg: Any, *, remove_nonfinite: bool = True) -> CloudArrays:
         if name is None:
             return None
         if keep is None:
-            return points[name].astype(dtype).reshape(-1)
-        # reshape: a view unless an organized cloud has row padding
-        return points[name].reshape(-1)[keep].astype(dtype, copy=False)
+            return points[name].astype(dtype)
+        return points[name][keep].astype(dtype, copy=False)
 
     intensity = column(intensity_name, np.float32)
     times = column(time_field, np.float64)
@@ -324,9 +299,11 @@ def read_cloud(msg: Any, *, remove_nonfinite: bool = True) -> CloudArrays:
 
 
 def read_structured(msg: Any) -> np.ndarray:
-    """All fields of a PointCloud2 as a structured array of shape (height, width), native byte order (a copy)."""
-    points, _ = _structured_view(msg)
-    return points.astype(points.dtype.newbyteorder("="))
+    """All fields of a PointCloud2 as a structured array of shape (height, width), native byte order (a copy).
+
+    Fields with count > 1 come as `name_0, name_1, ...`, as pointcloud2.read_points gives them.
+    """
+    return _read_points(msg).reshape(int(msg.height), int(msg.width)).copy()
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -346,24 +323,22 @@ def _rosbags_types() -> dict[str, Any]:
     return get_typestore(Stores.ROS2_JAZZY).types
 
 
-def _fields_of(dtype: np.dtype) -> tuple[list[tuple[str, int, int, int]], bool]:
-    """(name, offset, datatype, count) per field of a structured dtype, and whether it is big-endian."""
+def _is_bigendian(dtype: np.dtype) -> bool:
+    """Whether a structured dtype's fields are big-endian; fields_from_dtype drops byte order and raises a bare
+    KeyError on a dtype PointField cannot hold, so both are checked here."""
     if dtype.names is None:
         raise PointCloudError("points must be a structured array")
-    out = []
     orders = set()
     for name in dtype.names:
-        sub, offset = dtype.fields[name][:2]
-        base, shape = (sub.subdtype[0], sub.subdtype[1]) if sub.subdtype else (sub, ())
-        code = DTYPE_TO_DATATYPE.get(base.kind + str(base.itemsize))
-        if code is None:
+        sub = dtype.fields[name][0]
+        base = sub.subdtype[0] if sub.subdtype else sub
+        if base.kind + str(base.itemsize) not in DTYPE_TO_DATATYPE:
             raise PointCloudError(f"field '{name}' has dtype {base}, which PointField cannot represent")
         if base.itemsize > 1:
             orders.add(">" if base.byteorder == ">" or (base.byteorder == "=" and sys.byteorder == "big") else "<")
-        out.append((name, int(offset), code, int(np.prod(shape, dtype=np.int64))))
     if len(orders) > 1:
         raise PointCloudError("fields mix byte orders")
-    return out, orders == {">"}
+    return orders == {">"}
 
 
 def build_message(
@@ -427,15 +402,19 @@ def make_cloud_structured(
     """
     if points.ndim not in (1, 2) or points.size == 0:
         raise PointCloudError(f"points must be a non-empty (N,) or (H, W) structured array, got shape {points.shape}")
-    fields, bigendian = _fields_of(points.dtype)
-    rows = points.reshape(1, -1) if points.ndim == 1 else points
-    height, width = rows.shape
+    bigendian = _is_bigendian(points.dtype)
+    fields = pointcloud2.fields_from_dtype(points.dtype)
     point_step = points.dtype.itemsize
-    packed = np.ascontiguousarray(rows).view(np.uint8).reshape(height, width * point_step)
-    if row_padding:
-        padded = np.zeros((height, width * point_step + row_padding), dtype=np.uint8)
-        padded[:, : width * point_step] = packed
-        packed = padded
+    # The bytes as they are, labelled in pointcloud2's native-order layout (the message's flag gives the order).
+    packed_dtype = pointcloud2.dtype_from_fields(fields, point_step=point_step)
+    cloud = pointcloud2.create_cloud(None, fields, np.ascontiguousarray(points).view(packed_dtype), step=point_step)
+    height, width = cloud.height, cloud.width
+    data: bytes | np.ndarray = cloud.data
+    if row_padding:  # create_cloud packs rows
+        padded = np.zeros((height, cloud.row_step + row_padding), dtype=np.uint8)
+        padded[:, : cloud.row_step] = np.frombuffer(data, dtype=np.uint8).reshape(height, cloud.row_step)
+        data = padded
+    rows = points.reshape(1, -1) if points.ndim == 1 else points
     dense = all(
         np.isfinite(rows[a]).all() for a in ("x", "y", "z") if a in points.dtype.names and rows[a].dtype.kind == "f"
     )
@@ -445,11 +424,11 @@ def make_cloud_structured(
         frame_id=frame_id,
         height=height,
         width=width,
-        fields=fields,
+        fields=[(f.name, f.offset, f.datatype, f.count) for f in cloud.fields],
         is_bigendian=bigendian,
         point_step=point_step,
-        row_step=packed.shape[1],
-        data=packed,
+        row_step=cloud.row_step + row_padding,
+        data=data,
         is_dense=bool(dense),
     )
 
