@@ -27,6 +27,11 @@
       # (messages lost before the node); gaps and the estimated number of missing clouds go to /diagnostics. [range
       # 1.1 .. 100]
       gap_factor: 1.8
+      # When a cloud's stamp is at least this many seconds before the previous cloud's (a restarted bag, a clock set
+      # back), reset as ~/reset does (odometry, submaps, database, waiting clouds) and use the cloud, counted as
+      # `time_jump_resets` in /diagnostics; 0 = drop such clouds (`stamp_backwards`) until ~/reset. A single stamp far
+      # ahead of the stream never triggers it. [range 0 .. 1000000000]
+      reset_on_time_jump: 0.0
     odometry:
       # Points farther than this (m) from the sensor are ignored by KISS-ICP. [range 1 .. 1000]
       max_range: 100.0

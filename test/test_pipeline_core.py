@@ -244,3 +244,31 @@ def test_runner_applies_the_guard_rules_of_the_node(frames):
             assert warned.count("frame_id_changed") == 1 and "cloud_decimated" in warned
             expected = {"stamp_repeated", "stamp_backwards"} if policy == "accept" else {"stamp_backwards"}
             assert expected <= set(warned)
+
+
+def test_runner_resets_on_a_backwards_time_jump_when_asked(frames):
+    """input.reset_on_time_jump: a bag restarted (stamps 10 s back) resets the session and its clouds are used,
+    counted; a small step back is still dropped, and the clouds behind a single far-ahead stamp are the guard's
+    outlier case, never a reset. Off (0), the restarted bag's clouds are dropped until ~/reset."""
+    stamps = [100.0, 100.1, 100.2, 100.3, 100.4, 100.5, 2.0e9, 100.6, 100.7, 100.8, 100.75, 90.0, 90.1, 90.2]
+    for threshold, resets in ((5.0, 1), (0.0, 0)):
+        warned: list[str] = []
+        resets_seen: list[int] = []
+        config = fast_config(**{"input.reset_on_time_jump": threshold})
+        with PlaceRecognitionPipeline(config, descriptor=TinyDescriptor()) as pipeline:
+            warn = lambda kind, _msg, w=warned: w.append(kind)  # noqa: E731
+            runner = ScanRunner(
+                pipeline, config.input, warn, block_when_full=True, on_reset=lambda r=resets_seen: r.append(1)
+            )
+            for k, stamp in enumerate(stamps):
+                scan = Scan(stamp, frames[k % len(frames)].points, frame_id="lidar")
+                runner.submit(lambda scan=scan: (scan.stamp, scan.frame_id), lambda scan=scan: (scan, []))
+            assert runner.wait_idle(60.0)
+            runner.close()
+            stats = runner.stats()
+            assert stats["time_jump_resets"] == resets == len(resets_seen) == warned.count("time_jump_reset")
+            assert stats["stamp_outliers"] == 1  # 2e9 was recovered from, not reset on
+            # 100.6 and 100.7 (behind the outlier) and 100.75 (0.05 s back) are dropped either way; the restarted
+            # bag's three clouds only without the option
+            assert warned.count("stamp_backwards") == (3 if resets else 6)
+            assert runner.guard.stamps.last_stamp == (90.2 if resets else 100.8)

@@ -67,6 +67,15 @@ class InputConfig:
         1.1,
         100.0,
     )
+    reset_on_time_jump: float = param(
+        0.0,
+        "When a cloud's stamp is at least this many seconds before the previous cloud's (a restarted bag, a clock "
+        "set back), reset as ~/reset does (odometry, submaps, database, waiting clouds) and use the cloud, counted "
+        "as `time_jump_resets` in /diagnostics; 0 = drop such clouds (`stamp_backwards`) until ~/reset. A single "
+        "stamp far ahead of the stream never triggers it.",
+        0.0,
+        1e9,
+    )
 
 
 @dataclass

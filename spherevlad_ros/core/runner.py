@@ -17,7 +17,7 @@ from collections.abc import Callable
 from typing import Any
 
 from spherevlad_ros.core.config import InputConfig, WorkerConfig
-from spherevlad_ros.core.guard import InputGuard, IntakeNote, Rejected
+from spherevlad_ros.core.guard import HeaderCheck, InputGuard, IntakeNote, Rejected
 from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
 from spherevlad_ros.core.types import Scan, ScanResult
 
@@ -94,7 +94,8 @@ class ScanRunner:
     """Guard, intake queue and processing thread in front of `pipeline` (see the module docstring).
 
     `warn(kind, message)` receives every rejected cloud, note and pipeline warning (a WarningCounter's `warn`);
-    `on_result(scan, result)` is called from the processing thread after each scan. `lock` serialises the
+    `on_result(scan, result)` is called from the processing thread after each scan; `on_reset()` from the
+    caller's thread after a reset on a backwards time jump (`InputConfig.reset_on_time_jump`). `lock` serialises the
     pipeline between the processing thread and services (save, load, reset). The runner sets the thread switch
     interval of `worker` for the process (its two threads and the pipeline's worker share one interpreter).
     """
@@ -108,9 +109,13 @@ class ScanRunner:
         *,
         block_when_full: bool = False,
         worker: WorkerConfig | None = None,
+        on_reset: Callable[[], None] | None = None,
     ) -> None:
         self.pipeline = pipeline
         self.guard = InputGuard(config)
+        self.reset_on_time_jump = float(config.reset_on_time_jump)
+        self.on_reset = on_reset
+        self.time_jump_resets = 0
         self.queue = IntakeQueue(config.queue_size)
         self.warn = warn
         self.on_result = on_result
@@ -139,7 +144,7 @@ class ScanRunner:
         self.submitted += 1
         try:
             stamp, frame_id = header()
-            checked = self.guard.check_header(stamp, frame_id)
+            checked = self._check_header(stamp, frame_id)
             scan, more = convert()
             scan, limited = self.guard.limit(scan)
             notes = self.guard.commit(checked) + more + ([limited] if limited is not None else [])
@@ -157,6 +162,29 @@ class ScanRunner:
                 f"(input.queue_size = {self.queue.maxsize})",
             )
         return True
+
+    def _check_header(self, stamp: float, frame_id: str) -> HeaderCheck:
+        """The guard's verdict; with `reset_on_time_jump`, a stamp that far back resets first and is then judged
+        afresh (a cloud behind a single far-ahead stamp is the guard's outlier case and is not rejected here)."""
+        try:
+            return self.guard.check_header(stamp, frame_id)
+        except Rejected as rej:
+            last = self.guard.stamps.last_stamp
+            if rej.kind != "stamp_backwards" or self.reset_on_time_jump <= 0 or last is None:
+                raise
+            if last - float(stamp) < self.reset_on_time_jump:
+                raise
+        with self.lock:
+            waiting = self.reset()
+            self.time_jump_resets += 1
+            if self.on_reset is not None:
+                self.on_reset()
+        self.warn(
+            "time_jump_reset",
+            f"header stamp {float(stamp):.6f} is {last - float(stamp):.3f} s before the previous cloud's "
+            f"(input.reset_on_time_jump = {self.reset_on_time_jump:g}): reset, {waiting} waiting clouds dropped",
+        )
+        return self.guard.check_header(stamp, frame_id)
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -228,6 +256,7 @@ class ScanRunner:
             "max_stamp_gap_s": stamps.max_gap,
             "stamp_jumps": stamps.jumps,
             "stamp_outliers": stamps.outliers,
+            "time_jump_resets": self.time_jump_resets,
             "process_ms_last": self.process_ms,
         }
 

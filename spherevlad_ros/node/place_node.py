@@ -168,7 +168,12 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
             logger=_python_logger(log, self.get_name(), node_cfg["warnings.period"]),
         )
         self.runner = ScanRunner(
-            self.pipeline, pipeline_cfg.input, self.warnings.warn, self._on_result, worker=pipeline_cfg.worker
+            self.pipeline,
+            pipeline_cfg.input,
+            self.warnings.warn,
+            self._on_result,
+            worker=pipeline_cfg.worker,
+            on_reset=self._forget_published,
         )
         self._lock = self.runner.lock
         if node_cfg["database.load_on_start"]:
@@ -466,12 +471,16 @@ class PlaceNode(_NodeBase):  # type: ignore[misc,valid-type]
 
         return self._answer(response, f"load from {path}", work)
 
+    def _forget_published(self) -> None:
+        """After a reset: no loops to draw, no submap poses (republished empty)."""
+        self._loops.clear()
+        self._poses_cache = []
+        self._publish_submap_poses()
+
     def _srv_reset(self, request: Any, response: Any) -> Any:
         def work() -> str:
             waiting = self.runner.reset()
-            self._loops.clear()
-            self._poses_cache = []
-            self._publish_submap_poses()
+            self._forget_published()
             return f"reset: database, odometry and {waiting} waiting clouds cleared"
 
         return self._answer(response, "reset", work)
