@@ -9,6 +9,7 @@ import pytest
 from test_pipeline_support import loop_drive, write_bag
 
 from spherevlad_ros.cli import main as cli_main
+from spherevlad_ros.io.bags import BagCorruptError, bag_info, iter_messages
 
 
 @pytest.fixture(scope="module")
@@ -45,13 +46,28 @@ def test_folder_with_a_garbage_mcap_names_the_folder(tmp_path, capsys):
     assert f"bag folder {folder}" in line and "metadata.yaml" in line and "x.mcap" in line
 
 
-def test_truncated_mcap_says_how_to_recover(tmp_path, good_bag, capsys):
+def test_truncated_mcap_is_read_up_to_the_damage_and_says_how_to_recover(tmp_path, good_bag, capsys):
+    """A recording cut off part-way (no MCAP summary or footer): the clouds before the cut are replayed, and one
+    error line says so and how to index the file."""
     folder = tmp_path / "truncated"
     shutil.copytree(good_bag, folder)
     mcap = next(folder.glob("*.mcap"))
+    whole = len(list(iter_messages(good_bag, "/points")))
     mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size * 2 // 3])
-    line = _replay_error(capsys, str(folder))
-    assert "truncated" in line and "mcap recover" in line
+    read = []
+    with pytest.raises(BagCorruptError, match="ends early \\(truncated recording") as exc:
+        read.extend(msg for _, msg in iter_messages(folder, "/points"))
+    assert 0 < len(read) == exc.value.read < whole and all(msg is not None for msg in read)
+    assert bag_info(folder, "/points").count == len(read)
+    line = _replay_error(capsys, str(folder), "--out", str(tmp_path / "out"))
+    assert line.startswith("error:") and "truncated" in line and "mcap recover" in line and "ros2 bag reindex" in line
+    assert f"cover the {len(read)} clouds before it" in line
+    # Cut inside the index after the last chunk: no message is lost.
+    mcap.write_bytes(next(good_bag.glob("*.mcap")).read_bytes()[:-40])
+    read.clear()
+    with pytest.raises(BagCorruptError, match="ends after"):
+        read.extend(msg for _, msg in iter_messages(folder, "/points"))
+    assert len(read) == whole
 
 
 def test_demo_rejects_an_unknown_sensor_before_simulating(capsys):

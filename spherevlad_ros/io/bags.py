@@ -6,22 +6,25 @@ missing topic or a pose topic without usable poses raises DatasetError naming th
 
 from __future__ import annotations
 
+import collections
 import logging
 import sqlite3
 import struct
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import apsw
 import numpy as np
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.rosbag1 import ReaderError as Rosbag1Error
 from rosbags.rosbag2 import ReaderError as Rosbag2Error
+from rosbags.rosbag2.storage_mcap import McapReader, read_sized, read_string
 from rosbags.serde import SerdeError
-from rosbags.typesys import Stores, TypesysError, get_typestore
+from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
 
 from spherevlad_ros.errors import DatasetError
 from spherevlad_ros.io.pointcloud import stamp_to_sec
@@ -46,15 +49,23 @@ READ_ERRORS = (
 )
 """What reading a bag whose storage is damaged part-way raises (sqlite3 through apsw, MCAP, ROS 1 chunks)."""
 CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class TruncatedBagError(Exception):
+    """Raised at the end of a truncated MCAP's complete records (BagCorruptError's cause)."""
 
 
 class BagCorruptError(DatasetError):
     """The bag's storage is damaged after `read` messages of the topic; those were delivered before."""
 
     def __init__(self, bag: Path, topic: str, read: int, cause: BaseException):
-        super().__init__(
-            f"bag {bag} is corrupt after {read} messages of {topic}: {type(cause).__name__}: {str(cause)[:200]}"
-        )
+        if isinstance(cause, TruncatedBagError):
+            super().__init__(f"bag {bag} ends after {read} messages of {topic}: {cause}")
+        else:
+            super().__init__(
+                f"bag {bag} is corrupt after {read} messages of {topic}: {type(cause).__name__}: {str(cause)[:200]}"
+            )
         self.read = read
         self.unreadable = 0
 
@@ -80,9 +91,119 @@ class BagInfo:
             raise DatasetError(f"topic {self.topic} of {self.bag} carries {', '.join(wrong)}, not {CLOUD_TYPE}")
 
 
+def _complete(data: bytes | BinaryIO, start: int, size: int) -> int:
+    """Where the last complete MCAP record (op: 1 byte, length: 8 bytes, body) from `start` ends."""
+    end = start
+    while end + 9 <= size:
+        if isinstance(data, bytes):
+            length = struct.unpack_from("<Q", data, end + 1)[0]
+        else:
+            data.seek(end + 1)
+            length = struct.unpack("<Q", data.read(8))[0]
+        if end + 9 + length > size:
+            break
+        end += 9 + length
+    return end
+
+
+def _open_chunk_records(bio: BinaryIO, start: int) -> bytes:
+    """The complete records inside an uncompressed chunk record that the end of the file cut off."""
+    bio.seek(start)
+    if bio.read(1) != b"\x06":
+        return b""
+    bio.seek(start + 9 + 28)  # op, length, message start / end time, uncompressed size, crc
+    try:
+        if read_string(bio):  # compressed: a cut-off stream cannot be decompressed
+            return b""
+    except (Rosbag2Error, UnicodeDecodeError, struct.error):  # cut off inside the chunk's header
+        return b""
+    bio.seek(8, 1)  # compressed size
+    data = bio.read()
+    return data[: _complete(data, 0, len(data))]
+
+
+class TruncatedMcap:
+    """The complete records of an MCAP file that ends early (a recording cut off: no summary, no footer).
+
+    rosbags refuses such a file at open ("File end magic is invalid.") but reads MCAP files without a summary
+    by scanning them, so this finds where the last complete record ends and hands the rest to rosbags' McapReader
+    scan; the complete records of a cut-off uncompressed last chunk are scanned after it (a compressed one is
+    lost). Duck-types the AnyReader calls used here.
+    """
+
+    def __init__(self, mcap: Path) -> None:
+        self.path = mcap
+        self._reader = McapReader(mcap)
+        self._reader.bio = bio = mcap.open("rb")
+        try:
+            self.size = mcap.stat().st_size
+            if bio.read(8) != MCAP_MAGIC or bio.read(1) != b"\x01":
+                raise Rosbag2Error("File magic is invalid.")
+            if read_string(BytesIO(read_sized(bio))) != "ros2":
+                raise Rosbag2Error("Profile is not ros2.")
+            self._reader.data_start = bio.tell()
+            self._reader.data_end = end = _complete(bio, bio.tell(), self.size)
+            self._reader.meta_scan()
+            tail = _open_chunk_records(bio, end)
+        except BaseException:
+            bio.close()
+            raise
+        self.lost = self.size - end - (len(tail) and len(tail) + 9 + 28 + 4 + 8)
+        self._tail = McapReader(mcap)
+        self._tail.bio = BytesIO(tail)
+        self._tail.data_end = len(tail)
+        self._tail.schemas, self._tail.channels = self._reader.schemas, self._reader.channels
+        self._tail.connections = list(self._reader.connections)
+        self._tail.meta_scan()
+        counts = collections.Counter(self._reader.statistics.channel_message_counts)
+        counts.update(self._tail.statistics.channel_message_counts)
+        self.connections = [c._replace(msgcount=counts.get(c.id, 0)) for c in self._tail.connections]
+        self._typestore = get_typestore(Stores.ROS2_JAZZY)
+        for conn in self.connections:
+            if conn.msgtype not in self._typestore.fielddefs and conn.msgdef.data:
+                with suppress(*DECODE_ERRORS):
+                    self._typestore.register(get_types_from_msg(conn.msgdef.data, conn.msgtype))
+
+    @property
+    def problem(self) -> str:
+        return (
+            f"{self.path.name} ends early (truncated recording; {self.lost} of its {self.size} bytes, after the last "
+            f"complete record, are lost); to index what it holds: `mcap recover {self.path.name} -o FIXED.mcap` "
+            f"(mcap CLI), FIXED.mcap over {self.path.name}, then `ros2 bag reindex {self.path.parent}`"
+        )
+
+    def messages(self, connections: list[Any]) -> Iterator[tuple[Any, int, bytes]]:
+        ids = {c.id for c in self._reader.connections}
+        yield from self._reader.messages([c for c in connections if c.id in ids])
+        yield from self._tail.messages_scan(connections)
+
+    def deserialize(self, raw: bytes, msgtype: str) -> Any:
+        return self._typestore.deserialize_cdr(raw, msgtype)
+
+    def close(self) -> None:
+        self._reader.close()
+
+
+def _salvage(bag: Path, exc: Exception) -> TruncatedMcap | None:
+    """A TruncatedMcap for a one-file rosbag2 folder whose MCAP file ends early; None otherwise."""
+    files = sorted(bag.glob("*.mcap")) if bag.is_dir() and (bag / "metadata.yaml").is_file() else []
+    if "end magic" not in str(exc) or len(files) != 1:
+        return None
+    try:
+        reader = TruncatedMcap(files[0])
+    except (*READ_ERRORS, *DECODE_ERRORS) as err:
+        LOG.debug("cannot read what %s holds: %s", files[0], err)
+        return None
+    if not reader.connections:  # cut off before its first channel
+        reader.close()
+        return None
+    return reader
+
+
 @contextmanager
 def open_bag(bag: str | Path) -> Iterator[Any]:
-    """An open AnyReader (ROS 2 Jazzy types for bags without their own definitions); closed on exit."""
+    """An open AnyReader (ROS 2 Jazzy types for bags without their own definitions), or a TruncatedMcap for a
+    one-file MCAP bag cut off part-way; closed on exit."""
     bag = Path(bag)
     if not bag.exists():
         raise DatasetError(f"bag {bag} does not exist")
@@ -90,7 +211,10 @@ def open_bag(bag: str | Path) -> Iterator[Any]:
         reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY))
         reader.open()
     except _OPEN_ERRORS as exc:
-        raise DatasetError(_open_problem(bag, exc)) from exc
+        reader = _salvage(bag, exc)
+        if reader is None:
+            raise DatasetError(_open_problem(bag, exc)) from exc
+        LOG.info("bag %s: %s; reading the complete records", bag, reader.problem)
     try:
         yield reader
     finally:
@@ -152,6 +276,8 @@ def iter_messages(bag: str | Path, topic: str) -> Iterator[tuple[int, Any | None
             try:
                 conn, _, raw = next(stream)
             except StopIteration:
+                if isinstance(reader, TruncatedMcap):
+                    raise BagCorruptError(bag, topic, index, TruncatedBagError(reader.problem)) from None
                 return
             except READ_ERRORS as exc:
                 raise BagCorruptError(bag, topic, index, exc) from exc
