@@ -24,6 +24,8 @@ setup(
         "torch>=2.4",
         "kiss-icp==1.3.0",  # GuardedOdometry drives KISS-ICP 1.3.0 internals (test_odometry_guard.py)
         "rosbags>=0.10",
+        "pointcloud2>=0.6",  # PointCloud2 <-> numpy (io/pointcloud.py)
+        "small_gicp==1.0.1",  # the verification ICP (core/verification.py)
         "scipy",
         "tqdm",
         "matplotlib",

@@ -87,9 +87,11 @@
       max_icp_rmse: 0.7
       # ...and at least this fraction of the query submap's points have a correspondence. [range 0 .. 1]
       min_fitness: 0.75
-      # ICP iterations. [range 1 .. 10000]
+      # Most iterations of each of the two ICP passes (small_gicp point-to-plane, at 2x then 1x
+      # verification.max_correspondence). [range 1 .. 10000]
       icp_max_iter: 20
-      # Largest point distance (m) counted as a correspondence at the final ICP iteration. [range 0.01 .. 100]
+      # Largest point distance (m) counted as a correspondence in ICP's final pass, in fitness and rmse. [range 0.01
+      # .. 100]
       max_correspondence: 1.0
       # Submaps are downsampled to this voxel size (m) before ICP and when stored for verification. [range 0.01 .. 10]
       voxel_size: 0.8

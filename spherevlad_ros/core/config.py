@@ -149,9 +149,18 @@ class VerificationConfig:
     min_fitness: float = param(
         0.75, "...and at least this fraction of the query submap's points have a correspondence.", 0.0, 1.0
     )
-    icp_max_iter: int = param(20, "ICP iterations.", 1, 10000)
+    icp_max_iter: int = param(
+        20,
+        "Most iterations of each of the two ICP passes (small_gicp point-to-plane, at 2x then 1x "
+        "verification.max_correspondence).",
+        1,
+        10000,
+    )
     max_correspondence: float = param(
-        1.0, "Largest point distance (m) counted as a correspondence at the final ICP iteration.", 0.01, 100.0
+        1.0,
+        "Largest point distance (m) counted as a correspondence in ICP's final pass, in fitness and rmse.",
+        0.01,
+        100.0,
     )
     voxel_size: float = param(
         0.8, "Submaps are downsampled to this voxel size (m) before ICP and when stored for verification.", 0.01, 10.0

@@ -1,8 +1,10 @@
 """Geometric verification of a loop candidate: yaw hypotheses from the descriptor, then ICP between the submaps.
 
-Written here rather than taken from Open3D: a vectorised point-to-point ICP over a scipy cKDTree is ~60 lines,
-needs no extra native dependency in the node, and gives the correspondences the degeneracy analysis and the
-covariance are built from (spherevlad_ros/core/degeneracy.py).
+The ICP is small_gicp's point-to-plane registration: on the demo's closures it left the relative poses 0.13 m
+from the ground truth (median) where our former point-to-point ICP left 0.31 m, at about the same cost
+(bench/verification_icp.py, docs/node.md). Fitness, rmse and the correspondences the degeneracy analysis and
+the covariance are built from (spherevlad_ros/core/degeneracy.py) stay ours, over a scipy cKDTree, so every gate
+judges the alignment as before.
 """
 
 from __future__ import annotations
@@ -12,11 +14,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import small_gicp
 from scipy.spatial import cKDTree
 
 from spherevlad_ros.core.config import VerificationConfig
 from spherevlad_ros.core.degeneracy import analyse_alignment
-from spherevlad_ros.core.geometry import align_rigid, yaw_matrix
+from spherevlad_ros.core.geometry import yaw_matrix
 from spherevlad_ros.core.submaps import voxel_downsample
 
 
@@ -82,31 +85,50 @@ def icp(
     initial: np.ndarray,
     max_iter: int,
     max_correspondence: float,
+    cache: dict | None = None,
 ) -> tuple[np.ndarray, float, float, np.ndarray]:
-    """Point-to-point ICP with a shrinking correspondence radius; returns (T, fitness, rmse, inlier mask).
+    """Point-to-plane ICP (small_gicp), a pass at 2x `max_correspondence` then one at it; returns
+    (T, fitness, rmse, inlier mask), the last three of the final T at `max_correspondence` (`alignment_fit`).
 
-    Fitness, rmse and the inliers are those of the final T at `max_correspondence`.
+    `cache` (one dict per target) keeps the target's normals and k-d tree between the yaw hypotheses.
     """
-    T = initial.copy()
-    n = len(source)
-    radii = np.geomspace(max_correspondence * 4.0, max_correspondence, num=max(2, max_iter // 3))
-    for it in range(max_iter):
-        radius = float(radii[min(it, len(radii) - 1)])
-        moved = source @ T[:3, :3].T + T[:3, 3]
-        dist, idx = target_tree.query(moved, distance_upper_bound=radius, workers=1)
-        inliers = np.isfinite(dist)
-        if inliers.sum() < 10:
-            break
-        step = align_rigid(moved[inliers], target[idx[inliers]])
-        T = step @ T
-        if it >= len(radii) and np.linalg.norm(step[:3, 3]) < 1e-3 and abs(step[0, 1]) < 1e-4:
-            break
+    cache = {} if cache is None else cache
+    if "small_gicp" not in cache:
+        # The clouds come voxelised from prepare_cloud, so small_gicp's own downsampling is not used.
+        cloud = small_gicp.PointCloud(np.asarray(target, dtype=np.float64))
+        tree = small_gicp.KdTree(cloud, num_threads=1)
+        small_gicp.estimate_normals(cloud, tree, num_neighbors=10, num_threads=1)
+        cache["small_gicp"] = (cloud, tree)
+    cloud, tree = cache["small_gicp"]
+    moving = small_gicp.PointCloud(np.asarray(source, dtype=np.float64))
+    T = np.asarray(initial, dtype=np.float64)
+    # A wider first pass catches the rest of the bird's-eye overlay's error; at 4x, point-to-plane slid a 4 m
+    # facade period along a street (test_closures.py).
+    for radius in (2.0 * max_correspondence, max_correspondence):
+        result = small_gicp.align(
+            cloud,
+            moving,
+            tree,
+            T,
+            registration_type="PLANE_ICP",
+            max_correspondence_distance=radius,
+            num_threads=1,
+            max_iterations=max_iter,
+        )
+        T = np.asarray(result.T_target_source, dtype=np.float64)
+    return (T, *alignment_fit(source, target_tree, T, max_correspondence))
+
+
+def alignment_fit(
+    source: np.ndarray, target_tree: cKDTree, T: np.ndarray, max_correspondence: float
+) -> tuple[float, float, np.ndarray]:
+    """(fitness, rmse, inlier mask) of `source` moved by T against the target at `max_correspondence`."""
     moved = source @ T[:3, :3].T + T[:3, 3]
     dist, _ = target_tree.query(moved, distance_upper_bound=max_correspondence, workers=1)
     inliers = np.isfinite(dist)
-    fitness = float(inliers.mean()) if n else 0.0
+    fitness = float(inliers.mean()) if len(source) else 0.0
     rmse = float(np.sqrt(np.mean(dist[inliers] ** 2))) if inliers.any() else math.inf
-    return T, fitness, rmse, inliers
+    return fitness, rmse, inliers
 
 
 def bev_translation(
@@ -192,10 +214,11 @@ def verify(
     if overlap < cfg.min_overlap:
         return VerificationResult(False, reason=f"bird's-eye overlap {overlap:.2f} below {cfg.min_overlap:g}")
     # Best overlay first; the first hypothesis that passes the gate ends the search (one ICP for most loops).
+    cache: dict = {}
     for _, yaw, initial in sorted(hypotheses, key=lambda h: -h[0]):
         if best is not None and _passes(best, cfg):
             break
-        T, _, rmse, inliers = icp(src, tree, dst, initial, cfg.icp_max_iter, cfg.max_correspondence)
+        T, _, rmse, inliers = icp(src, tree, dst, initial, cfg.icp_max_iter, cfg.max_correspondence, cache)
         if not np.all(np.isfinite(T)):
             continue
         fitness = float(inliers[structure].mean())
