@@ -1,10 +1,10 @@
 """Geometric verification of a loop candidate: yaw hypotheses from the descriptor, then ICP between the submaps.
 
 The ICP is small_gicp's point-to-plane registration: on the demo's closures it left the relative poses 0.13 m
-from the ground truth (median) where our former point-to-point ICP left 0.31 m, at about the same cost
-(bench/verification_icp.py, docs/node.md). Fitness, rmse and the correspondences the degeneracy analysis and
-the covariance are built from (spherevlad_ros/core/degeneracy.py) stay ours, over a scipy cKDTree, so every gate
-judges the alignment as before.
+from the ground truth (median) where a point-to-point ICP over a cKDTree left 0.31 m, at about 1.5 times its
+cost (mostly the match submap's normals; bench/verification_icp.py, docs/node.md). Fitness, rmse and the
+correspondences the degeneracy analysis and the covariance are built from (spherevlad_ros/core/degeneracy.py)
+stay ours, over a scipy cKDTree, so every gate judges the alignment as before.
 """
 
 from __future__ import annotations
@@ -102,8 +102,8 @@ def icp(
     cloud, tree = cache["small_gicp"]
     moving = small_gicp.PointCloud(np.asarray(source, dtype=np.float64))
     T = np.asarray(initial, dtype=np.float64)
-    # A wider first pass catches the rest of the bird's-eye overlay's error; at 4x, point-to-plane slid a 4 m
-    # facade period along a street (test_closures.py).
+    # The first pass takes up the bird's-eye overlay's error; much wider (4x) lets point-to-plane slide a facade
+    # period along a street (test_closures.py).
     for radius in (2.0 * max_correspondence, max_correspondence):
         result = small_gicp.align(
             cloud,
