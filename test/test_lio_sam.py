@@ -92,7 +92,8 @@ def test_node_paces_lio_sam_pairs(tmp_path):
     from std_msgs.msg import Float64MultiArray
     from test_node_support import FakePipeline, place_cloud, ros_harness, wait_until
 
-    params = {"database.path": str(tmp_path / "db"), "lio_loop.min_interval": 0.5}
+    # The intake queue holds the whole burst, so slow processing cannot drop its first cloud (and with it a pair).
+    params = {"database.path": str(tmp_path / "db"), "lio_loop.min_interval": 0.5, "input.queue_size": 10}
     with ros_harness(params, FakePipeline) as h:
         arrivals: list[float] = []
         loops = h.record(Float64MultiArray, "/lio_loop/loop_closure_detection")
