@@ -27,6 +27,11 @@
       # (messages lost before the node); gaps and the estimated number of missing clouds go to /diagnostics. [range
       # 1.1 .. 100]
       gap_factor: 1.8
+      # When a cloud's stamp is at least this many seconds before the previous cloud's (a restarted bag, a clock set
+      # back), reset as ~/reset does (odometry, submaps, database, waiting clouds) and use the cloud, counted as
+      # `time_jump_resets` in /diagnostics; 0 = drop such clouds (`stamp_backwards`) until ~/reset. A single stamp far
+      # ahead of the stream never triggers it. [range 0 .. 1000000000]
+      reset_on_time_jump: 0.0
     odometry:
       # Points farther than this (m) from the sensor are ignored by KISS-ICP. [range 1 .. 1000]
       max_range: 100.0
@@ -82,9 +87,11 @@
       max_icp_rmse: 0.7
       # ...and at least this fraction of the query submap's points have a correspondence. [range 0 .. 1]
       min_fitness: 0.75
-      # ICP iterations. [range 1 .. 10000]
+      # Most iterations of each of the two ICP passes (small_gicp point-to-plane, at 2x then 1x
+      # verification.max_correspondence). [range 1 .. 10000]
       icp_max_iter: 20
-      # Largest point distance (m) counted as a correspondence at the final ICP iteration. [range 0.01 .. 100]
+      # Largest point distance (m) counted as a correspondence in ICP's final pass, in fitness and rmse. [range 0.01
+      # .. 100]
       max_correspondence: 1.0
       # Submaps are downsampled to this voxel size (m) before ICP and when stored for verification. [range 0.01 .. 10]
       voxel_size: 0.8
