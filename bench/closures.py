@@ -122,7 +122,8 @@ def run_drive(drive, overrides: dict, backend: str, dump: bool = False) -> dict:
 def row(name: str, config: str, r: dict) -> str:
     ev, ate = r["evaluation"], r["ate"]
     return (
-        f"| {name} | {config} | {ev['closures']} | {ev['true_positives']} / {ev['false_positives']} | "
+        f"| {name} | {config} | {ev['closures']} | "
+        f"{ev['true_positives']} / {ev['false_positives']} / {ev['unevaluated']} | "
         f"{ev['precision']:.3f} | {ev['recall']:.3f} ({ev['positives']}) | {ate['ate_before_m']:.2f} | "
         f"{ate['ate_after_m']:.2f} | {ate.get('ate_after_huber_m', float('nan')):.2f} | "
         f"{ate.get('ate_after_plain_m', float('nan')):.2f} | "
@@ -207,7 +208,8 @@ def main() -> int:
         return 0
     register_corridor()
     header = (
-        "| drive | config | closures | true / false | precision | recall (revisited) | ATE odometry | "
+        "| drive | config | closures | true / false / no ground truth | precision | recall (revisited) | "
+        "ATE odometry | "
         "ATE graph (GNC) | Huber | no kernel | latency ms median / p90 | consistency wait s mean / max |\n"
         + "|---" * 12
         + "|"

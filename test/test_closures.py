@@ -35,11 +35,18 @@ def _box(rng: np.random.Generator, lo, hi, density: float) -> np.ndarray:
 
 
 def street_submap(
-    centre: float, seed: int, *, pilasters: bool = True, clutter: float = 1.0, radius: float = 50.0
+    centre: float,
+    seed: int,
+    *,
+    pilasters: bool = True,
+    clutter: float = 1.0,
+    radius: float = 50.0,
+    lateral: float = 0.0,
 ) -> np.ndarray:
-    """A submap centred `centre` metres along a straight street (x axis) in its own frame: ground, continuous
-    facades 9 m either side with a pilaster every PERIOD metres, and parked cars, poles and trees whose places
-    are fixed along the street (the same on every visit). `seed` draws the sampling noise of this visit."""
+    """A submap centred `centre` metres along a straight street (x axis) and `lateral` metres across it, in its
+    own frame: ground, continuous facades 9 m either side with a pilaster every PERIOD metres, and parked cars,
+    poles and trees whose places are fixed along the street (the same on every visit). `seed` draws the sampling
+    noise of this visit."""
     rng = np.random.default_rng(seed)
     x0, x1 = centre - radius, centre + radius
     density = 6.0
@@ -75,7 +82,7 @@ def street_submap(
             crown = np.random.default_rng(int(x) + 1000).normal(0, 1.2, (300, 3)) + np.array([x, y, 5.0])
             parts += [crown, _box(rng, [x - 0.15, y - 0.15, 0], [x + 0.15, y + 0.15, 4], density * 4)]
     pts = np.concatenate(parts)
-    pts = pts[np.abs(pts[:, 0] - centre) <= radius] - [centre, 0.0, 0.0]
+    pts = pts[np.abs(pts[:, 0] - centre) <= radius] - [centre, lateral, 0.0]
     return prepare_cloud(pts + rng.normal(0, 0.03, pts.shape), VerificationConfig())
 
 
@@ -107,6 +114,34 @@ def test_a_revisit_12_m_along_the_street_is_beyond_the_offset_gate():
     result = verify(street_submap(12.0, 3), street_submap(0.0, 4), [0.0], cfg)
     assert abs(result.relative_pose[0, 3] - 12.0) < 1.0 and _passes_todays_gate(result, cfg)
     assert not result.accepted and "apart" in result.reason
+
+
+def test_a_closure_is_not_snapped_to_the_voxel_grid():
+    """Both clouds are 0.8 m voxel centroids in their own frames, 1.3 m apart along the street: point-to-point ICP
+    alone stops about 0.2 m off, toward 1.6 m (two voxels), where the grids line up. The point-to-plane refinement
+    lands within centimetres."""
+    cfg = VerificationConfig()
+    for lateral in (0.25, 0.6):
+        result = verify(street_submap(1.3, 3, lateral=lateral), street_submap(0.0, 4), [0.0], cfg)
+        assert result.accepted, result.reason
+        error = result.relative_pose[:3, 3] - [1.3, lateral, 0.0]
+        assert np.all(np.abs(error) < 0.08), error
+
+
+def test_the_covariance_does_not_claim_more_than_the_voxels_allow():
+    """Thousands of matched points would give a point-to-plane covariance of about a centimetre; voxel centroids
+    of two differently placed grids locate a surface only to within a voxel, whatever their number. Every
+    translation axis keeps at least voxel / sqrt(12), every rotation that over the lever arm; more points do not
+    shrink it, and the pose error stays inside it."""
+    query, match = street_submap(1.3, 3, lateral=0.35), street_submap(0.0, 4)
+    floor = VerificationConfig().voxel_size / np.sqrt(12.0)
+    for max_points in (1000, 10000):
+        result = verify(query, match, [0.0], VerificationConfig(max_points=max_points))
+        sigma = np.sqrt(np.diag(result.covariance))
+        assert result.accepted and np.all(sigma[:3] >= floor) and np.all(sigma[:3] < 2.0 * floor), sigma
+        assert np.all(sigma[3:] > 0.002), sigma  # radians: the lever arm is tens of metres, not hundreds
+        error = result.relative_pose[:3, 3] - [1.3, 0.35, 0.0]
+        assert np.all(np.abs(error) < 2.0 * sigma[:3]), (error, sigma)
 
 
 def test_a_bare_corridor_is_degenerate_and_its_covariance_says_along_which_axis():
@@ -209,6 +244,41 @@ def test_the_gates_are_the_defaults_and_can_be_turned_off():
 
 
 # ---------------------------------------------------------------- pose graph
+
+
+def test_closures_with_the_error_of_their_covariance_do_not_make_the_map_worse():
+    """Right closures whose relative poses are 0.2 m off (the voxel-grid error, a draw per closure), on odometry
+    whose noise is what the graph is told: with the covariance verification publishes (a voxel's quantisation on
+    every axis) the graph improves on odometry, and more than with the same closures claimed at the 1 cm of the
+    points alone (the graph then bends the odometry to fit each closure's error)."""
+    pytest.importorskip("gtsam")
+    from spherevlad_ros.core.degeneracy import alignment_covariance
+
+    rng = np.random.default_rng(0)
+    n = 60
+    truth = [_pose(3.0 * i) for i in range(n // 2)] + [_pose(3.0 * (n - 1 - i), 1.5, np.pi) for i in range(n // 2)]
+    odometry = [truth[0]]
+    for i in range(1, n):  # the noise optimise_pose_graph is told below: 1.3 cm and 1.1 mrad a 3 m step
+        step = np.linalg.inv(truth[i - 1]) @ truth[i] @ _pose(*rng.normal(0, 0.013, 2), rng.normal(0, 1.1e-3))
+        odometry.append(odometry[-1] @ step)
+    pairs = [(k, n - 1 - k) for k in range(5, n // 2 - 5)]
+    biased = [np.linalg.inv(truth[m]) @ truth[q] @ _pose(*rng.normal(0, 0.2, 2)) for m, q in pairs]
+    points = rng.normal(0, 20.0, (3000, 3))
+    normals = rng.normal(0, 1.0, (3000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    honest = alignment_covariance(points, normals, rng.normal(0, 0.1, 3000), resolution=0.8)
+    claimed = alignment_covariance(points, normals, rng.normal(0, 0.1, 3000), resolution=0.0)
+    assert np.sqrt(claimed[1, 1]) < 0.02 < 0.2 < np.sqrt(honest[1, 1])
+    before = absolute_trajectory_error(np.array(odometry), np.array(truth))
+
+    def graph(cov: np.ndarray) -> float:
+        loops = [LoopConstraint(m, q, T, cov) for (m, q), T in zip(pairs, biased, strict=True)]
+        optimised = optimise_pose_graph(
+            odometry, loops, odometry_sigma_t=0.001, odometry_sigma_r=3e-5, loop_min_sigma_t=0.0, loop_min_sigma_r=0.0
+        )
+        return absolute_trajectory_error(optimised, np.array(truth))
+
+    assert graph(honest) < min(before, graph(claimed)), (graph(honest), before, graph(claimed))
 
 
 def test_a_robust_pose_graph_is_not_bent_by_false_closures():

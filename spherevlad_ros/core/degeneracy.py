@@ -5,6 +5,11 @@ A straight street of facades constrains translation across it and not along it: 
 perpendicular to the street, so point-to-point fitness stays high wherever ICP stops along the axis. Repeated
 facades add a second failure: the alignment is locally well posed but fits again one facade period further on.
 `analyse_alignment` measures both on the matched structure points of an accepted ICP.
+
+It first refines that ICP with point-to-plane steps. Point-to-point ICP between two voxel-downsampled clouds is
+biased toward the relative poses that line up the two voxel grids: on the simulated demo drive, closures landed
+0.2-0.3 m off the truth, snapped toward multiples of the 0.8 m voxel. A voxel centroid still lies on its surface,
+so the point-to-plane residual has no such bias (0.23 -> 0.05 m of lateral error on those closures).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 DEGENERATE = 0.04
 """Below this `Degeneracy.constraint` the weakest horizontal direction counts as unobservable..."""
@@ -39,7 +45,9 @@ class Degeneracy:
     ambiguous_offset: float = 0.0
     """The offset (m) of that best slid fitness."""
     covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * 1e3)
-    """Point-to-plane covariance of the relative pose, order x, y, z, roll, pitch, yaw."""
+    """Covariance of the relative pose, order x, y, z, roll, pitch, yaw (see `alignment_covariance`)."""
+    pose: np.ndarray | None = None
+    """The point-to-plane refinement of the ICP pose that the figures above describe (None: too few matches)."""
 
 
 def estimate_normals(points: np.ndarray, tree: cKDTree, centres: np.ndarray, k: int = 10) -> np.ndarray:
@@ -60,6 +68,74 @@ def point_to_plane_hessian(points: np.ndarray, normals: np.ndarray) -> np.ndarra
     return J.T @ J
 
 
+def _matches(
+    source: np.ndarray, target: np.ndarray, tree: cKDTree, normals: _NormalCache, T: np.ndarray, radius: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(inlier mask, moved inlier points, their target normals, point-to-plane residuals) of `T`."""
+    moved = source @ T[:3, :3].T + T[:3, 3]
+    dist, idx = tree.query(moved, distance_upper_bound=radius, workers=1)
+    inliers = np.isfinite(dist)
+    n = normals[idx[inliers]]
+    p = moved[inliers]
+    return inliers, p, n, np.einsum("ni,ni->n", p - target[idx[inliers]], n)
+
+
+def refine_point_to_plane(
+    source: np.ndarray,
+    target: np.ndarray,
+    tree: cKDTree,
+    T: np.ndarray,
+    max_correspondence: float,
+    normals: _NormalCache | None = None,
+    iterations: int = 10,
+) -> np.ndarray:
+    """`T` (maps source into target) refined by Gauss-Newton steps on the point-to-plane residuals.
+
+    The steps are damped by a small fraction of the normal matrix's trace, so a direction that no normal
+    constrains (a corridor's axis) stays where ICP left it. Returns `T` unchanged when fewer than 10 points match.
+    """
+    normals = normals if normals is not None else _NormalCache(target, tree)
+    T = np.asarray(T, dtype=np.float64).copy()
+    for _ in range(iterations):
+        inliers, p, n, residual = _matches(source, target, tree, normals, T, max_correspondence)
+        if inliers.sum() < 10:
+            break
+        J = np.concatenate([n, np.cross(p - T[:3, 3], n)], axis=1)  # x, y, z, then rotation about the origin
+        H = J.T @ J
+        step = -np.linalg.solve(H + 1e-6 * np.trace(H) * np.eye(6), J.T @ residual)
+        delta = np.eye(4)
+        delta[:3, :3] = Rotation.from_rotvec(step[3:]).as_matrix()
+        delta[:3, 3] = step[:3]
+        T = delta @ T
+        if np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-5:
+            break
+    return T
+
+
+def alignment_covariance(
+    points: np.ndarray, normals: np.ndarray, residual: np.ndarray, resolution: float
+) -> np.ndarray:
+    """Covariance (x, y, z, roll, pitch, yaw) of an alignment from its matched points (relative to the rotation
+    centre), their target normals and point-to-plane residuals, for clouds sampled at `resolution` metres.
+
+    Two terms. The point-to-plane term, residual variance times the inverse normal matrix, treats every point as
+    an independent measurement: with thousands of points it claims about 1 cm. But neighbouring voxel centroids
+    are not independent: each locates its surface only to within its voxel, and the two clouds' voxel grids are
+    offset by the same (unknown) amount everywhere, so that error does not average out over points. The
+    resolution term adds it once for the whole alignment: resolution^2 / 12 (a uniform error over one voxel) on
+    each translation axis, and that over the matched points' rms horizontal lever arm squared on each rotation.
+    """
+    H = point_to_plane_hessian(points, normals)
+    sigma2 = max(float(np.sqrt(np.mean(residual**2))), 0.02) ** 2
+    cov = sigma2 * np.linalg.pinv(H)
+    cov = 0.5 * (cov + cov.T)
+    if resolution > 0:
+        quantisation = resolution**2 / 12.0
+        lever2 = max(float(np.mean(np.sum(points[:, :2] ** 2, axis=1))), 1.0)
+        cov += np.diag([quantisation] * 3 + [quantisation / lever2] * 3)
+    return cov
+
+
 def analyse_alignment(
     source: np.ndarray,
     target: np.ndarray,
@@ -68,26 +144,23 @@ def analyse_alignment(
     structure: np.ndarray,
     max_correspondence: float,
     dense_source: np.ndarray | None = None,
+    resolution: float = 0.0,
 ) -> Degeneracy:
-    """Normal matrix, weakest horizontal direction, slide test and covariance of `T` (maps source into target).
+    """Point-to-plane refinement of `T` (maps source into target), then at the refined pose (`Degeneracy.pose`):
+    normal matrix, weakest horizontal direction, slide test and covariance.
 
     `structure`: mask of the source points above the ground (the points fitness is counted over).
     `dense_source`: the cloud `source` was subsampled from, for the query's normals (default `source`).
+    `resolution`: the voxel size the clouds were downsampled to (`alignment_covariance`).
     """
-    moved = source @ T[:3, :3].T + T[:3, 3]
-    dist, idx = tree.query(moved, distance_upper_bound=max_correspondence, workers=1)
-    inliers = np.isfinite(dist)
     out = Degeneracy()
+    target_normals = _NormalCache(target, tree)
+    T = refine_point_to_plane(source, target, tree, T, max_correspondence, target_normals)
+    inliers, p, normals, residual = _matches(source, target, tree, target_normals, T, max_correspondence)
     if inliers.sum() < 10:
         return out
-    target_normals = _NormalCache(target, tree)
-    normals = target_normals[idx[inliers]]
-    p = moved[inliers]
-    residual = np.einsum("ni,ni->n", p - target[idx[inliers]], normals)
-    H = point_to_plane_hessian(p - T[:3, 3], normals)
-    sigma2 = max(float(np.sqrt(np.mean(residual**2))), 0.02) ** 2
-    cov = sigma2 * np.linalg.pinv(H)
-    out.covariance = 0.5 * (cov + cov.T)
+    out.pose = T
+    out.covariance = alignment_covariance(p - T[:3, 3], normals, residual, resolution)
     upright = structure[inliers]
     if upright.sum() < 10:
         return out

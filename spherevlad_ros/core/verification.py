@@ -168,7 +168,9 @@ def verify(
 ) -> VerificationResult:
     """ICP the query submap onto the match submap from each yaw hypothesis; keep the best and gate it.
 
-    Both clouds should come from `prepare_cloud`. Fitness is counted over the query's above-ground points.
+    Both clouds should come from `prepare_cloud`. Fitness is counted over the query's above-ground points. A
+    closure that passes the fit and offset gates is refined point-to-plane; the degeneracy and slide tests and
+    the covariance are those of the refined pose (spherevlad_ros/core/degeneracy.py).
     """
     cfg = config or VerificationConfig()
     src = np.asarray(query_points, dtype=np.float64).reshape(-1, 3)
@@ -212,7 +214,11 @@ def verify(
         best.accepted = False
         best.reason = f"submaps {offset:.1f} m apart, more than {cfg.max_offset:g}"
         return best
-    shape = analyse_alignment(src, dst, tree, best.relative_pose, structure, cfg.max_correspondence, query_points)
+    shape = analyse_alignment(
+        src, dst, tree, best.relative_pose, structure, cfg.max_correspondence, query_points, cfg.voxel_size
+    )
+    if shape.pose is not None:
+        best.relative_pose = shape.pose
     best.covariance, best.constraint, best.ambiguity = shape.covariance, shape.constraint, shape.ambiguity
     if shape.constraint < cfg.min_constraint:
         best.accepted = False

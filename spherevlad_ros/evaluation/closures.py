@@ -91,7 +91,9 @@ def evaluate_closures(
 
     A closure is correct when the ground-truth key poses of its two submaps are within `radius` metres
     (horizontal). A query submap is a positive when some earlier submap, outside the pipeline's recent
-    exclusion, lies within `radius`; recall = positives with a correct closure / positives.
+    exclusion, lies within `radius`; recall = positives with a correct closure / positives. A closure without
+    ground truth for both submaps (another session's match, a submap past the last ground-truth pose) is counted
+    in `unevaluated`, not as false.
     """
     ids = np.array([s[0] for s in submaps], dtype=np.int64)
     stamps = np.array([s[1] for s in submaps], dtype=np.float64)
@@ -116,7 +118,11 @@ def evaluate_closures(
             continue
         qi, mi = row[c.query_id], row[c.match_id]
         d = float(np.linalg.norm(pos[qi] - pos[mi]))
-        ok = bool(np.isfinite(d) and d <= radius)
+        if not np.isfinite(d):
+            other += 1  # the ground truth does not cover one of the two submaps (e.g. past its last pose)
+            per_candidate.append(None)
+            continue
+        ok = bool(d <= radius)
         t_err, yaw_err = constraint_error(c.relative_pose, gt[mi], gt[qi])
         per_candidate.append(
             {
