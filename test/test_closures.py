@@ -304,3 +304,23 @@ def test_a_robust_pose_graph_is_not_bent_by_false_closures():
     assert robust < 0.3 * odometry, (odometry, robust, plain)
     with pytest.raises(ValueError, match="kernel"):
         optimise_pose_graph(drifted, good, kernel="tukey")
+
+
+# ---------------------------------------------------------------- evaluation
+
+
+def test_a_closure_without_ground_truth_is_unevaluated_not_false():
+    """Ground truth that ends before the last submap's key pose (the drive's last sweep) has no place for it: a
+    closure of that submap cannot be judged, so it counts in `unevaluated` and not against the precision."""
+    from spherevlad_ros.evaluation.closures import GroundTruth, evaluate_closures
+
+    stamps = np.arange(10.0)
+    truth = GroundTruth(stamps, np.stack([_pose(3.0 * (k % 5)) for k in range(10)]))
+    submaps = [(k, float(k), _pose(3.0 * (k % 5)), 3.0 * k) for k in range(10)] + [(10, 10.5, _pose(0.0), 30.0)]
+    config = PipelineConfig.from_dict({"matching.exclude_recent_s": 2.0, "matching.exclude_recent_m": 5.0})
+    closure = SimpleNamespace(query_id=7, match_id=2, relative_pose=np.eye(4))
+    far = SimpleNamespace(query_id=9, match_id=1, relative_pose=np.eye(4))  # 9 m apart at a radius of 8 m
+    past = SimpleNamespace(query_id=10, match_id=0, relative_pose=np.eye(4))
+    ev = evaluate_closures([closure, far, past], submaps, truth, config, radius=8.0)
+    assert (ev["true_positives"], ev["false_positives"], ev["unevaluated"]) == (1, 1, 1)
+    assert ev["precision"] == 0.5 and ev["per_candidate"][2] is None
