@@ -11,6 +11,7 @@ carrying vehicle's body hiding part of the view.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -78,6 +79,217 @@ def _wet_patch(xy: np.ndarray, seed: int) -> np.ndarray:
     return hash_uniform(seed, cell[:, 0] * 1_000_003 + cell[:, 1], np.zeros(len(cell), np.int64), 11) < 0.33
 
 
+@dataclass
+class _Sweep:
+    """The rays of one sweep in the world frame and what each returns from, updated by the steps of `render_scan`.
+
+    origins is (N, 3), a broadcast view of one origin when the sensor does not move during the sweep.
+    face: index of the static face hit, -1 none, -2 a changing object, -3 a rain drop; mat -1 where unknown.
+    """
+
+    origins: np.ndarray
+    dirs: np.ndarray
+    dist: np.ndarray
+    face: np.ndarray
+    hit: np.ndarray
+    mat: np.ndarray
+    moving: bool
+    dyn_refl: np.ndarray | None = None
+    dyn_nrm: np.ndarray | None = None
+
+    def hit_origins(self, idx: np.ndarray) -> np.ndarray:
+        """Origins of rays idx: (1, 3) for a sweep from one pose, else (len(idx), 3)."""
+        return self.origins[idx] if self.moving else self.origins[:1]
+
+
+def _fire(model: SensorModel, T: np.ndarray, Rz: np.ndarray, pose_at) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame origins and unit directions of every ray of the sweep, column by column."""
+    dirs, _ring, times = model.ray_table()
+    if pose_at is None:
+        origins = np.broadcast_to(T[:3, 3], dirs.shape)
+        R = T[:3, :3] @ Rz
+        # Explicit sums: a BLAS matmul of a tall (N,3) array is slow (thread start-up) on a busy machine.
+        d32, R32 = _float32_dirs(model), R.astype(np.float32)
+        world_dirs = d32[:, 0:1] * R32[:, 0] + d32[:, 1:2] * R32[:, 1] + d32[:, 2:3] * R32[:, 2]
+        return origins, world_dirs
+    n_beams = model.beams
+    col_times = times[::n_beams]
+    poses = np.asarray(pose_at(col_times), dtype=np.float64)
+    d = dirs.reshape(len(col_times), n_beams, 3)
+    world_dirs = np.einsum("cij,cbj->cbi", poses[:, :3, :3] @ Rz, d).reshape(-1, 3)
+    return np.repeat(poses[:, :3, 3], n_beams, axis=0), world_dirs
+
+
+def _cast_static(world: World, origins: np.ndarray, world_dirs: np.ndarray, moving: bool) -> _Sweep:
+    """First hits of every ray against the static town."""
+    dist, face = world.raycaster.cast(origins, world_dirs)
+    hit = face >= 0
+    mat = np.full(len(dist), -1, dtype=np.int64)
+    mat[hit] = world.face_material[face[hit]]
+    return _Sweep(origins, world_dirs, dist, face, hit, mat, moving)
+
+
+def _porous(world: World, sw: _Sweep, gen: np.random.Generator, layer) -> None:
+    """Porous surfaces: a ray either passes through a gap, or scatters somewhere inside the volume. Tree crowns
+    are denser or sparser on each visit (layer.crown_density)."""
+    hit, mat = sw.hit, sw.mat
+    m0 = np.maximum(mat, 0)
+    porous_idx = np.flatnonzero(hit & ((PASS_THROUGH[m0] > 0) | (POROSITY[m0] > 0)))
+    if not porous_idx.size:
+        return
+    caster, origins, world_dirs, dist, face = world.raycaster, sw.origins, sw.dirs, sw.dist, sw.face
+    m = mat[porous_idx]
+    u = gen.random(porous_idx.size)
+    p_pass = PASS_THROUGH[m]
+    crowns = world.crowns
+    if layer is not None and layer.crown_density is not None and crowns is not None:
+        fol = np.flatnonzero(m == Material.FOLIAGE)
+        cid = np.clip((face[porous_idx[fol]] - crowns[0]) // crowns[1], 0, len(layer.crown_density) - 1)
+        p_pass = p_pass.copy()
+        p_pass[fol] = np.clip(1.0 - (1.0 - p_pass[fol]) * layer.crown_density[cid], 0.0, 0.95)
+    passing = u < p_pass
+    vol = ~passing & (POROSITY[m] > 0)
+    restart = np.zeros(porous_idx.size)
+    if vol.any():
+        vi = porous_idx[vol]
+        entry = dist[vi]
+        start = origins[vi] + world_dirs[vi] * (entry[:, None] + 1e-3)
+        exit_d, _ = caster.cast(start, world_dirs[vi])
+        depth = gen.exponential(1.0, vi.size) * POROSITY[mat[vi]]
+        inside = depth < exit_d
+        dist[vi[inside]] = entry[inside] + depth[inside]
+        out = np.flatnonzero(vol)[~inside]
+        passing[out] = True
+        restart[out] = np.minimum(exit_d[~inside], 50.0)
+    if passing.any():
+        pi = porous_idx[passing]
+        skip = dist[pi] + restart[passing] + 0.02
+        d2, f2 = caster.cast(origins[pi] + world_dirs[pi] * skip[:, None], world_dirs[pi])
+        dist[pi] = skip + d2
+        face[pi] = f2
+        hit[pi] = f2 >= 0
+        mat[pi] = np.where(f2 >= 0, world.face_material[np.maximum(f2, 0)], -1)
+
+
+def _changing_objects(sw: _Sweep, layer, model: SensorModel, T: np.ndarray) -> None:
+    """Changing objects (parked cars, items, gates, road users): nearer hits replace the static ones."""
+    tilt = float(np.arccos(np.clip(T[2, 2], -1.0, 1.0)))
+    di, dm, dr, dn = layer.cast(sw.origins, sw.dirs, _elevations(model), tilt, sw.dist)
+    if len(di):
+        n_rays = len(sw.dist)
+        sw.hit[di] = True
+        sw.mat[di] = dm
+        sw.face[di] = -2
+        sw.dyn_refl = np.zeros(n_rays)
+        sw.dyn_refl[di] = dr
+        sw.dyn_nrm = np.zeros((n_rays, 3), np.float32)
+        sw.dyn_nrm[di] = dn
+
+
+def _rain(sw: _Sweep, model: SensorModel, gen: np.random.Generator) -> None:
+    """Rain drops and dust: a few rays return just past the minimum range."""
+    n_rays = len(sw.dist)
+    rain = np.unique(gen.integers(0, n_rays, gen.binomial(n_rays, model.spurious_rate)))
+    if rain.size:
+        sw.dist[rain] = model.min_range + 0.05 + np.minimum(gen.exponential(1.0, rain.size), 4.0)
+        sw.hit[rain] = True
+        sw.mat[rain] = -1
+        sw.face[rain] = -3
+
+
+def _mixed_pixels(sw: _Sweep, model: SensorModel, gen: np.random.Generator) -> None:
+    """Mixed pixels: at a depth edge between two columns the footprint straddles both surfaces."""
+    n_beams, dist, hit = model.beams, sw.dist, sw.hit
+    prev = dist[:-n_beams]
+    cur = dist[n_beams:]
+    both = hit[n_beams:] & hit[:-n_beams]
+    jump = np.zeros(both.shape)
+    np.subtract(cur, prev, out=jump, where=both)
+    edge = both & (np.abs(jump) > 0.3)
+    e = np.flatnonzero(edge)
+    e = e[gen.random(e.size) < model.mixed_pixel_prob]
+    if e.size:
+        a, b = prev[e], cur[e]
+        dist[e + n_beams] = np.minimum(a, b) + gen.random(e.size) * np.abs(a - b)
+
+
+@dataclass
+class _Returns:
+    """The rays that hit something (sel, into the sweep) with range, face, material and surface properties."""
+
+    sel: np.ndarray
+    r: np.ndarray
+    face: np.ndarray
+    mat: np.ndarray
+    dirs: np.ndarray
+    refl: np.ndarray
+    nrm: np.ndarray
+    cos_inc: np.ndarray
+
+
+def _surfaces(world: World, sw: _Sweep, model: SensorModel, wetness: float) -> _Returns:
+    """What each return sees: reflectivity (darker on wet road), surface normal and the incidence cosine."""
+    hit = sw.hit & ~_ego(model) if model.ego_boxes else sw.hit
+    sel = np.flatnonzero(hit)
+    f = sw.face[sel]
+    static = f >= 0
+    wd = sw.dirs[sel]
+    refl = np.full(sel.size, 0.05)
+    refl[static] = world.face_reflectivity[f[static]]
+    nrm = np.empty((sel.size, 3), np.float32)
+    nrm[static] = world.raycaster.face_normals[f[static]]
+    nrm[~static] = -wd[~static]
+    if sw.dyn_refl is not None:
+        dyn = f == -2
+        refl[dyn] = sw.dyn_refl[sel[dyn]]
+        nrm[dyn] = sw.dyn_nrm[sel[dyn]]
+    cos_inc = np.abs(nrm[:, 0] * wd[:, 0] + nrm[:, 1] * wd[:, 1] + nrm[:, 2] * wd[:, 2])
+    ret = _Returns(sel, sw.dist[sel], f, sw.mat[sel], wd, refl, nrm, cos_inc)
+    if wetness > 0:
+        road = np.flatnonzero(ret.mat == Material.ROAD)
+        if road.size:
+            xy = (sw.hit_origins(sel[road]) + wd[road] * ret.r[road, None])[:, :2]
+            refl[road] *= np.where(_wet_patch(xy, world.seed), 1.0 - 0.8 * wetness, 1.0)
+    return ret
+
+
+def _detect(
+    sw: _Sweep, ret: _Returns, model: SensorModel, gen: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weak (dark, wet, grazing, far, glass) returns fall below the receiver threshold; the rest get range noise
+    and per-beam offsets. Returns (rays, ranges, reflectivities, incidence cosines) of those kept within the
+    sensor's range limits."""
+    r, f, refl, cos_inc = ret.r, ret.face, ret.refl, ret.cos_inc
+    r50 = model.detection_range * np.sqrt(refl / 0.1) * np.maximum(cos_inc, 0.02) ** 0.2
+    p_detect = (1.0 - model.dropout) / (1.0 + (r / r50) ** 4) / (1.0 + (r / model.range_cutoff) ** 12)
+    p_detect[f == -3] = 1.0
+    r, glass = _windows(r, np.where(f >= 0, ret.mat, -1), f, sw.hit_origins(ret.sel), ret.dirs, ret.nrm, cos_inc)
+    p_detect[glass] *= 0.6
+    keep = gen.random(ret.sel.size) < p_detect
+    _, offsets = _ring_offsets(model)
+    m = np.maximum(ret.mat, 0)
+    r = r + gen.normal(0.0, 1.0, ret.sel.size) * (model.range_noise + _EXTRA_NOISE[m]) + offsets[ret.sel]
+    keep &= (r >= model.min_range) & (r <= model.max_range)
+    return ret.sel[keep], r[keep], refl[keep], cos_inc[keep]
+
+
+def _points(
+    sel: np.ndarray, r: np.ndarray, refl: np.ndarray, cos_inc: np.ndarray, model: SensorModel, Rz, gen
+) -> np.ndarray:
+    """(N, 4) float32 x, y, z, intensity in the sensor frame of rays sel at ranges r, with intensity noise."""
+    intensity = refl * (0.75 + 0.25 * cos_inc) * np.exp(-r / 200.0)
+    if model.intensity_noise > 0:
+        intensity = intensity * np.exp(gen.normal(0.0, model.intensity_noise, sel.size))
+    intensity = intensity + gen.normal(0.0, 0.02, sel.size)
+    points = np.empty((sel.size, 4), dtype=np.float32)
+    d_sel = model.ray_table()[0][sel]
+    points[:, 0] = (Rz[0, 0] * d_sel[:, 0] + Rz[0, 1] * d_sel[:, 1]) * r
+    points[:, 1] = (Rz[1, 0] * d_sel[:, 0] + Rz[1, 1] * d_sel[:, 1]) * r
+    points[:, 2] = d_sel[:, 2] * r
+    points[:, 3] = np.clip(intensity, 0.0, 1.0)
+    return points
+
+
 def render_scan(
     world: World,
     sensor: str | SensorModel,
@@ -108,151 +320,22 @@ def render_scan(
         raise ValueError(f"T_world_lidar must be a finite 4x4 matrix, got shape {T.shape}")
     if layer is None:
         layer = default_layer(world)
-    dirs, _ring, times = model.ray_table()
-    n_beams = model.beams
     # Spinning sensors are not phase locked to the sweep boundary: each sweep fires at azimuths shifted by a
     # random fraction of a column (without this, every scan samples the same sensor-frame grid).
     phase = gen.uniform(0.0, 2.0 * np.pi / model.columns)
     Rz = np.array([[np.cos(phase), -np.sin(phase), 0.0], [np.sin(phase), np.cos(phase), 0.0], [0.0, 0.0, 1.0]])
-    if pose_at is None:
-        origins = np.broadcast_to(T[:3, 3], dirs.shape)
-        R = T[:3, :3] @ Rz
-        # Explicit sums: a BLAS matmul of a tall (N,3) array is slow (thread start-up) on a busy machine.
-        d32, R32 = _float32_dirs(model), R.astype(np.float32)
-        world_dirs = d32[:, 0:1] * R32[:, 0] + d32[:, 1:2] * R32[:, 1] + d32[:, 2:3] * R32[:, 2]
-    else:
-        col_times = times[::n_beams]
-        poses = np.asarray(pose_at(col_times), dtype=np.float64)
-        d = dirs.reshape(len(col_times), n_beams, 3)
-        world_dirs = np.einsum("cij,cbj->cbi", poses[:, :3, :3] @ Rz, d).reshape(-1, 3)
-        origins = np.repeat(poses[:, :3, 3], n_beams, axis=0)
-    caster = world.raycaster
-    dist, face = caster.cast(origins, world_dirs)
-    n_rays = len(dist)
-    hit = face >= 0
-    mat = np.full(n_rays, -1, dtype=np.int64)
-    mat[hit] = world.face_material[face[hit]]
-
-    # Porous surfaces: a ray either passes through a gap, or scatters somewhere inside the volume. Tree crowns
-    # are denser or sparser on each visit (layer.crown_density).
-    porous_idx = np.flatnonzero(hit & ((PASS_THROUGH[np.maximum(mat, 0)] > 0) | (POROSITY[np.maximum(mat, 0)] > 0)))
-    if porous_idx.size:
-        m = mat[porous_idx]
-        u = gen.random(porous_idx.size)
-        p_pass = PASS_THROUGH[m]
-        crowns = world.crowns
-        if layer is not None and layer.crown_density is not None and crowns is not None:
-            fol = np.flatnonzero(m == Material.FOLIAGE)
-            cid = np.clip((face[porous_idx[fol]] - crowns[0]) // crowns[1], 0, len(layer.crown_density) - 1)
-            p_pass = p_pass.copy()
-            p_pass[fol] = np.clip(1.0 - (1.0 - p_pass[fol]) * layer.crown_density[cid], 0.0, 0.95)
-        passing = u < p_pass
-        vol = ~passing & (POROSITY[m] > 0)
-        restart = np.zeros(porous_idx.size)
-        if vol.any():
-            vi = porous_idx[vol]
-            entry = dist[vi]
-            start = origins[vi] + world_dirs[vi] * (entry[:, None] + 1e-3)
-            exit_d, _ = caster.cast(start, world_dirs[vi])
-            depth = gen.exponential(1.0, vi.size) * POROSITY[mat[vi]]
-            inside = depth < exit_d
-            dist[vi[inside]] = entry[inside] + depth[inside]
-            out = np.flatnonzero(vol)[~inside]
-            passing[out] = True
-            restart[out] = np.minimum(exit_d[~inside], 50.0)
-        if passing.any():
-            pi = porous_idx[passing]
-            skip = dist[pi] + restart[passing] + 0.02
-            d2, f2 = caster.cast(origins[pi] + world_dirs[pi] * skip[:, None], world_dirs[pi])
-            dist[pi] = skip + d2
-            face[pi] = f2
-            hit[pi] = f2 >= 0
-            mat[pi] = np.where(f2 >= 0, world.face_material[np.maximum(f2, 0)], -1)
-
-    # Changing objects (parked cars, items, gates, road users): nearer hits replace the static ones.
-    dyn_refl = dyn_nrm = None
+    origins, world_dirs = _fire(model, T, Rz, pose_at)
+    sweep = _cast_static(world, origins, world_dirs, pose_at is not None)
+    _porous(world, sweep, gen, layer)
     if layer is not None:
-        tilt = float(np.arccos(np.clip(T[2, 2], -1.0, 1.0)))
-        di, dm, dr, dn = layer.cast(origins, world_dirs, _elevations(model), tilt, dist)
-        if len(di):
-            hit[di] = True
-            mat[di] = dm
-            face[di] = -2
-            dyn_refl = np.zeros(n_rays)
-            dyn_refl[di] = dr
-            dyn_nrm = np.zeros((n_rays, 3), np.float32)
-            dyn_nrm[di] = dn
-    # Rain drops and dust: a few rays return just past the minimum range.
-    rain = np.unique(gen.integers(0, n_rays, gen.binomial(n_rays, model.spurious_rate)))
-    if rain.size:
-        dist[rain] = model.min_range + 0.05 + np.minimum(gen.exponential(1.0, rain.size), 4.0)
-        hit[rain] = True
-        mat[rain] = -1
-        face[rain] = -3
-    # Mixed pixels: at a depth edge between two columns the footprint straddles both surfaces.
+        _changing_objects(sweep, layer, model, T)
+    _rain(sweep, model, gen)
     if model.mixed_pixel_prob > 0:
-        prev = dist[:-n_beams]
-        cur = dist[n_beams:]
-        both = hit[n_beams:] & hit[:-n_beams]
-        jump = np.zeros(both.shape)
-        np.subtract(cur, prev, out=jump, where=both)
-        edge = both & (np.abs(jump) > 0.3)
-        e = np.flatnonzero(edge)
-        e = e[gen.random(e.size) < model.mixed_pixel_prob]
-        if e.size:
-            a, b = prev[e], cur[e]
-            dist[e + n_beams] = np.minimum(a, b) + gen.random(e.size) * np.abs(a - b)
-
-    if model.ego_boxes:
-        hit &= ~_ego(model)
-    sel = np.flatnonzero(hit)
-    r = dist[sel]
-    f = face[sel]
-    m = mat[sel]
-    static = f >= 0
-    wd = world_dirs[sel]
-    refl = np.full(sel.size, 0.05)
-    refl[static] = world.face_reflectivity[f[static]]
-    nrm = np.empty((sel.size, 3), np.float32)
-    nrm[static] = caster.face_normals[f[static]]
-    nrm[~static] = -wd[~static]
-    if dyn_refl is not None:
-        dyn = f == -2
-        refl[dyn] = dyn_refl[sel[dyn]]
-        nrm[dyn] = dyn_nrm[sel[dyn]]
-    cos_inc = np.abs(nrm[:, 0] * wd[:, 0] + nrm[:, 1] * wd[:, 1] + nrm[:, 2] * wd[:, 2])
-    if wetness > 0:
-        road = np.flatnonzero(m == Material.ROAD)
-        if road.size:
-            o = origins[:1] if pose_at is None else origins[sel[road]]
-            xy = (o + wd[road] * r[road, None])[:, :2]
-            refl[road] *= np.where(_wet_patch(xy, world.seed), 1.0 - 0.8 * wetness, 1.0)
-    # Detection: weak (dark, wet, grazing, far) returns fall below the receiver threshold.
-    r50 = model.detection_range * np.sqrt(refl / 0.1) * np.maximum(cos_inc, 0.02) ** 0.2
-    p_detect = (1.0 - model.dropout) / (1.0 + (r / r50) ** 4) / (1.0 + (r / model.range_cutoff) ** 12)
-    p_detect[f == -3] = 1.0
-    hit_origins = origins[:1] if pose_at is None else origins[sel]
-    r, glass = _windows(r, np.where(static, m, -1), f, hit_origins, wd, nrm, cos_inc)
-    p_detect[glass] *= 0.6
-    keep = gen.random(sel.size) < p_detect
-    ring, offsets = _ring_offsets(model)
-    m = np.maximum(m, 0)
-    r = r + gen.normal(0.0, 1.0, sel.size) * (model.range_noise + _EXTRA_NOISE[m]) + offsets[sel]
-    keep &= (r >= model.min_range) & (r <= model.max_range)
-    sel, r, refl, cos_inc = sel[keep], r[keep], refl[keep], cos_inc[keep]
-    intensity = refl * (0.75 + 0.25 * cos_inc) * np.exp(-r / 200.0)
-    if model.intensity_noise > 0:
-        intensity = intensity * np.exp(gen.normal(0.0, model.intensity_noise, sel.size))
-    intensity = intensity + gen.normal(0.0, 0.02, sel.size)
-    points = np.empty((sel.size, 4), dtype=np.float32)
-    d_sel = dirs[sel]
-    points[:, 0] = (Rz[0, 0] * d_sel[:, 0] + Rz[0, 1] * d_sel[:, 1]) * r
-    points[:, 1] = (Rz[1, 0] * d_sel[:, 0] + Rz[1, 1] * d_sel[:, 1]) * r
-    points[:, 2] = d_sel[:, 2] * r
-    points[:, 3] = np.clip(intensity, 0.0, 1.0)
-    out: tuple[np.ndarray, ...] = (points,)
+        _mixed_pixels(sweep, model, gen)
+    sel, r, refl, cos_inc = _detect(sweep, _surfaces(world, sweep, model, wetness), model, gen)
+    out: tuple[np.ndarray, ...] = (_points(sel, r, refl, cos_inc, model, Rz, gen),)
     if return_times:
-        out += (times[sel].astype(np.float64),)
+        out += (model.ray_table()[2][sel].astype(np.float64),)
     if return_rings:
-        out += (ring[sel],)
+        out += (_ring_offsets(model)[0][sel],)
     return out[0] if len(out) == 1 else out
