@@ -56,6 +56,13 @@ def _windows(
 
 
 @lru_cache(maxsize=16)
+def _column_dirs(sensor: SensorModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, y, z of the sensor-frame rays as contiguous (columns, beams) arrays."""
+    d = sensor.ray_table()[0].reshape(sensor.columns, sensor.beams, 3)
+    return tuple(np.ascontiguousarray(d[..., j]) for j in range(3))
+
+
+@lru_cache(maxsize=16)
 def _ego(sensor: SensorModel) -> np.ndarray:
     return sensor.ego_mask(sensor.ray_table()[0])
 
@@ -115,9 +122,12 @@ def _fire(model: SensorModel, T: np.ndarray, Rz: np.ndarray, pose_at) -> tuple[n
     n_beams = model.beams
     col_times = times[::n_beams]
     poses = np.asarray(pose_at(col_times), dtype=np.float64)
-    d = dirs.reshape(len(col_times), n_beams, 3)
-    world_dirs = np.einsum("cij,cbj->cbi", poses[:, :3, :3] @ Rz, d).reshape(-1, 3)
-    return np.repeat(poses[:, :3, 3], n_beams, axis=0), world_dirs
+    M = poses[:, :3, :3] @ Rz
+    dx, dy, dz = _column_dirs(model)
+    world_dirs = np.empty((len(col_times), n_beams, 3))
+    for i in range(3):  # each column's rotation applied to its beams (explicit sums: twice as fast as einsum)
+        world_dirs[..., i] = M[:, i, 0:1] * dx + M[:, i, 1:2] * dy + M[:, i, 2:3] * dz
+    return np.repeat(poses[:, :3, 3], n_beams, axis=0), world_dirs.reshape(-1, 3)
 
 
 def _cast_static(world: World, origins: np.ndarray, world_dirs: np.ndarray, moving: bool) -> _Sweep:
@@ -225,6 +235,8 @@ class _Returns:
     refl: np.ndarray
     nrm: np.ndarray
     cos_inc: np.ndarray
+    origins: np.ndarray
+    """(1, 3) for a sweep from one pose, else the origin of each return."""
 
 
 def _surfaces(world: World, sw: _Sweep, model: SensorModel, wetness: float) -> _Returns:
@@ -232,29 +244,31 @@ def _surfaces(world: World, sw: _Sweep, model: SensorModel, wetness: float) -> _
     hit = sw.hit & ~_ego(model) if model.ego_boxes else sw.hit
     sel = np.flatnonzero(hit)
     f = sw.face[sel]
-    static = f >= 0
     wd = sw.dirs[sel]
-    refl = np.full(sel.size, 0.05)
-    refl[static] = world.face_reflectivity[f[static]]
-    nrm = np.empty((sel.size, 3), np.float32)
-    nrm[static] = world.raycaster.face_normals[f[static]]
-    nrm[~static] = -wd[~static]
+    # Looked up for every return (static faces are most of them), then replaced where no static face was hit.
+    fi = np.maximum(f, 0)
+    refl = world.face_reflectivity[fi].astype(np.float64)
+    nrm = world.raycaster.face_normals[fi]
+    other = np.flatnonzero(f < 0)
+    refl[other] = 0.05
+    nrm[other] = -wd[other]
     if sw.dyn_refl is not None:
         dyn = f == -2
         refl[dyn] = sw.dyn_refl[sel[dyn]]
         nrm[dyn] = sw.dyn_nrm[sel[dyn]]
     cos_inc = np.abs(nrm[:, 0] * wd[:, 0] + nrm[:, 1] * wd[:, 1] + nrm[:, 2] * wd[:, 2])
-    ret = _Returns(sel, sw.dist[sel], f, sw.mat[sel], wd, refl, nrm, cos_inc)
+    ret = _Returns(sel, sw.dist[sel], f, sw.mat[sel], wd, refl, nrm, cos_inc, sw.hit_origins(sel))
     if wetness > 0:
         road = np.flatnonzero(ret.mat == Material.ROAD)
         if road.size:
-            xy = (sw.hit_origins(sel[road]) + wd[road] * ret.r[road, None])[:, :2]
+            o = ret.origins if len(ret.origins) == 1 else ret.origins[road]
+            xy = (o + wd[road] * ret.r[road, None])[:, :2]
             refl[road] *= np.where(_wet_patch(xy, world.seed), 1.0 - 0.8 * wetness, 1.0)
     return ret
 
 
 def _detect(
-    sw: _Sweep, ret: _Returns, model: SensorModel, gen: np.random.Generator
+    ret: _Returns, model: SensorModel, gen: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Weak (dark, wet, grazing, far, glass) returns fall below the receiver threshold; the rest get range noise
     and per-beam offsets. Returns (rays, ranges, reflectivities, incidence cosines) of those kept within the
@@ -263,7 +277,7 @@ def _detect(
     r50 = model.detection_range * np.sqrt(refl / 0.1) * np.maximum(cos_inc, 0.02) ** 0.2
     p_detect = (1.0 - model.dropout) / (1.0 + (r / r50) ** 4) / (1.0 + (r / model.range_cutoff) ** 12)
     p_detect[f == -3] = 1.0
-    r, glass = _windows(r, np.where(f >= 0, ret.mat, -1), f, sw.hit_origins(ret.sel), ret.dirs, ret.nrm, cos_inc)
+    r, glass = _windows(r, np.where(f >= 0, ret.mat, -1), f, ret.origins, ret.dirs, ret.nrm, cos_inc)
     p_detect[glass] *= 0.6
     keep = gen.random(ret.sel.size) < p_detect
     _, offsets = _ring_offsets(model)
@@ -332,7 +346,7 @@ def render_scan(
     _rain(sweep, model, gen)
     if model.mixed_pixel_prob > 0:
         _mixed_pixels(sweep, model, gen)
-    sel, r, refl, cos_inc = _detect(sweep, _surfaces(world, sweep, model, wetness), model, gen)
+    sel, r, refl, cos_inc = _detect(_surfaces(world, sweep, model, wetness), model, gen)
     out: tuple[np.ndarray, ...] = (_points(sel, r, refl, cos_inc, model, Rz, gen),)
     if return_times:
         out += (model.ray_table()[2][sel].astype(np.float64),)
