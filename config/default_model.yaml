@@ -86,11 +86,13 @@ output: {dir: spherevlad_ros/models, checkpoint_dir: runs/default_model, cache_d
 evaluation:
   cache_dir: cache/eval
   threads: 2
-  sim:   # one drive per sensor
+  sim:   # one drive per sensor, and one per preset never trained on (highway, village)
     - {preset: urban, sensor: vlp16, seed: 101, length: 400, revisit: both, scan_spacing: 2.0}
     - {preset: suburban, sensor: hdl64, seed: 102, length: 400, revisit: both, scan_spacing: 2.0}
     - {preset: campus, sensor: os1_64, seed: 103, length: 400, revisit: both, scan_spacing: 2.0}
     - {preset: urban, sensor: os1_128, seed: 104, length: 400, revisit: both, scan_spacing: 2.0}
+    - {preset: highway, sensor: hdl64, seed: 105, length: 400, revisit: both, scan_spacing: 2.0}
+    - {preset: village, sensor: vlp16, seed: 106, length: 400, revisit: both, scan_spacing: 2.0}
   sim_protocol: {sets: [sweep, revisits], sweep_yaws_deg: [0, 30, 60, 90, 120, 150, 180], max_queries: 40, snr_submaps: 32}
   # KITTI: the sequences held out from training, and all six; random yaw in [0, 360), translation in [-2, 2] m.
   # Each sequence gives only ~2 database submaps, so the queries are drawn 10 times (seeds 0..9) and pooled.

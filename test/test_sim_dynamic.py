@@ -124,6 +124,28 @@ def test_every_preset_with_every_sensor(preset):
         assert len(pts) > 0.2 * sensor.beams * sensor.columns, (preset, name)
 
 
+@pytest.mark.parametrize("command", ["simulate", "evaluate", "demo"])
+def test_every_preset_is_offered_by_the_commands_that_simulate(command):
+    from spherevlad_ros.cli import build_parser
+
+    flag, dest = ("--sim", "sim") if command == "evaluate" else ("--preset", "preset")
+    extra = ["--out", "o"] if command == "simulate" else []
+    for preset in PRESETS:
+        assert getattr(build_parser().parse_args([command, flag, preset, *extra]), dest) == preset
+    with pytest.raises(SystemExit):
+        build_parser().parse_args([command, flag, "atlantis", *extra])
+
+
+def test_the_held_out_drives_cover_every_preset():
+    from pathlib import Path
+
+    from spherevlad_ros.training.recipe import load_recipe
+
+    recipe = load_recipe(Path(__file__).resolve().parent.parent / "config" / "default_model.yaml")
+    held_out = {d["preset"] for d in recipe["evaluation"]["sim"]}
+    assert held_out == set(PRESETS) - {"rural"}
+
+
 def test_highway_is_long_straight_and_sparse():
     hw = generate_world("highway", seed=1, size=1000.0)
     ur = generate_world("urban", seed=1, size=1000.0)

@@ -20,6 +20,7 @@ from spherevlad_ros.model.model_file import default_model_path
 from spherevlad_ros.replay import replay
 from spherevlad_ros.sim.sensors import SENSORS
 from spherevlad_ros.sim.simulation import simulate_drive
+from spherevlad_ros.sim.world import PRESETS
 from spherevlad_ros.sim.writers import write_rosbag
 
 DEFAULT_OUT = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "spherevlad_ros" / "demo"
@@ -37,7 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--length", type=float, default=350.0, help="metres to drive (default 350)")
     p.add_argument("--sensor", default="vlp16", choices=sorted(SENSORS), help="simulated LiDAR (default vlp16)")
-    p.add_argument("--preset", default="urban", help="town preset: urban (default), suburban, campus, highway, village")
+    p.add_argument("--preset", default="urban", choices=sorted(PRESETS), help="town preset (default urban)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backend", default="spherevlad++", help="spherevlad++ (default), spherevlad, scancontext")
     p.add_argument(

@@ -28,6 +28,8 @@ from spherevlad_ros.evaluation.plots import plot_all
 from spherevlad_ros.evaluation.protocol import ProtocolConfig, prepare, run_protocol, strip_private
 from spherevlad_ros.io import datasets
 from spherevlad_ros.model.model_file import default_model_path
+from spherevlad_ros.sim.sensors import SENSORS
+from spherevlad_ros.sim.world import PRESETS
 
 LOG = logging.getLogger("spherevlad.evaluate")
 
@@ -45,8 +47,12 @@ def register(subparsers: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     src = p.add_argument_group("data (one of)")
-    src.add_argument("--sim", metavar="PRESET", help="simulate a drive: urban, suburban or campus")
-    src.add_argument("--sim-sensor", default="hdl64", help="vlp16, hdl64, os1_64, os1_128 (default hdl64)")
+    src.add_argument(
+        "--sim", metavar="PRESET", choices=sorted(PRESETS), help=f"simulate a drive: {', '.join(sorted(PRESETS))}"
+    )
+    src.add_argument(
+        "--sim-sensor", default="hdl64", choices=sorted(SENSORS), help=f"{', '.join(sorted(SENSORS))} (default hdl64)"
+    )
     src.add_argument("--sim-seed", type=int, default=1000, help="drive seed (default 1000, held out from training)")
     src.add_argument("--sim-length", type=float, default=500.0, help="drive length, metres (default 500)")
     src.add_argument("--sim-revisit", default="both", choices=("both", "same", "reverse", "none"))
