@@ -183,39 +183,45 @@ class DriveStyle:
     """Fixed tilt of the sensor on its mount, drawn per drive (standard deviation, degrees)."""
 
 
+def _lane_points(
+    roads: RoadGraph, legs: list[Leg], rng: np.random.Generator, stop_prob: float
+) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """The driven path before smoothing: each leg's lane (offset right of the centre line, drawn per leg) with
+    U-turn arcs where a leg turns back; the leg of each point, and the legs after which the vehicle stops."""
+    pts, leg_id, stops = [], [], []
+    prev_pt = None
+    for k, leg in enumerate(legs):
+        cl = roads.polylines[leg.edge]
+        cl = cl if leg.forward else cl[::-1]
+        tang = np.gradient(cl, axis=0)
+        tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
+        right = np.stack([tang[:, 1], -tang[:, 0]], axis=1)
+        offset = rng.uniform(0.0, roads.max_lane_offset[leg.edge])
+        lane = cl + offset * right
+        if leg.uturn_before and prev_pt is not None:
+            # A left U-turn around the node, radius at least 3 m.
+            node = cl[0]
+            r = max(float(np.linalg.norm(prev_pt - node)), 3.0)
+            a0 = np.arctan2(prev_pt[1] - node[1], prev_pt[0] - node[0])
+            theta = a0 + np.linspace(0.0, np.pi, 12)[1:-1]
+            arc = node + r * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+            pts.append(arc)
+            leg_id.append(np.full(len(arc), k))
+        pts.append(lane if k == 0 else lane[1:])
+        leg_id.append(np.full(len(pts[-1]), k))
+        prev_pt = lane[-1]
+        if k + 1 < len(legs) and rng.random() < stop_prob:
+            stops.append(k)
+    return np.concatenate(pts), np.concatenate(leg_id), stops
+
+
 class Trajectory:
     """A smooth timed path: pose of the sensor at any time, exactly."""
 
     def __init__(
         self, world: World, legs: list[Leg], rng: np.random.Generator, style: DriveStyle, mount_height: float
     ) -> None:
-        roads = world.roads
-        pts, leg_id, stops = [], [], []
-        prev_pt = None
-        for k, leg in enumerate(legs):
-            cl = roads.polylines[leg.edge]
-            cl = cl if leg.forward else cl[::-1]
-            tang = np.gradient(cl, axis=0)
-            tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
-            right = np.stack([tang[:, 1], -tang[:, 0]], axis=1)
-            offset = rng.uniform(0.0, roads.max_lane_offset[leg.edge])
-            lane = cl + offset * right
-            if leg.uturn_before and prev_pt is not None:
-                # A left U-turn around the node, radius at least 3 m.
-                node = cl[0]
-                r = max(float(np.linalg.norm(prev_pt - node)), 3.0)
-                a0 = np.arctan2(prev_pt[1] - node[1], prev_pt[0] - node[0])
-                theta = a0 + np.linspace(0.0, np.pi, 12)[1:-1]
-                arc = node + r * np.stack([np.cos(theta), np.sin(theta)], axis=1)
-                pts.append(arc)
-                leg_id.append(np.full(len(arc), k))
-            pts.append(lane if k == 0 else lane[1:])
-            leg_id.append(np.full(len(pts[-1]), k))
-            prev_pt = lane[-1]
-            if k + 1 < len(legs) and rng.random() < style.stop_prob:
-                stops.append(k)
-        raw = np.concatenate(pts)
-        lid = np.concatenate(leg_id)
+        raw, lid, stops = _lane_points(world.roads, legs, rng, style.stop_prob)
         # Resample at 0.25 m, then smooth into drivable curves.
         seg = np.linalg.norm(np.diff(raw, axis=0), axis=1)
         cum = np.concatenate([[0.0], np.cumsum(seg)])

@@ -138,6 +138,130 @@ def world_size_for(length: float) -> float:
     return float(np.clip(18.0 * np.sqrt(max(length, 1.0)), 300.0, 1200.0))
 
 
+def _sensor_model(sensor: str | SensorModel, ego_occlusion: bool, frame_rate: float | None) -> SensorModel:
+    """The sensor as simulated: without the vehicle body if asked, at its own rate or frame_rate (1..40 Hz)."""
+    model = get_sensor(sensor)
+    if not ego_occlusion:
+        model = model.without_ego()
+    if frame_rate is not None:
+        if not np.isfinite(frame_rate) or not 1.0 <= frame_rate <= 40.0:
+            raise ValueError(f"frame_rate must be within 1..40 Hz, got {frame_rate}")
+        model = dataclasses.replace(model, rate_hz=float(frame_rate))
+    return model
+
+
+def _sweep_times(
+    traj: Trajectory, length: float, period: float, scan_spacing: float | None
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Sweep start times every period seconds until the planned length is driven, thinned to scan_spacing metres;
+    with the distance driven at each, and the time the drive ends."""
+    end_t = float(np.interp(min(length, traj.length), traj.s_knots, traj.t_knots))
+    stamps = np.arange(0.0, max(end_t - period, 0.0) + 1e-9, period)
+    dist = traj.distance_at(stamps)
+    if scan_spacing:
+        kept, last = [], -np.inf
+        for k, d in enumerate(dist):
+            if d - last >= scan_spacing:
+                kept.append(k)
+                last = d
+        stamps, dist = stamps[kept], dist[kept]
+    return stamps, dist, end_t
+
+
+def _changes(world: World, seed: int, traj: Trajectory, end_t: float) -> tuple[Dynamics, float]:
+    """What changes between visits and moves (with the visits of each object along this drive), and the wetness
+    of the road on this drive."""
+    from .world import PRESETS
+
+    dyn_rng = np.random.default_rng([seed, 3])
+    wetness = float(dyn_rng.uniform(0.0, 1.0) ** 2)
+    traffic = Traffic.generate(world, seed, PRESETS[world.preset].traffic)
+    dynamics = Dynamics(world, seed, None, traffic)
+    path_t = np.arange(0.0, end_t + 1.0, 0.5)
+    dynamics.visits = VisitTable(dynamics.object_xy(), path_t, traj.pose_at(path_t)[:, :2, 3])
+    return dynamics, wetness
+
+
+@dataclass
+class _FrameRenderer:
+    """Renders sweep k of a planned drive (the same bytes whatever was rendered before)."""
+
+    world: World
+    model: SensorModel
+    traj: Trajectory
+    seed: int
+    stamps: np.ndarray
+    poses: np.ndarray
+    dist: np.ndarray
+    start_stamp: float
+    motion_distortion: bool
+    dynamics: Dynamics | None
+    wetness: float
+
+    def __call__(self, k: int) -> SimFrame:
+        t, T = float(self.stamps[k]), self.poses[k]
+        frame_rng = np.random.default_rng([self.seed, 1, k])
+        pose_at = (lambda tt, t0=t: self.traj.pose_at(t0 + tt)) if self.motion_distortion else None
+        layer = self.dynamics.layer(t, T, self.model.period) if self.dynamics is not None else None
+        pts, times, rings = render_scan(
+            self.world,
+            self.model,
+            T,
+            rng=frame_rng,
+            pose_at=pose_at,
+            return_times=True,
+            layer=layer,
+            wetness=self.wetness,
+            return_rings=True,
+        )
+        return SimFrame(float(self.start_stamp + t), pts, T, times, k, float(self.dist[k]), rings)
+
+
+def _with_progress(render_fn: Callable[[int], SimFrame], n: int, progress: Callable[[int, int], None]):
+    """render_fn that also reports progress(k + 1, n) after each frame."""
+
+    def counted(k: int) -> SimFrame:
+        frame = render_fn(k)
+        progress(k + 1, n)
+        return frame
+
+    return counted
+
+
+def _metadata(
+    world: World,
+    model: SensorModel,
+    seed: int,
+    length: float,
+    dist: np.ndarray,
+    scan_spacing: float | None,
+    flags: dict[str, bool],
+    wetness: float,
+    traj: Trajectory,
+    plan: Any,
+) -> dict[str, Any]:
+    """How a drive was made (JSON-friendly; written beside its output)."""
+    return {
+        "preset": world.preset,
+        "sensor": model.name,
+        "seed": seed,
+        "length_requested_m": float(length),
+        "length_driven_m": float(dist[-1]) if len(dist) else 0.0,
+        "frame_rate_hz": model.rate_hz,
+        "scan_spacing_m": scan_spacing,
+        "motion_distortion": bool(flags["motion_distortion"]),
+        "changes_between_visits": bool(flags["changes"]),
+        "ego_occlusion": bool(flags["ego_occlusion"] and model.ego_boxes),
+        "wetness": wetness,
+        "frames": len(dist),
+        "stops": traj.stops,
+        "route": plan,
+        "world": world.metadata(),
+        "pose_frame": "world (z up); T_world_lidar at the start of each sweep",
+        "point_time": "seconds after the frame stamp (sweep start)",
+    }
+
+
 def simulate_drive(
     preset: str = "urban",
     sensor: str | SensorModel = "hdl64",
@@ -174,13 +298,7 @@ def simulate_drive(
         raise ValueError(f"length must be at most {MAX_LENGTH_M:.0f} m, got {length:g}")
     if not np.isfinite(start_stamp) or not 0.0 <= start_stamp < 4.0e9:
         raise ValueError(f"start_stamp must be within 0..4e9 s, got {start_stamp}")
-    model = get_sensor(sensor)
-    if not ego_occlusion:
-        model = model.without_ego()
-    if frame_rate is not None:
-        if not np.isfinite(frame_rate) or not 1.0 <= frame_rate <= 40.0:
-            raise ValueError(f"frame_rate must be within 1..40 Hz, got {frame_rate}")
-        model = dataclasses.replace(model, rate_hz=float(frame_rate))
+    model = _sensor_model(sensor, ego_occlusion, frame_rate)
     if scan_spacing is not None and (not np.isfinite(scan_spacing) or scan_spacing < 0):
         raise ValueError(f"scan_spacing must be >= 0 metres, got {scan_spacing}")
     if world is None:
@@ -189,69 +307,19 @@ def simulate_drive(
     rng = np.random.default_rng([int(seed), 2])
     legs, plan = plan_route(world.roads, min(length, MAX_ROUTE_M), revisit, rng)
     traj = Trajectory(world, legs, rng, style, model.mount_height)
-    # Sweeps every 1/rate seconds until the planned length is driven.
-    end_t = float(np.interp(min(length, traj.length), traj.s_knots, traj.t_knots))
-    stamps = np.arange(0.0, max(end_t - model.period, 0.0) + 1e-9, model.period)
-    dist = traj.distance_at(stamps)
-    if scan_spacing:
-        kept, last = [], -np.inf
-        for k, d in enumerate(dist):
-            if d - last >= scan_spacing:
-                kept.append(k)
-                last = d
-        stamps, dist = stamps[kept], dist[kept]
+    stamps, dist, end_t = _sweep_times(traj, length, model.period, scan_spacing)
     poses = traj.pose_at(stamps)
-    dynamics = None
-    wetness = 0.0
-    if changes and render:
-        from .world import PRESETS
-
-        dyn_rng = np.random.default_rng([int(seed), 3])
-        wetness = float(dyn_rng.uniform(0.0, 1.0) ** 2)
-        traffic = Traffic.generate(world, int(seed), PRESETS[world.preset].traffic)
-        dynamics = Dynamics(world, int(seed), None, traffic)
-        path_t = np.arange(0.0, end_t + 1.0, 0.5)
-        dynamics.visits = VisitTable(dynamics.object_xy(), path_t, traj.pose_at(path_t)[:, :2, 3])
-
-    def render_frame(k: int) -> SimFrame:
-        t, T = float(stamps[k]), poses[k]
-        frame_rng = np.random.default_rng([int(seed), 1, k])
-        pose_at = (lambda tt, t0=t: traj.pose_at(t0 + tt)) if motion_distortion else None
-        layer = dynamics.layer(t, T, model.period) if dynamics is not None else None
-        pts, times, rings = render_scan(
-            world,
-            model,
-            T,
-            rng=frame_rng,
-            pose_at=pose_at,
-            return_times=True,
-            layer=layer,
-            wetness=wetness,
-            return_rings=True,
-        )
-        return SimFrame(float(start_stamp + t), pts, T, times, k, float(dist[k]), rings)
-
+    dynamics, wetness = _changes(world, int(seed), traj, end_t) if changes and render else (None, 0.0)
     n = len(stamps)
-    metadata = {
-        "preset": world.preset,
-        "sensor": model.name,
-        "seed": int(seed),
-        "length_requested_m": float(length),
-        "length_driven_m": float(dist[-1]) if len(dist) else 0.0,
-        "frame_rate_hz": model.rate_hz,
-        "scan_spacing_m": scan_spacing,
-        "motion_distortion": bool(motion_distortion),
-        "changes_between_visits": bool(changes),
-        "ego_occlusion": bool(ego_occlusion and model.ego_boxes),
-        "wetness": wetness,
-        "frames": n,
-        "stops": traj.stops,
-        "route": plan,
-        "world": world.metadata(),
-        "pose_frame": "world (z up); T_world_lidar at the start of each sweep",
-        "point_time": "seconds after the frame stamp (sweep start)",
-    }
-    drive = SimDrive(
+    flags = {"motion_distortion": motion_distortion, "changes": changes, "ego_occlusion": ego_occlusion}
+    metadata = _metadata(world, model, int(seed), length, dist, scan_spacing, flags, wetness, traj, plan)
+    render_fn = None
+    if render:
+        args = (world, model, traj, int(seed), stamps, poses, dist, float(start_stamp), motion_distortion)
+        render_fn = _FrameRenderer(*args, dynamics, wetness)
+        if progress is not None:
+            render_fn = _with_progress(render_fn, n, progress)
+    return SimDrive(
         world=world,
         sensor=model,
         trajectory=traj,
@@ -260,15 +328,5 @@ def simulate_drive(
         frame_distances=np.asarray(dist, np.float64),
         metadata=metadata,
         start_stamp=float(start_stamp),
-        render_fn=render_frame if render else None,
+        render_fn=render_fn,
     )
-    if progress is not None:
-        inner = drive.render_fn or drive.scan
-
-        def counted(k: int) -> SimFrame:
-            frame = inner(k)
-            progress(k + 1, n)
-            return frame
-
-        drive.render_fn = counted if render else None
-    return drive
