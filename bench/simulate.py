@@ -2,21 +2,29 @@
 and the peak resident memory of `spherevlad simulate` against the drive length (frames are streamed to the
 writers, so it should stay flat).
 
+The rate is counted in CPU time of the rendering thread (time.thread_time), with numerical libraries held to one
+thread, so it says what one core does whatever else runs on the machine; the process CPU time beside it shows
+that no other thread helped. Wall-clock time is printed too, but on a shared machine it measures the load.
+
 Run: .venv/bin/python bench/simulate.py [--scans 50] [--preset urban] [--sensor hdl64] [--lengths 50,100,200]
 """
 
 from __future__ import annotations
 
-import argparse
 import os
-import subprocess
-import sys
-import tempfile
-import time
 
-import numpy as np
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy is imported: one thread
 
-from spherevlad_ros.sim import simulate_drive
+import argparse  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from spherevlad_ros.sim import simulate_drive  # noqa: E402
 
 
 def _peak_rss_of_simulate(length: float, preset: str, sensor: str) -> tuple[float, float, int]:
@@ -52,9 +60,9 @@ def main() -> None:
     t_bvh = time.perf_counter() - t
     drive.scan(0)  # warm-up
     n = min(args.scans, len(drive) - 1)
-    t, c = time.perf_counter(), time.process_time()
+    t, c, th = time.perf_counter(), time.process_time(), time.thread_time()
     n_points = [len(drive.scan(k).points) for k in range(1, n + 1)]
-    t_render, c_render = time.perf_counter() - t, time.process_time() - c
+    t_render, c_render, th_render = time.perf_counter() - t, time.process_time() - c, time.thread_time() - th
     print(
         f"machine: {os.cpu_count()} cpus, load average {os.getloadavg()[0]:.1f}; "
         f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}"
@@ -64,10 +72,12 @@ def main() -> None:
         f"{len(drive.world.slots)} changing objects; town, route and visits in {t_plan:.2f} s, "
         f"Embree scene built in {t_bvh:.2f} s"
     )
+    rate = n / th_render
     print(
-        f"{args.sensor}, full default sweeps (motion distortion, changes, road users, artefacts): "
-        f"{n / t_render:.1f} scans/s wall, {n / c_render:.1f} scans/s per CPU second "
-        f"({n} scans, {np.mean(n_points):.0f} points/scan, {c_render / n * 1e3:.0f} ms CPU per scan)"
+        f"{args.sensor}, full default sweeps (motion distortion, changes, road users, artefacts), one thread: "
+        f"{rate:.1f} scans/s of thread CPU time ({th_render / n * 1e3:.0f} ms per scan; process CPU "
+        f"{c_render / n * 1e3:.0f} ms; wall {t_render / n * 1e3:.0f} ms), {n} scans, {np.mean(n_points):.0f} "
+        f"points/scan: {'meets' if rate >= 10.0 else 'BELOW'} the 10 scans/s target"
     )
     lengths = [float(x) for x in args.lengths.split(",") if x.strip()]
     if lengths:

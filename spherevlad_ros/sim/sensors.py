@@ -168,9 +168,9 @@ SENSORS: dict[str, SensorModel] = {
         spurious_rate=2e-4,
         intensity_noise=0.2,
         range_cutoff=85.0,
-        # KITTI's car as the real scans show it: returns below -17 deg missing behind, below -22 deg ahead, the
-        # lowest beams missing to the front right (measured on ../shared/data/kitti_mini).
-        ego_boxes=((-1.64, 1.24, -0.6, 0.6, -0.5), (-0.5, 0.9, -1.05, -0.6, -0.5)),
+        # KITTI's car as the real scans show it (measured on ../shared/data/kitti_mini): returns below -20 deg
+        # missing behind, below -22 deg ahead, the lowest beams missing to the front right.
+        ego_boxes=((-1.37, 1.24, -0.6, 0.6, -0.5), (-0.5, 0.9, -1.05, -0.6, -0.5)),
     ),
     "os1_64": SensorModel(
         name="os1_64",

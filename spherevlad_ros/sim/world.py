@@ -141,7 +141,7 @@ PRESETS: dict[str, TownPreset] = {
         street_tree_spacing=12.0,
         street_tree_prob=0.65,
         pole_spacing=25.0,
-        parked_car_prob=0.75,
+        parked_car_prob=0.6,
         curb_parking=True,
         hedge_prob=0.15,
         fence_prob=0.05,
@@ -152,7 +152,7 @@ PRESETS: dict[str, TownPreset] = {
         clutter_spacing=7.0,
         hills=0.6,
         traffic=1.2,
-        shrubs=0.15,
+        shrubs=0.25,
         infill=6.0,
     ),
     "suburban": TownPreset(
@@ -176,7 +176,7 @@ PRESETS: dict[str, TownPreset] = {
         street_tree_spacing=15.0,
         street_tree_prob=0.7,
         pole_spacing=35.0,
-        parked_car_prob=0.5,
+        parked_car_prob=0.42,
         curb_parking=True,
         hedge_prob=0.5,
         fence_prob=0.35,
@@ -189,7 +189,7 @@ PRESETS: dict[str, TownPreset] = {
         hills=1.0,
         garage_prob=0.35,
         traffic=0.8,
-        shrubs=0.4,
+        shrubs=0.6,
         infill=5.0,
     ),
     "campus": TownPreset(
@@ -213,7 +213,7 @@ PRESETS: dict[str, TownPreset] = {
         street_tree_spacing=10.0,
         street_tree_prob=0.75,
         pole_spacing=30.0,
-        parked_car_prob=0.4,
+        parked_car_prob=0.34,
         curb_parking=True,
         hedge_prob=0.25,
         fence_prob=0.1,
@@ -225,7 +225,7 @@ PRESETS: dict[str, TownPreset] = {
         garden_bushes=1.5,
         hills=0.6,
         traffic=1.0,
-        shrubs=0.4,
+        shrubs=0.6,
         infill=2.0,
     ),
     "highway": TownPreset(
@@ -496,7 +496,9 @@ def _make_roads(p: TownPreset, rng: np.random.Generator, size: float) -> RoadGra
         polylines.append((1 - t) ** 2 * pa + 2 * (1 - t) * t * ctrl + t**2 * pb)
         widths.append(_u(rng, p.road_width))
     widths_arr = np.asarray(widths)
-    clearance = 3.3 if p.curb_parking else 1.4
+    # How far a lane stays from the road edge: with kerb parking, the sensor keeps 2.65 m from the parked cars'
+    # sides (its own car is 1.8 m wide); returns from nearer than the HDL-64's 2.5 m minimum range are lost.
+    clearance = 4.8 if p.curb_parking else 1.4
     return RoadGraph(
         nodes=nodes,
         edges=np.asarray(edges, dtype=np.int64),
