@@ -1,9 +1,10 @@
 """Pipeline benchmark: real-time replay of a simulated 10 Hz HDL-64 drive, and database search at scale.
 
 Prints: scans dropped (a keep-last-1 subscription, like the node's sensor-data QoS: a scan arriving while the
-callback is busy replaces the waiting one), per-scan callback time median/p99, submap-completion-to-candidate
-latency, encode time, database search time at 10k and 1M entries (exact numpy, faiss flat, faiss IVF) and
-resident memory.
+callback is busy replaces the waiting one), per-scan callback time median/p99 (wall clock and the callback
+thread's CPU time), submap-completion-to-candidate latency, encode time, the process's CPU time per scan,
+database search time at 10k and 1M entries (exact numpy, faiss flat, faiss IVF) and resident memory. CPU times
+compare runs on a machine that other work shares; wall-clock figures there include waiting for a core.
 
     .venv/bin/python bench/pipeline.py [--seconds 30] [--sensor hdl64] [--db-sizes 10000,1000000] [--backend ...]
 
@@ -51,6 +52,7 @@ def realtime_replay(frames: list, config: PipelineConfig, rate: float = 1.0) -> 
     done = threading.Event()
     dropped = 0
     callback_ms: list[float] = []
+    callback_cpu_ms: list[float] = []
     apply_switch_interval(config.worker)  # what the node's ScanRunner does
     pipeline = PlaceRecognitionPipeline(config)
 
@@ -62,11 +64,13 @@ def realtime_replay(frames: list, config: PipelineConfig, rate: float = 1.0) -> 
                 if not slot:
                     return
                 frame = slot.pop()
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             pipeline.process_scan(Scan(frame.stamp, frame.points[:, :3], frame.times))
             callback_ms.append((time.perf_counter() - t) * 1000.0)
+            callback_cpu_ms.append((time.thread_time() - c) * 1000.0)
 
     worker = threading.Thread(target=callback_loop, name="callback")
+    cpu_start = time.process_time()
     worker.start()
     start = time.perf_counter()
     t0 = frames[0].stamp
@@ -89,6 +93,7 @@ def realtime_replay(frames: list, config: PipelineConfig, rate: float = 1.0) -> 
     worker.join()
     pipeline.flush()
     pipeline.wait_idle(60)
+    cpu_s = time.process_time() - cpu_start
     stats = pipeline.stats()
     latencies = [c.latency_ms for c in pipeline.candidates()]
     pipeline.close()
@@ -97,6 +102,8 @@ def realtime_replay(frames: list, config: PipelineConfig, rate: float = 1.0) -> 
         "dropped": dropped,
         "processed": len(callback_ms),
         "callback_ms": callback_ms,
+        "callback_cpu_ms": callback_cpu_ms,
+        "cpu_s": cpu_s,
         "latency_ms": latencies,
         "stats": stats,
         "rss_series": rss_series,
@@ -109,16 +116,25 @@ def offline_replay(frames: list, config: PipelineConfig) -> dict:
     config = config.copy()
     config.worker.block_when_full = True
     callback_ms = []
+    callback_cpu_ms = []
     apply_switch_interval(config.worker)
     with PlaceRecognitionPipeline(config) as pipeline:
+        cpu_start = time.process_time()
         for frame in frames:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             pipeline.process_scan(Scan(frame.stamp, frame.points[:, :3], frame.times))
             callback_ms.append((time.perf_counter() - t) * 1000.0)
+            callback_cpu_ms.append((time.thread_time() - c) * 1000.0)
         pipeline.flush()
         pipeline.wait_idle(None)
+        cpu_s = time.process_time() - cpu_start
         stats = pipeline.stats()
-    return {"callback_ms": np.array(callback_ms), "stats": stats}
+    return {
+        "callback_ms": np.array(callback_ms),
+        "callback_cpu_ms": np.array(callback_cpu_ms),
+        "cpu_s": cpu_s,
+        "stats": stats,
+    }
 
 
 def search_bench(sizes: list[int], dim: int = 512, queries: int = 20) -> list[tuple[int, str, float, float]]:
@@ -197,6 +213,9 @@ def main() -> int:
         cb, st = off["callback_ms"], off["stats"]
         print("offline (as fast as possible, blocking queue): per stage")
         print(f"  callback (odometry + submaps) median {np.median(cb):.1f} ms, p99 {np.percentile(cb, 99):.1f} ms")
+        cpu = off["callback_cpu_ms"]
+        print(f"  callback CPU time median {np.median(cpu):.1f} ms, p99 {np.percentile(cpu, 99):.1f} ms")
+        print(f"  process CPU time {off['cpu_s']:.1f} s, {1000.0 * off['cpu_s'] / len(frames):.1f} ms per scan")
         print(
             f"  worker per submap (encode + search + verification): mean {st['worker_ms_mean']} ms, "
             f"max {st['worker_ms_max']} ms; encode mean {st['encode_ms_mean']} ms; {st['submaps']} submaps, "
@@ -211,6 +230,9 @@ def main() -> int:
         print(
             f"  callback time median {np.median(cb):.1f} ms, p99 {np.percentile(cb, 99):.1f} ms, max {cb.max():.1f} ms"
         )
+        cpu = np.array(res["callback_cpu_ms"])
+        print(f"  callback CPU time median {np.median(cpu):.1f} ms, p99 {np.percentile(cpu, 99):.1f} ms")
+        print(f"  process CPU time {res['cpu_s']:.1f} s, {1000.0 * res['cpu_s'] / res['scans']:.1f} ms per scan")
         print(
             f"  submaps {st['submaps']} (queue drops {st['submaps_dropped']}), encode mean {st['encode_ms_mean']} ms, "
             f"candidates {st['candidates']}"
