@@ -32,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from spherevlad_ros.core.config import PipelineConfig
 from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
 from spherevlad_ros.core.types import Scan
+from spherevlad_ros.core.worker import ThreadedPipeline
 from spherevlad_ros.evaluation.closures import GroundTruth, evaluate_closures, pose_graph_ate
 from spherevlad_ros.sim import world as sim_world
 from spherevlad_ros.sim.simulation import simulate_drive
@@ -89,7 +90,7 @@ def run_drive(drive, overrides: dict, backend: str, dump: bool = False) -> dict:
         distances[int(submap.id)] = float(submap.distance)
         pose_stamps[int(submap.id)] = float(getattr(submap, "pose_stamp", None) or submap.stamp)
 
-    pipeline = PlaceRecognitionPipeline(config, on_submap=remember)
+    pipeline = ThreadedPipeline(PlaceRecognitionPipeline(config, on_submap=remember))
     try:
         for f in drive.frames:
             pipeline.process_scan(Scan(f.stamp, f.points[:, :3], f.times))
@@ -99,8 +100,12 @@ def run_drive(drive, overrides: dict, backend: str, dump: bool = False) -> dict:
         submaps = [(i, pose_stamps.get(i, s), P, distances.get(i, np.nan)) for i, s, P in pipeline.submap_poses()]
         stats = pipeline.stats()
         stamp_of = {i: s for i, s, _ in pipeline.submap_poses()}
-        waits = [stamp_of[b] - stamp_of[a] for a, b in pipeline._consistency.waits]
-        clouds = {int(i): pipeline.db.entry(k).cloud for k, i in enumerate(pipeline.db.ids)} if dump else {}
+        waits = [stamp_of[b] - stamp_of[a] for a, b in pipeline.pipeline._consistency.waits]
+        clouds = (
+            {int(i): pipeline.pipeline.db.entry(k).cloud for k, i in enumerate(pipeline.pipeline.db.ids)}
+            if dump
+            else {}
+        )
     finally:
         pipeline.close()
     truth = GroundTruth(drive.stamps, drive.poses)

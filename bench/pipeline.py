@@ -31,6 +31,7 @@ from spherevlad_ros.core.database import DatabaseEntry, DescriptorDatabase
 from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
 from spherevlad_ros.core.runner import apply_switch_interval
 from spherevlad_ros.core.types import Scan
+from spherevlad_ros.core.worker import ThreadedPipeline
 
 
 def rss_mb() -> float:
@@ -54,7 +55,7 @@ def realtime_replay(frames: list, config: PipelineConfig, rate: float = 1.0) -> 
     callback_ms: list[float] = []
     callback_cpu_ms: list[float] = []
     apply_switch_interval(config.worker)  # what the node's ScanRunner does
-    pipeline = PlaceRecognitionPipeline(config)
+    pipeline = ThreadedPipeline(PlaceRecognitionPipeline(config))
 
     def callback_loop() -> None:
         while True:
@@ -118,7 +119,7 @@ def offline_replay(frames: list, config: PipelineConfig) -> dict:
     callback_ms = []
     callback_cpu_ms = []
     apply_switch_interval(config.worker)
-    with PlaceRecognitionPipeline(config) as pipeline:
+    with ThreadedPipeline(PlaceRecognitionPipeline(config)) as pipeline:
         cpu_start = time.process_time()
         for frame in frames:
             t, c = time.perf_counter(), time.thread_time()

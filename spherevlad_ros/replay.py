@@ -25,6 +25,7 @@ from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
 from spherevlad_ros.core.ratelimit import WarningCounter
 from spherevlad_ros.core.runner import ScanRunner
 from spherevlad_ros.core.types import LoopCandidate
+from spherevlad_ros.core.worker import ThreadedPipeline
 from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.evaluation.closures import GT_RADIUS, GroundTruth, evaluate_closures, pose_graph_ate, write_closures
 from spherevlad_ros.evaluation.lio_sam import lio_sam_summary
@@ -98,7 +99,9 @@ def replay(
     info.require_clouds()
     truth = GroundTruth.from_spec(poses, info.bag) if poses else None
     record = _Recorder()
-    pipeline = PlaceRecognitionPipeline(config, descriptor=descriptor, on_submap=record.submap, logger=log)
+    pipeline = ThreadedPipeline(
+        PlaceRecognitionPipeline(config, descriptor=descriptor, on_submap=record.submap, logger=log)
+    )
     if not pipeline.trained:
         log.warning(UNTRAINED_NOTE)
     warnings = WarningCounter(log.warning, period=5.0)
@@ -202,7 +205,7 @@ def _write_trajectories(out: Path, result: ReplayResult) -> list[Path]:
 def _write_outputs(
     out: Path,
     result: ReplayResult,
-    pipeline: PlaceRecognitionPipeline,
+    pipeline: ThreadedPipeline,
     info: BagInfo,
     config: PipelineConfig,
     plot: bool,

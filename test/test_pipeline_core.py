@@ -15,6 +15,8 @@ from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
 from spherevlad_ros.core.runner import ScanRunner
 from spherevlad_ros.core.types import Scan
 from spherevlad_ros.core.verification import bev_translation, panorama_yaws, prepare_cloud, verify
+from spherevlad_ros.core.worker import ThreadedPipeline
+from spherevlad_ros.descriptors.base import default_panorama
 from spherevlad_ros.evaluation.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
 
 
@@ -24,6 +26,8 @@ class TinyDescriptor:
     name = "tiny"
     dim = 8
     identity = "tiny-v1"
+    metric = "l2"
+    device = "cpu"
 
     def __init__(self, delay: float = 0.0) -> None:
         self.delay = delay
@@ -43,6 +47,12 @@ class TinyDescriptor:
 
     def distance(self, query, database):
         return np.linalg.norm(np.asarray(database) - query, axis=1)
+
+    def distance_and_yaw(self, query, database):
+        return self.distance(query, database), None
+
+    def panorama(self, points):
+        return default_panorama(points)
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +118,6 @@ def test_process_scan_never_raises_and_counts_warnings(frames):
     assert stats["frames_dropped"] == len(bad)
     assert stats["warnings.bad_stamp"] == 3 and stats["warnings.too_few_points"] >= 3
     assert stats["warnings_total"] == len(bad) + 2
-    pipeline.close()
 
 
 def fast_config(**extra) -> PipelineConfig:
@@ -120,7 +129,7 @@ def fast_config(**extra) -> PipelineConfig:
 
 def test_full_queue_drops_the_oldest_and_counts_it(frames):
     slow = TinyDescriptor(delay=0.3)
-    pipeline = PlaceRecognitionPipeline(fast_config(**{"worker.queue_size": 1}), descriptor=slow)
+    pipeline = ThreadedPipeline(PlaceRecognitionPipeline(fast_config(**{"worker.queue_size": 1}), descriptor=slow))
     for f in frames[:12]:
         pipeline.process_scan(Scan(f.stamp, f.points))
         assert pipeline.stats()["queue_depth"] <= 1
@@ -135,7 +144,7 @@ def test_full_queue_drops_the_oldest_and_counts_it(frames):
 def test_blocking_queue_drops_nothing(frames):
     slow = TinyDescriptor(delay=0.1)
     config = fast_config(**{"worker.queue_size": 1, "worker.block_when_full": True})
-    with PlaceRecognitionPipeline(config, descriptor=slow) as pipeline:
+    with ThreadedPipeline(PlaceRecognitionPipeline(config, descriptor=slow)) as pipeline:
         for f in frames[:8]:
             pipeline.process_scan(Scan(f.stamp, f.points))
         assert pipeline.wait_idle(30)
@@ -147,7 +156,8 @@ def test_callback_errors_do_not_stop_the_pipeline(frames):
     def boom(_):
         raise RuntimeError("callback bug")
 
-    with PlaceRecognitionPipeline(fast_config(), descriptor=TinyDescriptor(), on_submap=boom) as pipeline:
+    pipeline = ThreadedPipeline(PlaceRecognitionPipeline(fast_config(), descriptor=TinyDescriptor(), on_submap=boom))
+    with pipeline:
         for f in frames[:4]:
             assert pipeline.process_scan(Scan(f.stamp, f.points)).accepted
         assert pipeline.wait_idle(30) and pipeline.stats()["database_size"] == 4
@@ -225,7 +235,7 @@ def test_runner_applies_the_guard_rules_of_the_node(frames):
     for policy, used in (("drop", 4), ("accept", 4)):
         warned: list[str] = []
         config = fast_config(**{"input.frame_id_change": policy, "input.max_points": 1000})
-        with PlaceRecognitionPipeline(config, descriptor=TinyDescriptor()) as pipeline:
+        with ThreadedPipeline(PlaceRecognitionPipeline(config, descriptor=TinyDescriptor())) as pipeline:
             warn = lambda kind, _msg, w=warned: w.append(kind)  # noqa: E731
             runner = ScanRunner(pipeline, config.input, warn, block_when_full=True)
             scans = [

@@ -8,6 +8,7 @@ import numpy as np
 
 from spherevlad_ros.core.config import MatchingConfig
 from spherevlad_ros.core.database import DescriptorDatabase
+from spherevlad_ros.descriptors.base import Descriptor
 
 
 @dataclass
@@ -35,7 +36,7 @@ def recent_mask(
 
 def find_matches(
     db: DescriptorDatabase,
-    descriptor: object,
+    descriptor: Descriptor,
     query: np.ndarray,
     stamp: float,
     distance: float,
@@ -44,21 +45,20 @@ def find_matches(
 ) -> list[Match]:
     """Top-k database entries within `max_distance` of `query`, closest first, recent ones excluded.
 
-    A descriptor with `distance_and_yaw` (Scan Context) is searched with its own shift-invariant distance
-    and returns a yaw per match; otherwise L2 through the database's index.
+    A descriptor of the "l2" metric is searched through the database's index; another (Scan Context) with its
+    own `distance_and_yaw`, which may give a yaw per match.
     """
     if len(db) == 0:
         return []
     mask = recent_mask(db, stamp, distance, config, session_start)
-    distance_and_yaw = getattr(descriptor, "distance_and_yaw", None)
-    if callable(distance_and_yaw):
+    if descriptor.metric != "l2":
         rows = np.flatnonzero(~mask)
         if len(rows) == 0:
             return []
-        dist, yaw = distance_and_yaw(query, db.descriptors[rows])
+        dist, yaw = descriptor.distance_and_yaw(query, db.descriptors[rows])
         order = np.argsort(dist, kind="stable")[: config.top_k]
         return [
-            Match(int(db.ids[rows[i]]), int(rows[i]), float(dist[i]), float(yaw[i]))
+            Match(int(db.ids[rows[i]]), int(rows[i]), float(dist[i]), None if yaw is None else float(yaw[i]))
             for i in order
             if dist[i] <= config.max_distance
         ]

@@ -1,9 +1,11 @@
-"""The place-recognition pipeline shared by the rclpy node and the offline replay.
+"""The place-recognition pipeline shared by the rclpy node and the offline replay: the algorithm, synchronous.
 
-Per scan, in the calling thread: guarded KISS-ICP odometry and the submap builder. Every completed submap
-goes into a bounded queue; one worker thread encodes it, searches the database (recent submaps excluded),
-verifies the best hits geometrically and reports an accepted loop closure through `on_candidate` (called
-from the worker thread). Bad input never raises out of `process_scan`: it is a counted warning.
+Two stages. Per scan (`add_scan`): guarded KISS-ICP odometry and the submap builder; it returns the submaps the
+scan completed. Per completed submap (`add_submap`): encode it, search the database (recent submaps excluded),
+verify the best hits geometrically, store it, and report an accepted loop closure through `on_candidate`.
+`process_scan` runs both in the calling thread. The node and the replay run the submap stage on a thread of its
+own behind a bounded queue (`ThreadedPipeline`, core/worker.py), so encoding never holds up odometry. Bad input
+never raises: it is a counted warning.
 
 Stamps, frame ids and cloud sizes are checked before a scan gets here, by the one `InputGuard` that the
 `ScanRunner` (core/runner.py) applies for the node and the replay alike.
@@ -18,7 +20,6 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,23 +30,15 @@ from spherevlad_ros.core.config import PipelineConfig
 from spherevlad_ros.core.consistency import ConsistencyFilter
 from spherevlad_ros.core.database import DatabaseEntry, DescriptorDatabase
 from spherevlad_ros.core.geometry import yaw_matrix
-from spherevlad_ros.core.matching import find_matches
+from spherevlad_ros.core.matching import Match, find_matches
 from spherevlad_ros.core.odometry import GuardedOdometry
 from spherevlad_ros.core.submaps import PendingSubmap, Submap, SubmapBuilder
 from spherevlad_ros.core.types import LoopCandidate, Scan, ScanResult
 from spherevlad_ros.core.verification import VerificationResult, panorama_yaws, prepare_cloud, verify
 from spherevlad_ros.descriptors.base import Descriptor
-from spherevlad_ros.model.projection import project_numpy
 
 
-@dataclass
-class _Job:
-    submap: PendingSubmap
-    generation: int
-    enqueued: float
-
-
-def _warm_up(descriptor: Any) -> None:
+def _warm_up(descriptor: Descriptor) -> None:
     """Encode a small synthetic cloud twice: TorchScript optimises on its first calls (about a second each), which
     would otherwise stall the first live submaps, back up the scans and start a run with dropped clouds."""
     rng = np.random.default_rng(0)
@@ -54,8 +47,17 @@ def _warm_up(descriptor: Any) -> None:
         descriptor.compute(cloud)
 
 
+def _recent(values: list[float], value: float, keep: int = 1000) -> None:
+    """Append `value`, keeping the last `keep` values."""
+    values.append(value)
+    del values[:-keep]
+
+
 class PlaceRecognitionPipeline:
-    """See the module docstring. Thread-safe: scans from one thread, services (save/load/reset) from any."""
+    """See the module docstring. The scan stage runs in one thread at a time, the submap stage in one thread at a
+    time (the same or another). The database, the candidates and the counters are behind a lock, so `stats`,
+    `candidates`, `submap_poses` and `save_database` may be called from any thread; `reset` and `load_database`
+    must not overlap either stage (`ThreadedPipeline` and `ScanRunner` serialise them)."""
 
     def __init__(
         self,
@@ -76,21 +78,13 @@ class PlaceRecognitionPipeline:
         self.on_candidate = on_candidate
         self.on_submap = on_submap
         self._lock = threading.RLock()  # database, candidates, counters
-        self._scan_lock = threading.Lock()  # odometry + builder: one scan at a time, never during reset/load
-        self._cv = threading.Condition(threading.Lock())  # the queue
-        self._queue: collections.deque[_Job] = collections.deque()
-        self._busy = False
-        self._closed = False
-        self._generation = 0
         self._warnings: collections.Counter[str] = collections.Counter()
         self._encode_ms: list[float] = []
-        self._worker_ms: list[float] = []  # dequeue -> done per submap: the latency when nothing waits
+        self._submap_ms: list[float] = []  # the whole submap stage: the latency when nothing waits
         self._latency_ms: list[float] = []
         self.odometry = GuardedOdometry(self.config.odometry)
-        self.builder = SubmapBuilder(self.config.submap, deferred=True)  # merged on the worker thread
+        self.builder = SubmapBuilder(self.config.submap, deferred=True)  # merged in the submap stage
         self._new_session()
-        self._worker = threading.Thread(target=self._run, name="spherevlad-worker", daemon=True)
-        self._worker.start()
 
     # ------------------------------------------------------------------ state
     def _new_session(self, database: DescriptorDatabase | None = None) -> None:
@@ -103,14 +97,13 @@ class PlaceRecognitionPipeline:
         self._submaps: list[tuple[int, float, np.ndarray]] = []
         self._frames_in = 0
         self._frames_dropped = 0
-        self._submaps_dropped = 0
         self._encode_ms.clear()
-        self._worker_ms.clear()
+        self._submap_ms.clear()
         self._latency_ms.clear()
 
     def _empty_database(self) -> DescriptorDatabase:
         meta = {
-            "backend": getattr(self.descriptor, "name", type(self.descriptor).__name__),
+            "backend": self.descriptor.name,
             "submap": dataclasses.asdict(self.config.submap),
             "verification_voxel_size": self.config.verification.voxel_size,
             "trained": self.trained,
@@ -121,17 +114,43 @@ class PlaceRecognitionPipeline:
     def localisation_only(self) -> bool:
         return bool(self.config.matching.localisation_only)
 
-    # ------------------------------------------------------------------ scans (calling thread)
+    def count_warning(self, kind: str, n: int = 1) -> None:
+        """Count `n` warnings of `kind` (stats' `warnings.<kind>`)."""
+        with self._lock:
+            self._warnings[kind] += n
+
+    # ------------------------------------------------------------------ both stages
     def process_scan(self, scan: Scan) -> ScanResult:
-        """Odometry + submaps for one scan; never raises on bad data (returns accepted=False and a warning)."""
+        """Both stages for one scan, in the calling thread; never raises on bad data."""
+        result, completed = self.add_scan(scan)
+        for submap in completed:
+            self.add_submap(submap, time.perf_counter())
+        return result
+
+    def flush(self) -> list[int]:
+        """Complete the pending submaps (end of a bag) and run the submap stage on them; returns their ids."""
+        completed = self.complete_submaps()
+        for submap in completed:
+            self.add_submap(submap, time.perf_counter())
+        return [s.id for s in completed]
+
+    # ------------------------------------------------------------------ scan stage
+    def add_scan(self, scan: Scan) -> tuple[ScanResult, list[PendingSubmap]]:
+        """Odometry + submaps for one scan: its result and the submaps it completed (for `add_submap`).
+
+        Never raises on bad data (returns accepted=False and a warning).
+        """
         with self._lock:
             self._frames_in += 1
         try:
-            with self._scan_lock:
-                return self._process(scan)
+            return self._process(scan)
         except Exception as exc:  # last line of defence: a bug on odd data must not take the node down
             self.log.exception("scan at %s failed", getattr(scan, "stamp", "?"))
-            return self._reject(f"internal_error_{type(exc).__name__}")
+            return self._reject(f"internal_error_{type(exc).__name__}"), []
+
+    def complete_submaps(self) -> list[PendingSubmap]:
+        """Complete the submaps still being built (end of a bag), as `add_scan` returns them."""
+        return [self._completed(s) for s in self.builder.flush()]
 
     def _reject(self, kind: str) -> ScanResult:
         with self._lock:
@@ -139,161 +158,130 @@ class PlaceRecognitionPipeline:
             self._warnings[kind] += 1
         return ScanResult(None, False, kind, [])
 
-    def _process(self, scan: Scan) -> ScanResult:
+    def _process(self, scan: Scan) -> tuple[ScanResult, list[PendingSubmap]]:
         # The guard's rules (repeats, order, frames) are applied before; a stamp must still be a number.
         try:
             stamp = float(scan.stamp)
         except (TypeError, ValueError):
-            return self._reject("bad_stamp")
+            return self._reject("bad_stamp"), []
         if not np.isfinite(stamp):
-            return self._reject("bad_stamp")
+            return self._reject("bad_stamp"), []
         result = self.odometry.register_full(scan.points, scan.times)
         warning = result.warning
         if result.pose is None:
-            return self._reject(warning or "odometry_skipped")
+            return self._reject(warning or "odometry_skipped"), []
         if warning:
-            with self._lock:
-                self._warnings[warning] += 1
+            self.count_warning(warning)
         pose_stamp = stamp + result.time_offset
-        completed = self.builder.add(result.points, result.pose, stamp, pose_stamp=pose_stamp)
-        ids = [self._enqueue(s) for s in completed]
-        return ScanResult(result.pose, True, warning, ids, pose_stamp)
+        completed = [
+            self._completed(s) for s in self.builder.add(result.points, result.pose, stamp, pose_stamp=pose_stamp)
+        ]
+        return ScanResult(result.pose, True, warning, [s.id for s in completed], pose_stamp), completed
 
-    def flush(self) -> list[int]:
-        """Complete the pending submaps (end of a bag); returns their ids."""
-        with self._scan_lock:
-            return [self._enqueue(s) for s in self.builder.flush()]
-
-    def _enqueue(self, submap: PendingSubmap) -> int:
+    def _completed(self, submap: PendingSubmap) -> PendingSubmap:
+        """A completed submap with its session id, recorded and handed to `on_submap`."""
         submap = dataclasses.replace(submap, id=self._id_offset + submap.id)
         with self._lock:
             self._submaps.append((submap.id, submap.stamp, submap.pose.copy()))
-        if self.on_submap is not None:
-            try:
-                self.on_submap(submap)
-            except Exception:
-                self.log.exception("on_submap callback failed")
-        with self._cv:
-            if self.config.worker.block_when_full:
-                while len(self._queue) >= self.config.worker.queue_size and not self._closed:
-                    self._cv.wait(0.5)
-            if len(self._queue) >= self.config.worker.queue_size:
-                self._queue.popleft()
-                with self._lock:
-                    self._submaps_dropped += 1
-                    self._warnings["submap_queue_full"] += 1
-                self.log.warning("encoding queue full: dropped the oldest waiting submap")
-            self._queue.append(_Job(submap, self._generation, time.perf_counter()))
-            self._cv.notify_all()
-        return submap.id
+        self._notify(self.on_submap, submap, "on_submap")
+        return submap
 
-    # ------------------------------------------------------------------ worker thread
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                while not self._queue and not self._closed:
-                    self._cv.wait()
-                if self._closed:
-                    return
-                job = self._queue.popleft()
-                self._busy = True
-                self._cv.notify_all()  # a producer may be waiting for room
-            started = time.perf_counter()
-            try:
-                self._handle(job)
-                with self._lock:
-                    self._worker_ms.append((time.perf_counter() - started) * 1000.0)
-                    del self._worker_ms[:-1000]
-            except Exception:
-                self.log.exception("submap %d failed in the worker", job.submap.id)
-                with self._lock:
-                    self._warnings["worker_error"] += 1
-            finally:
-                with self._cv:
-                    self._busy = False
-                    self._cv.notify_all()
+    def _notify(self, callback: Callable[[Any], None] | None, item: object, name: str) -> None:
+        """Hand `item` to a consumer's callback (if set): its bug is logged, never raised here."""
+        if callback is None:
+            return
+        try:
+            callback(item)
+        except Exception:  # a consumer's bug (publishing, bookkeeping) must not stop the pipeline
+            self.log.exception(f"{name} callback failed")  # one message per callback (the node rate-limits by it)
 
-    def _handle(self, job: _Job) -> None:
-        submap = job.submap.build()
+    # ------------------------------------------------------------------ submap stage
+    def add_submap(self, submap: PendingSubmap, completed: float | None = None) -> list[LoopCandidate]:
+        """Encode, search, verify and store one completed submap; returns the loop closures it published.
+
+        `completed`: the `time.perf_counter()` at which the submap was handed over (candidates' latency counts
+        from it; default now). Never raises: a failure is logged and counted (`worker_error`).
+        """
+        started = time.perf_counter()
+        try:
+            published = self._match(submap.build(), started if completed is None else completed)
+        except Exception:  # a bug on one submap must not stop the stage (or the worker thread running it)
+            self.log.exception("submap %d failed in the worker", submap.id)
+            self.count_warning("worker_error")
+            return []
+        with self._lock:
+            _recent(self._submap_ms, (time.perf_counter() - started) * 1000.0)
+        for accepted in published:
+            self._notify(self.on_candidate, accepted, "on_candidate")
+        return published
+
+    def _match(self, submap: Submap, completed: float) -> list[LoopCandidate]:
         t0 = time.perf_counter()
         desc = np.asarray(self.descriptor.compute(submap.points), dtype=np.float32).reshape(-1)
         encode_ms = (time.perf_counter() - t0) * 1000.0
         if not np.all(np.isfinite(desc)):
-            with self._lock:
-                self._warnings["descriptor_nonfinite"] += 1
-            return
+            self.count_warning("descriptor_nonfinite")
+            return []
         cloud = prepare_cloud(submap.points, self.config.verification)
         with self._lock:
-            if job.generation != self._generation:
-                return  # reset or load happened meanwhile
-            self._encode_ms.append(encode_ms)
-            del self._encode_ms[:-1000]
+            _recent(self._encode_ms, encode_ms)
             matches = find_matches(
                 self.db, self.descriptor, desc, submap.stamp, submap.distance, self.config.matching, self._session_start
             )
             hits = [(m, self.db.entry(m.row)) for m in matches]
         candidate = None
         for match, entry in hits[: self.config.verification.max_candidates]:
-            candidate = self._verify(submap, cloud, match, entry, job)
+            candidate = self._verify(submap, cloud, match, entry, completed)
             if candidate is not None and not self._consistency.plausible(candidate):
-                with self._lock:  # a look-alike too far from where odometry is: try the next hit
-                    self._warnings["odometry_implausible"] += 1
+                self.count_warning("odometry_implausible")  # a look-alike too far from where odometry is: next hit
                 candidate = None
             if candidate is not None:
                 break
         with self._lock:
-            if job.generation != self._generation:
-                return
             if not self.localisation_only:
-                entry = DatabaseEntry(
-                    stamp=submap.stamp,
-                    pose=submap.pose,
-                    frame="",
-                    session=self.session,
-                    distance=submap.distance,
-                    stamp_start=float(submap.scan_stamps.min()) if len(submap.scan_stamps) else submap.stamp,
-                    stamp_end=float(submap.scan_stamps.max()) if len(submap.scan_stamps) else submap.stamp,
-                    id=submap.id,
-                    cloud=cloud,
-                )
-                self.db.add(desc, entry)
+                self.db.add(desc, self._entry(submap, cloud))
             rejected = self._consistency.rejected
             published = self._consistency.submit(candidate, submap.id)
             if self._consistency.rejected > rejected:
                 self._warnings["consistency_rejected"] += self._consistency.rejected - rejected
             for accepted in published:
                 self._candidates.append(accepted)
-                self._latency_ms.append(accepted.latency_ms)
-            del self._latency_ms[:-1000]
-        for accepted in published:
-            if self.on_candidate is not None:
-                try:
-                    self.on_candidate(accepted)
-                except Exception:
-                    self.log.exception("on_candidate callback failed")
+                _recent(self._latency_ms, accepted.latency_ms)
+        return published
+
+    def _entry(self, submap: Submap, cloud: np.ndarray) -> DatabaseEntry:
+        stamps = submap.scan_stamps
+        return DatabaseEntry(
+            stamp=submap.stamp,
+            pose=submap.pose,
+            frame="",
+            session=self.session,
+            distance=submap.distance,
+            stamp_start=float(stamps.min()) if len(stamps) else submap.stamp,
+            stamp_end=float(stamps.max()) if len(stamps) else submap.stamp,
+            id=submap.id,
+            cloud=cloud,
+        )
 
     def _yaw_hypotheses(self, query: np.ndarray, match: np.ndarray, hint: float | None) -> list[float]:
         if hint is not None:
             return [hint]
-        # A SphereVLAD descriptor projects with its model's own settings; other back ends use the defaults.
-        project = getattr(getattr(self.descriptor, "model", None), "project", None) or project_numpy
-        return panorama_yaws(project(query), project(match), self.config.verification.yaw_candidates)
+        panorama = self.descriptor.panorama
+        return panorama_yaws(panorama(query), panorama(match), self.config.verification.yaw_candidates)
 
     def _verify(
-        self, submap: Submap, cloud: np.ndarray, match: Any, entry: DatabaseEntry, job: _Job
+        self, submap: Submap, cloud: np.ndarray, match: Match, entry: DatabaseEntry, completed: float
     ) -> LoopCandidate | None:
         cfg = self.config.verification
         if cfg.enabled:
             if entry.cloud is None or len(entry.cloud) == 0:
-                with self._lock:
-                    self._warnings["match_without_cloud"] += 1
+                self.count_warning("match_without_cloud")
                 return None
             yaws = self._yaw_hypotheses(cloud, entry.cloud, match.yaw)
             result = verify(cloud, entry.cloud, yaws, cfg)
             if not result.accepted:
                 self.log.debug("submap %d vs %d rejected: %s", submap.id, entry.id, result.reason)
-                with self._lock:
-                    self._warnings["verification_rejected"] += 1
+                self.count_warning("verification_rejected")
                 return None
         else:
             yaw = match.yaw if match.yaw is not None else 0.0
@@ -316,21 +304,10 @@ class PlaceRecognitionPipeline:
             match_pose=np.asarray(entry.pose).copy(),
             verified=cfg.enabled,
             match_session=entry.session,
-            latency_ms=(time.perf_counter() - job.enqueued) * 1000.0,
+            latency_ms=(time.perf_counter() - completed) * 1000.0,
         )
 
     # ------------------------------------------------------------------ queries and services
-    def wait_idle(self, timeout: float | None = None) -> bool:
-        """Block until every queued submap is processed; False on timeout."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        with self._cv:
-            while self._queue or self._busy:
-                remaining = None if deadline is None else deadline - time.monotonic()
-                if remaining is not None and remaining <= 0:
-                    return False
-                self._cv.wait(remaining)
-        return True
-
     def candidates(self) -> list[LoopCandidate]:
         """All loop candidates accepted so far (this session)."""
         with self._lock:
@@ -342,25 +319,25 @@ class PlaceRecognitionPipeline:
             return list(self._submaps)
 
     def stats(self) -> dict[str, float | int | str]:
-        """Counters for diagnostics."""
+        """Counters for diagnostics (`submaps_dropped` and `queue_depth` are the worker's: 0 here)."""
         with self._lock:
-            encode = self._encode_ms
+            encode, submap_ms, latency = self._encode_ms, self._submap_ms, self._latency_ms
             out: dict[str, float | int | str] = {
                 "frames_in": self._frames_in,
                 "frames_dropped": self._frames_dropped,
                 "submaps": len(self._submaps),
-                "submaps_dropped": self._submaps_dropped,
-                "queue_depth": len(self._queue),
+                "submaps_dropped": 0,
+                "queue_depth": 0,
                 "encode_ms_last": round(encode[-1], 2) if encode else 0.0,
                 "encode_ms_mean": round(float(np.mean(encode)), 2) if encode else 0.0,
-                "worker_ms_last": round(self._worker_ms[-1], 2) if self._worker_ms else 0.0,
-                "worker_ms_mean": round(float(np.mean(self._worker_ms)), 2) if self._worker_ms else 0.0,
-                "worker_ms_max": round(float(np.max(self._worker_ms)), 2) if self._worker_ms else 0.0,
-                "candidate_latency_ms_mean": round(float(np.mean(self._latency_ms)), 2) if self._latency_ms else 0.0,
+                "worker_ms_last": round(submap_ms[-1], 2) if submap_ms else 0.0,
+                "worker_ms_mean": round(float(np.mean(submap_ms)), 2) if submap_ms else 0.0,
+                "worker_ms_max": round(float(np.max(submap_ms)), 2) if submap_ms else 0.0,
+                "candidate_latency_ms_mean": round(float(np.mean(latency)), 2) if latency else 0.0,
                 "database_size": len(self.db),
                 "candidates": len(self._candidates),
-                "device": str(getattr(getattr(self.descriptor, "model", None), "device", "cpu")),
-                "backend": str(getattr(self.descriptor, "name", "")),
+                "device": str(self.descriptor.device),
+                "backend": str(self.descriptor.name),
                 "model_trained": int(self.trained),
                 "localisation_only": int(self.localisation_only),
                 "session": self.session,
@@ -375,50 +352,31 @@ class PlaceRecognitionPipeline:
         with self._lock:
             return self.db.save(path)
 
+    def read_database(self, path: str | Path) -> DescriptorDatabase:
+        """A database saved earlier, checked against this descriptor (DatabaseError when it does not fit)."""
+        return DescriptorDatabase.load(
+            path,
+            expected_identity=self.descriptor.identity,
+            expected_dim=self.descriptor.dim,
+            index=self.config.matching.index,
+        )
+
     def load_database(self, path: str | Path, localisation_only: bool = False) -> int:
         """Replace the database with one saved earlier (same descriptor identity); returns its size.
 
         New submaps get ids after the loaded ones. With `localisation_only` new submaps are matched
         against it but not added. Raises DatabaseError when the database does not fit this descriptor.
         """
-        db = DescriptorDatabase.load(
-            path,
-            expected_identity=self.descriptor.identity,
-            expected_dim=self.descriptor.dim,
-            index=self.config.matching.index,
-        )
-        self._restart(db, localisation_only)
+        db = self.read_database(path)
+        self.reset(db, localisation_only)
         return len(db)
 
-    def reset(self) -> None:
-        """Forget odometry, submaps, the database and the candidates: a fresh session."""
-        self._restart()
-
-    def _restart(self, database: DescriptorDatabase | None = None, localisation_only: bool | None = None) -> None:
-        """Drop the queued scans, let running work finish, then start a new session (on `database` if given)."""
-        with self._scan_lock:
-            with self._cv:
-                self._queue.clear()
-            self.wait_idle()
-            with self._lock:
-                self._generation += 1
-                if localisation_only is not None:
-                    self.config.matching.localisation_only = bool(localisation_only)
-                self.odometry.reset()
-                self.builder.reset()
-                self._new_session(database)
-                self._warnings.clear()
-
-    def close(self, timeout: float = 5.0) -> None:
-        """Finish the queued work (up to `timeout` s) and stop the worker."""
-        self.wait_idle(timeout)
-        with self._cv:
-            self._closed = True
-            self._cv.notify_all()
-        self._worker.join(timeout)
-
-    def __enter__(self) -> PlaceRecognitionPipeline:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def reset(self, database: DescriptorDatabase | None = None, localisation_only: bool | None = None) -> None:
+        """Forget odometry, submaps, the database and the candidates: a fresh session (on `database` if given)."""
+        with self._lock:
+            if localisation_only is not None:
+                self.config.matching.localisation_only = bool(localisation_only)
+            self.odometry.reset()
+            self.builder.reset()
+            self._new_session(database)
+            self._warnings.clear()

@@ -2,9 +2,10 @@
 
 The caller's thread (the subscription callback, or the replay's bag loop) hands over each cloud: the one
 `InputGuard` checks its header, the cloud is converted and limited in size, and it joins a bounded intake
-queue. One processing thread takes scans from the queue and runs `PlaceRecognitionPipeline.process_scan`
-(odometry and submaps); the pipeline's own worker encodes and matches. Live, a full queue drops its oldest
-scan (counted); offline (`block_when_full`) the caller waits for room, so no scan is lost.
+queue. One processing thread takes scans from the queue and runs the pipeline's scan stage (`process_scan`:
+odometry and submaps); the pipeline's worker thread (`ThreadedPipeline`, core/worker.py) encodes and matches.
+Live, a full queue drops its oldest scan (counted); offline (`block_when_full`) the caller waits for room, so no
+scan is lost.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from spherevlad_ros.core.config import InputConfig, WorkerConfig
 from spherevlad_ros.core.guard import InputGuard, IntakeNote, Rejected
 from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
 from spherevlad_ros.core.types import Scan, ScanResult
+from spherevlad_ros.core.worker import ThreadedPipeline
 
 Warn = Callable[[str, str], Any]
 
@@ -101,7 +103,7 @@ class ScanRunner:
 
     def __init__(
         self,
-        pipeline: PlaceRecognitionPipeline,
+        pipeline: PlaceRecognitionPipeline | ThreadedPipeline,
         config: InputConfig,
         warn: Warn,
         on_result: Callable[[Scan, ScanResult], None] | None = None,

@@ -8,6 +8,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from spherevlad_ros.errors import PointCloudError
+from spherevlad_ros.model.projection import project_numpy
 
 
 @runtime_checkable
@@ -20,6 +21,12 @@ class Descriptor(Protocol):
     """Length of the flattened descriptor vector."""
     identity: str
     """What makes two descriptors comparable (model sha256, or the Scan Context settings); databases store it."""
+    metric: str
+    """"l2" when `distance` is the Euclidean distance, so a database's L2 index (numpy or faiss) searches these
+    descriptors; otherwise the descriptor's own ("column_shift" for Scan Context), searched with
+    `distance_and_yaw`."""
+    device: str
+    """Where it computes: "cpu", or the torch device of its model ("cuda:0")."""
 
     def compute(self, points: np.ndarray) -> np.ndarray:
         """Descriptor of one submap, float32 (dim,)."""
@@ -32,6 +39,28 @@ class Descriptor(Protocol):
     def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
         """Distance from one descriptor (dim,) to each row of database (M, dim): float64 (M,), smaller is closer."""
         ...
+
+    def distance_and_yaw(self, query: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """`distance`, and per row the yaw (radians) that maps query-frame points into the entry's frame where
+        the descriptor resolves one (Scan Context's column shift); None where it does not."""
+        ...
+
+    def panorama(self, points: np.ndarray) -> np.ndarray:
+        """The spherical panorama float32 (2b, 2b) of a submap that verification reads yaw hypotheses from: a
+        SphereVLAD model's own projection, the default projection for the other back ends."""
+        ...
+
+
+def stack_each(descriptor: Descriptor, clouds: Sequence[np.ndarray]) -> np.ndarray:
+    """`compute_batch` for a descriptor that encodes one cloud at a time: float32 (B, dim)."""
+    if len(clouds) == 0:
+        return np.zeros((0, descriptor.dim), dtype=np.float32)
+    return np.stack([descriptor.compute(c) for c in clouds])
+
+
+def default_panorama(points: np.ndarray) -> np.ndarray:
+    """`panorama` of a back end without a projection of its own: SphereVLAD's default projection."""
+    return project_numpy(points)
 
 
 def finite_xyz(points: np.ndarray) -> np.ndarray:

@@ -13,13 +13,15 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from spherevlad_ros.descriptors.base import finite_xyz, l2_distances
+from spherevlad_ros.descriptors.base import default_panorama, finite_xyz, l2_distances, stack_each
 
 
 class HistogramDescriptor:
     """Range x height histogram behind the `Descriptor` interface (float32 unit vector, range-major)."""
 
     name = "histogram"
+    metric = "l2"
+    device = "cpu"
 
     def __init__(
         self,
@@ -51,10 +53,16 @@ class HistogramDescriptor:
 
     def compute_batch(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
         """Histograms of several clouds: float32 (B, dim)."""
-        if len(clouds) == 0:
-            return np.zeros((0, self.dim), dtype=np.float32)
-        return np.stack([self.compute(c) for c in clouds])
+        return stack_each(self, clouds)
 
     def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
         """L2 distance float64 (M,) from query (dim,) to each row of database (M, dim)."""
         return l2_distances(query, database, self.dim)
+
+    def distance_and_yaw(self, query: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, None]:
+        """`distance`; a histogram knows no yaw."""
+        return self.distance(query, database), None
+
+    def panorama(self, points: np.ndarray) -> np.ndarray:
+        """The default spherical projection (the histogram has none of its own)."""
+        return default_panorama(points)

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from spherevlad_ros.descriptors.base import finite_xyz
+from spherevlad_ros.descriptors.base import default_panorama, finite_xyz, stack_each
 from spherevlad_ros.errors import ConfigError
 
 
@@ -31,6 +31,8 @@ class ScanContextDescriptor:
     """
 
     name = "scancontext"
+    metric = "column_shift"
+    device = "cpu"
 
     def __init__(
         self,
@@ -80,9 +82,11 @@ class ScanContextDescriptor:
 
     def compute_batch(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
         """Scan Contexts of several clouds: float32 (B, rings * sectors)."""
-        if len(clouds) == 0:
-            return np.zeros((0, self.dim), dtype=np.float32)
-        return np.stack([self.compute(c) for c in clouds])
+        return stack_each(self, clouds)
+
+    def panorama(self, points: np.ndarray) -> np.ndarray:
+        """The default spherical projection (yaw hypotheses for verification when a match carries no yaw)."""
+        return default_panorama(points)
 
     def _grids(self, rows: np.ndarray) -> np.ndarray:
         rows = np.asarray(rows, dtype=np.float64)

@@ -21,6 +21,8 @@ class SphereVladDescriptor:
     `model` is a LoadedModel, a model file path, or None for the shipped ``spherevlad++`` file.
     """
 
+    metric = "l2"
+
     def __init__(self, model: LoadedModel | str | Path | None = None, device: str = "auto"):
         if model is None:
             path = default_model_path("spherevlad++")
@@ -33,6 +35,11 @@ class SphereVladDescriptor:
         self.name: str = model.name
         self.dim: int = model.dim
         self.identity: str = model.identity
+
+    @property
+    def device(self) -> str:
+        """The model's torch device ("cpu", "cuda:0")."""
+        return str(self.model.device)
 
     def __repr__(self) -> str:
         return f"SphereVladDescriptor({self.model!r})"
@@ -48,3 +55,11 @@ class SphereVladDescriptor:
     def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
         """L2 distance float64 (M,) from query (512,) to each row of database (M, 512)."""
         return l2_distances(query, database, self.dim)
+
+    def distance_and_yaw(self, query: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, None]:
+        """`distance`; the descriptor resolves no yaw (verification reads it from the panoramas)."""
+        return self.distance(query, database), None
+
+    def panorama(self, points: np.ndarray) -> np.ndarray:
+        """The panorama float32 (2b, 2b) of a submap, exactly as the model projects it."""
+        return self.model.project(points)

@@ -2,9 +2,9 @@
 
 Threads: the executor thread runs the subscription callback (checks + conversion, then a bounded intake queue),
 the services and the diagnostics timer; one processing thread feeds the pipeline (KISS-ICP odometry, submaps);
-the pipeline's own worker encodes submaps and reports candidates, which are published from that thread. A lock
-serialises the pipeline between the processing thread and the services. Nothing that a message contains can
-raise out of a callback: bad input becomes a counted, rate-limited warning (see docs/node.md).
+the pipeline's worker thread (core/worker.py) encodes submaps and reports candidates, which are published from
+that thread. A lock serialises the pipeline between the processing thread and the services. Nothing that a
+message contains can raise out of a callback: bad input becomes a counted, rate-limited warning (see docs/node.md).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
 from spherevlad_ros.core.ratelimit import WarningCounter
 from spherevlad_ros.core.runner import ScanRunner
 from spherevlad_ros.core.types import Scan, ScanResult
+from spherevlad_ros.core.worker import ThreadedPipeline
 from spherevlad_ros.errors import ConfigError, SphereVladError
 from spherevlad_ros.io.pointcloud import cloud_header, message_to_scan
 from spherevlad_ros.node import params
@@ -547,8 +548,8 @@ def _python_logger(ros_logger: Any, name: str, period: float) -> logging.Logger:
     return logger
 
 
-def _default_pipeline(config: PipelineConfig, **kwargs: Any) -> PlaceRecognitionPipeline:
-    return PlaceRecognitionPipeline(config, **kwargs)
+def _default_pipeline(config: PipelineConfig, **kwargs: Any) -> ThreadedPipeline:
+    return ThreadedPipeline(PlaceRecognitionPipeline(config, **kwargs))
 
 
 if __name__ == "__main__":
