@@ -11,11 +11,12 @@ PACKAGE = Path(__file__).resolve().parent.parent / "spherevlad_ros"
 # still import lazily (docs/architecture.md, "Rules").
 LAZY_OK = (
     "spherevlad_ros.node.place_node",
-    "spherevlad_ros.training.",
     "spherevlad_ros.cli.simulate",
     "spherevlad_ros.model.",
     "spherevlad_ros.sim.",
 )
+# training/ imports only the simulator, and evaluation (which imports the simulator), inside functions.
+LAZY_TARGETS_OK = {"spherevlad_ros.training.": ("spherevlad_ros.sim.", "spherevlad_ros.evaluation.")}
 ADAPTERS = ("spherevlad_ros.node", "spherevlad_ros.cli", "spherevlad_ros.replay")
 
 
@@ -90,6 +91,9 @@ def test_package_imports_are_at_module_level():
         (m, t)
         for m in _modules()
         for t, at_top in _imports(m)
-        if not at_top and t.startswith("spherevlad_ros") and not m.startswith(LAZY_OK)
+        if not at_top
+        and t.startswith("spherevlad_ros")
+        and not m.startswith(LAZY_OK)
+        and not any(m.startswith(k) and t.startswith(v) for k, v in LAZY_TARGETS_OK.items())
     }
     assert not lazy, sorted(lazy)

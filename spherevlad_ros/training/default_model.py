@@ -15,8 +15,13 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import torch
+
 from spherevlad_ros.core.jsonsafe import json_safe
+from spherevlad_ros.model.model_file import export_model, load_model
+from spherevlad_ros.model.network import build_model
 from spherevlad_ros.training.recipe import load_recipe
+from spherevlad_ros.training.report import evaluate_models
 from spherevlad_ros.training.run import (
     export_of,
     load_data,
@@ -48,10 +53,6 @@ def train_default(
     train: bool = True,
 ) -> dict:
     """Run the recipe for each model (train=False: evaluate the files already there); {name: {...}}."""
-    import torch
-
-    from spherevlad_ros.model import build_model, export_model, load_model
-
     recipe = load_recipe(config)
     threads = recipe["train"].get("threads")
     if threads:
@@ -78,8 +79,6 @@ def train_default(
             os.chmod(summary[name]["path"], 0o644)
             log(f"{name}: wrote {summary[name]['path']}")
     if evaluate and recipe.get("evaluation"):
-        from spherevlad_ros.training.report import evaluate_models
-
         metrics = evaluate_models(recipe, {n: Path(s["path"]) for n, s in summary.items()}, log=log)
         reports = metrics.pop("reports", {})
         write_json(out_dir / "evaluation_reports.json", reports)
@@ -100,8 +99,6 @@ def train_default(
 
 def _reexport(loaded, path: Path, name: str, recipe: dict, training: dict) -> None:
     """Re-export the weights of a loaded model file with new training metadata (same weights, same sha256)."""
-    from spherevlad_ros.model import build_model, export_model
-
     projection, variant = export_of(recipe, name)
     net = build_model(name, projection.bandwidth, variant=variant)
     scripted = loaded.module.state_dict()

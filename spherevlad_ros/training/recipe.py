@@ -26,8 +26,12 @@ from typing import Any
 
 import numpy as np
 import torch
+import yaml
 
+from spherevlad_ros import __version__
+from spherevlad_ros.core.geometry import gravity_aligned, transform_points
 from spherevlad_ros.core.submaps import Submap, SubmapCache, SubmapConfig, build_submaps, crop_radius, voxel_downsample
+from spherevlad_ros.io.datasets import KittiDataset, open_dataset
 from spherevlad_ros.model.projection import ProjectionConfig, project_numpy
 
 LOG = logging.getLogger(__name__)
@@ -62,8 +66,6 @@ def merge(base: dict, override: dict) -> dict:
 
 def load_recipe(path: str | Path) -> dict:
     """The recipe in a YAML file, merged over DEFAULT_RECIPE."""
-    import yaml
-
     text = Path(path).read_text()
     loaded = yaml.safe_load(text) or {}
     if not isinstance(loaded, dict):
@@ -85,18 +87,13 @@ class Source:
 
 def sim_frames(spec: dict) -> Any:
     """The frames of the simulated drive a recipe entry describes (keys as `simulate_drive`'s arguments)."""
-    try:
-        from spherevlad_ros.sim import simulate_drive
-    except ImportError:  # older layout: not re-exported by the package
-        from spherevlad_ros.sim.simulation import simulate_drive
+    from spherevlad_ros.sim.simulation import simulate_drive  # the simulator (trimesh, networkx): seconds to import
 
     return simulate_drive(**spec).frames
 
 
 def sim_source(spec: dict, submap_cfg: SubmapConfig, cache: SubmapCache | None) -> Source:
     """Submaps of one simulated drive (cached by its arguments and the simulator version)."""
-    from spherevlad_ros import __version__
-
     fingerprint = "sim:" + json.dumps({**spec, "version": __version__}, sort_keys=True)
     if cache is None:
         submaps = build_submaps(sim_frames(spec), submap_cfg)
@@ -113,9 +110,6 @@ def kitti_sources(spec: dict, submap_cfg: SubmapConfig) -> list[Source]:
         if sequences:
             LOG.warning("KITTI root %s is absent: training without real scans", root)
         return []
-    from spherevlad_ros.core.geometry import gravity_aligned, transform_points
-    from spherevlad_ros.io.datasets import KittiDataset
-
     out = []
     for seq in sequences:
         if not (root / seq).is_dir():
@@ -135,8 +129,6 @@ def kitti_sources(spec: dict, submap_cfg: SubmapConfig) -> list[Source]:
 
 def dataset_source(spec: dict, submap_cfg: SubmapConfig, cache: SubmapCache | None) -> Source:
     """Submaps of a user's dataset: {"kitti": root, "sequence": ..}, {"folder": .., "poses": ..} or {"bag": ..}."""
-    from spherevlad_ros.io.datasets import open_dataset
-
     dataset = open_dataset(spec)
     if cache is None:
         submaps = build_submaps(dataset, submap_cfg, progress=True)

@@ -11,6 +11,7 @@ SphereVLAD++, SphereVLAD and Scan Context run through the same protocol on the s
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -18,7 +19,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from spherevlad_ros import __version__
+from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
+from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
+from spherevlad_ros.io.datasets import KittiDataset
+from spherevlad_ros.model.model_file import export_untrained_model
 from spherevlad_ros.training.recipe import merge
 
 LOG = logging.getLogger(__name__)
@@ -31,17 +38,10 @@ def eval_fingerprint(spec: dict) -> str:
     simulator's code), so the held-out drives of a run stay cached while the simulator's code is edited; bump
     the package version, or clear `cache/`, when the simulator changes what it renders.
     """
-    import json
-
-    from spherevlad_ros import __version__
-
     return "sim-eval:" + json.dumps({**spec, "version": __version__}, sort_keys=True)
 
 
 def _descriptors(paths: dict[str, Path]) -> dict[str, Any]:
-    from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
-    from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
-
     out: dict[str, Any] = {name: SphereVladDescriptor(str(path), device="cpu") for name, path in paths.items()}
     out["scancontext"] = ScanContextDescriptor()
     return out
@@ -64,20 +64,16 @@ def evaluate_models(
     recipe: dict, paths: dict[str, Path], *, log: Callable[[str], None] = LOG.info, with_untrained: bool = True
 ) -> dict[str, Any]:
     """Run the recipe's `evaluation` section; returns {"sim": {drive: summary}, "kitti": summary, ...}."""
+    # evaluation imports the simulator (trimesh, networkx: seconds), which training on recorded data never needs
     from spherevlad_ros.evaluation.protocol import ProtocolConfig, run_protocol, strip_private
     from spherevlad_ros.evaluation.sources import datasets_source, sim_source
 
     ev = recipe["evaluation"]
     cache = ev.get("cache_dir", "cache/eval")
     if ev.get("threads"):
-        import torch
-
         torch.set_num_threads(int(ev["threads"]))
     descriptors = _descriptors(paths)
     if with_untrained:
-        from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
-        from spherevlad_ros.model import export_untrained_model
-
         tmp = Path(recipe["output"].get("checkpoint_dir") or "runs") / "untrained_spherevlad++.pt"
         export_untrained_model(tmp, "spherevlad++", seed=int(recipe["seed"]))
         descriptors["untrained spherevlad++"] = SphereVladDescriptor(str(tmp), device="cpu")
@@ -94,8 +90,6 @@ def evaluate_models(
         log(f"evaluation {key} ({time.time() - t0:.0f} s): {result['sim'][key]}")
     kitti = ev.get("kitti")
     if kitti and Path(kitti["root"]).is_dir():
-        from spherevlad_ros.io.datasets import KittiDataset
-
         repeats = int(kitti.get("repeats", 1))
         for label, seqs in (("kitti_heldout", kitti.get("sequences", [])), ("kitti_all", kitti.get("all", []))):
             if not seqs:

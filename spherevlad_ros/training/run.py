@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from spherevlad_ros.core.jsonsafe import json_safe
+from spherevlad_ros.model.network import build_model
 from spherevlad_ros.model.projection import ProjectionConfig
 from spherevlad_ros.training.augment import AugmentConfig, Augmenter
 from spherevlad_ros.training.recipe import TrainingData, collect_sources, merge
@@ -154,8 +155,6 @@ def _train_stage(
     variant: str = "official",
 ) -> tuple[torch.nn.Module, dict]:
     """One training run (resuming from its checkpoint folder); the network (CPU, eval mode) and its record."""
-    from spherevlad_ros.model import build_model
-
     config = TrainConfig(**{**train_cfg, "seed": seed})
     projection = projection_of(recipe)
     torch.manual_seed(seed)
@@ -201,6 +200,15 @@ def _train_stage(
     trainer.train(on_step)
     after = validation_recall(trainer.module, val)
     log(f"{name}: trained {trainer.step} steps, {trainer.tuples_seen} tuples, {trainer.train_seconds:.0f} s; {after}")
+    validation = {"validation_untrained": before, "validation_trained": after, "validation_curve": curve}
+    record = _stage_record(name, config, trainer, len(dataset), time.time() - start, validation)
+    return trainer.module.to("cpu").eval(), record
+
+
+def _stage_record(
+    name: str, config: TrainConfig, trainer: Trainer, anchors: int, wall_s: float, validation: dict
+) -> dict:
+    """The training record of one stage (JSON-safe): settings, progress, first and last loss, validation."""
     losses = [h["loss"] for h in trainer.history]
     k = max(1, min(50, len(losses) // 5))
     record = {
@@ -209,19 +217,17 @@ def _train_stage(
         "steps": trainer.step,
         "epochs_completed": trainer.epoch,
         "tuples_seen": trainer.tuples_seen,
-        "anchors": len(dataset),
+        "anchors": anchors,
         "train_seconds": round(trainer.train_seconds, 1),
-        "wall_seconds_this_run": round(time.time() - start, 1),
+        "wall_seconds_this_run": round(wall_s, 1),
         "loss_first": float(np.mean(losses[:k])) if losses else None,
         "loss_last": float(np.mean(losses[-k:])) if losses else None,
-        "validation_untrained": before,
-        "validation_trained": after,
-        "validation_curve": curve,
+        **validation,
         "device": str(trainer.device),
         "threads": torch.get_num_threads(),
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
     }
-    return trainer.module.to("cpu").eval(), json_safe(record)
+    return json_safe(record)
 
 
 def training_metadata(recipe: dict, data: TrainingData, record: dict, command: str) -> dict:
