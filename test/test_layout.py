@@ -97,3 +97,17 @@ def test_package_imports_are_at_module_level():
         and not any(m.startswith(k) and t.startswith(v) for k, v in LAZY_TARGETS_OK.items())
     }
     assert not lazy, sorted(lazy)
+
+
+def test_no_long_function_without_a_reason():
+    """Outside sim/ a function over 80 lines (decorators to last line) says why in its docstring ("Long: ...")."""
+    long = []
+    for m, (tree, _) in _modules().items():
+        if m.startswith("spherevlad_ros.sim."):
+            continue
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+                if node.end_lineno - first + 1 > 80 and "Long:" not in (ast.get_docstring(node) or ""):
+                    long.append(f"{m}.{node.name} ({node.end_lineno - first + 1} lines)")
+    assert not long, long
