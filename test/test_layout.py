@@ -11,11 +11,12 @@ PACKAGE = Path(__file__).resolve().parent.parent / "spherevlad_ros"
 # still import lazily (docs/architecture.md, "Rules").
 LAZY_OK = (
     "spherevlad_ros.node.place_node",
-    "spherevlad_ros.training.",
     "spherevlad_ros.cli.simulate",
     "spherevlad_ros.model.",
     "spherevlad_ros.sim.",
 )
+# training/ imports only the simulator, and evaluation (which imports the simulator), inside functions.
+LAZY_TARGETS_OK = {"spherevlad_ros.training.": ("spherevlad_ros.sim.", "spherevlad_ros.evaluation.")}
 ADAPTERS = ("spherevlad_ros.node", "spherevlad_ros.cli", "spherevlad_ros.replay")
 
 
@@ -90,6 +91,23 @@ def test_package_imports_are_at_module_level():
         (m, t)
         for m in _modules()
         for t, at_top in _imports(m)
-        if not at_top and t.startswith("spherevlad_ros") and not m.startswith(LAZY_OK)
+        if not at_top
+        and t.startswith("spherevlad_ros")
+        and not m.startswith(LAZY_OK)
+        and not any(m.startswith(k) and t.startswith(v) for k, v in LAZY_TARGETS_OK.items())
     }
     assert not lazy, sorted(lazy)
+
+
+def test_no_long_function_without_a_reason():
+    """Outside sim/ a function over 80 lines (decorators to last line) says why in its docstring ("Long: ...")."""
+    long = []
+    for m, (tree, _) in _modules().items():
+        if m.startswith("spherevlad_ros.sim."):
+            continue
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+                if node.end_lineno - first + 1 > 80 and "Long:" not in (ast.get_docstring(node) or ""):
+                    long.append(f"{m}.{node.name} ({node.end_lineno - first + 1} lines)")
+    assert not long, long
