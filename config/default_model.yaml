@@ -75,10 +75,11 @@ finetune:
 
 # What ships (docs/model_card.md): the trained weights in the invariant variant (spherevlad_ros/model/network.py:
 # NetVLAD over the 8 column-rolled copies, the same descriptor for every column roll) with a 4-slice azimuth
-# anti-aliased projection (model/projection.py, `subcolumns`). Neither changes the weights.
+# anti-aliased projection (model/projection.py, `subcolumns`) that first turns each cloud by the phase of its
+# azimuthal harmonic (`canonical_yaw`), so the descriptor is the same at every yaw. None changes the weights.
 export:
   variant: invariant
-  projection: {subcolumns: 4}
+  projection: {subcolumns: 4, canonical_yaw: true}
 
 output: {dir: spherevlad_ros/models, checkpoint_dir: runs/default_model, cache_dir: cache/submaps}
 
