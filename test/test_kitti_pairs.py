@@ -9,9 +9,10 @@ Distractors, all of ../shared/data/kitti_mini (sequences 00-05): every scan as a
 same way (the same kind of input as the pair), and the builder's accumulated submaps (`build_submaps`).
 The check: the 1500 submap's nearest neighbour among the 720 submap and the distractors is the 720 submap.
 
-Measured (descriptor distance from 1500 to 720, and to the nearest distractor): shipped SphereVLAD++ 0.380,
-0.295 (02/scan 8: fails); shipped SphereVLAD 0.573, 0.529 (02/scan 8: fails); Scan Context 0.224, 0.346
-(03/submap 2); histogram 0.202, 0.324 (00/scan 7).
+Measured (descriptor distance from 1500 to 720, and to the nearest distractor): shipped SphereVLAD++ (invariant,
+4-slice, canonical yaw) 0.170, 0.198 (02/scan 9); shipped SphereVLAD 0.493, 0.587 (04/submap 3); Scan Context
+0.224, 0.346 (03/submap 2); histogram 0.202, 0.324 (00/scan 7). Without the canonical yaw both networks missed
+it (SphereVLAD++ 0.261 against 0.207, SphereVLAD 0.629 against 0.485).
 The pair is for testing only, never for training.
 """
 
@@ -31,15 +32,6 @@ pytestmark = [pytest.mark.shared, pytest.mark.filterwarnings("ignore:.*torch.jit
 PAIR = SHARED / "data" / "kitti_pairs" / "08"
 FRAMES = (720, 1500)
 SEQUENCES = ("00", "01", "02", "03", "04", "05")
-
-SHIPPED_MISSES = pytest.mark.xfail(
-    strict=False,
-    reason="shipped SphereVLAD++ (invariant, 4-slice projection): 1500 -> 720 at 0.261, distractor 02/scan 9 at "
-    "0.207 (issue #12, open)",
-)
-SHIPPED_ABLATION_MISSES = pytest.mark.xfail(
-    strict=False, reason="shipped SphereVLAD: 1500 -> 720 at 0.629, distractor 04/scan 9 at 0.485 (issue #12, open)"
-)
 
 
 def _single_scan_submap(points: np.ndarray, pose: np.ndarray, config: SubmapConfig) -> np.ndarray:
@@ -95,8 +87,8 @@ def _descriptor(name: str):
 @pytest.mark.parametrize(
     "name",
     [
-        pytest.param("spherevlad++", marks=SHIPPED_MISSES),
-        pytest.param("spherevlad", marks=SHIPPED_ABLATION_MISSES),
+        "spherevlad++",
+        "spherevlad",
         "scancontext",
         "histogram",
     ],
