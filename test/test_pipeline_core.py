@@ -265,7 +265,7 @@ def test_runner_resets_on_a_backwards_time_jump_when_asked(frames):
         warned: list[str] = []
         resets_seen: list[int] = []
         config = fast_config(**{"input.reset_on_time_jump": threshold})
-        with PlaceRecognitionPipeline(config, descriptor=TinyDescriptor()) as pipeline:
+        with ThreadedPipeline(PlaceRecognitionPipeline(config, descriptor=TinyDescriptor())) as pipeline:
             warn = lambda kind, _msg, w=warned: w.append(kind)  # noqa: E731
             runner = ScanRunner(
                 pipeline, config.input, warn, block_when_full=True, on_reset=lambda r=resets_seen: r.append(1)
