@@ -260,11 +260,13 @@ def projection_from_metadata(metadata: dict) -> ProjectionConfig:
     subcolumns = metadata.get("subcolumns", 1)
     if isinstance(subcolumns, bool) or not isinstance(subcolumns, int):
         raise ValueError(f"subcolumns should be an integer, got {subcolumns!r}")
-    canonical_yaw = metadata.get("canonical_yaw", False)
-    if not isinstance(canonical_yaw, bool):
-        raise ValueError(f"canonical_yaw should be true or false, got {canonical_yaw!r}")
     return ProjectionConfig(
-        metadata["bandwidth"], metadata["radius"], metadata["normalisation"], float(voxel), subcolumns, canonical_yaw
+        metadata["bandwidth"],
+        metadata["radius"],
+        metadata["normalisation"],
+        float(voxel),
+        subcolumns,
+        metadata.get("canonical_yaw", False),  # ProjectionConfig refuses anything but a bool
     )
 
 

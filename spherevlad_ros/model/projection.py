@@ -130,9 +130,11 @@ def project_tensor(
     colatitude = torch.acos(torch.clamp(z / depth, -1.0, 1.0))
     if canonical_yaw:
         harmonic = float(size)
-        weight = valid * sq
-        c = torch.nan_to_num(weight * torch.cos(harmonic * azimuth), nan=0.0, posinf=0.0, neginf=0.0).sum()
-        s = torch.nan_to_num(weight * torch.sin(harmonic * azimuth), nan=0.0, posinf=0.0, neginf=0.0).sum()
+        # dropped points (0 * inf, NaN) weigh 0; a NaN azimuth only comes with a NaN weight
+        weight = torch.nan_to_num(valid * sq, nan=0.0, posinf=0.0, neginf=0.0)
+        phase = torch.nan_to_num(harmonic * azimuth, nan=0.0)
+        c = (weight * torch.cos(phase)).sum()
+        s = (weight * torch.sin(phase)).sum()
         azimuth = azimuth - torch.atan2(s, c) / harmonic
         # back into (-pi, pi], where the column formula below expects it
         azimuth = azimuth - (2.0 * math.pi) * torch.ceil((azimuth - math.pi) / (2.0 * math.pi))
