@@ -178,6 +178,9 @@ class RandomDescriptor:
     def distance(self, query, database):
         return np.linalg.norm(database - query, axis=1)
 
+    def distance_matrix(self, queries, database):
+        return np.stack([self.distance(q, database) for q in queries])
+
 
 def test_scancontext_and_random_end_to_end(drive_data):
     _, config, data = drive_data

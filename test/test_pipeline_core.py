@@ -45,6 +45,9 @@ class TinyDescriptor:
     def compute_batch(self, clouds):
         return np.stack([self.compute(c) for c in clouds])
 
+    def distance_matrix(self, queries, database):
+        return np.stack([self.distance(q, database) for q in queries])
+
     def distance(self, query, database):
         return np.linalg.norm(np.asarray(database) - query, axis=1)
 

@@ -40,6 +40,10 @@ class Descriptor(Protocol):
         """Distance from one descriptor (dim,) to each row of database (M, dim): float64 (M,), smaller is closer."""
         ...
 
+    def distance_matrix(self, queries: np.ndarray, database: np.ndarray) -> np.ndarray:
+        """`distance` of many queries (Q, dim) to database (M, dim) at once: float64 (Q, M)."""
+        ...
+
     def distance_and_yaw(self, query: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """`distance`, and per row the yaw (radians) that maps query-frame points into the entry's frame where
         the descriptor resolves one (Scan Context's column shift); None where it does not."""
@@ -79,3 +83,12 @@ def l2_distances(query: np.ndarray, database: np.ndarray, dim: int) -> np.ndarra
     if database.ndim != 2 or database.shape[1] != query.shape[0] or query.shape[0] != dim:
         raise ValueError(f"expected query ({dim},) and database (M, {dim}); got {query.shape}, {database.shape}")
     return np.linalg.norm(database - query, axis=1)
+
+
+def l2_distance_matrix(queries: np.ndarray, database: np.ndarray, dim: int) -> np.ndarray:
+    """L2 distances float64 (Q, M) between the rows of queries (Q, dim) and database (M, dim)."""
+    rows = np.asarray(queries).reshape(-1, dim)
+    if len(rows) == 0:
+        return np.zeros((0, len(database)))
+    # row by row, not |a|^2 + |b|^2 - 2ab: unit descriptors a few 1e-4 apart must not cancel to noise
+    return np.stack([l2_distances(q, database, dim) for q in rows])

@@ -13,7 +13,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from spherevlad_ros.descriptors.base import default_panorama, finite_xyz, l2_distances, stack_each
+from spherevlad_ros.descriptors.base import (
+    default_panorama,
+    finite_xyz,
+    l2_distance_matrix,
+    l2_distances,
+    stack_each,
+)
 
 
 class HistogramDescriptor:
@@ -58,6 +64,10 @@ class HistogramDescriptor:
     def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
         """L2 distance float64 (M,) from query (dim,) to each row of database (M, dim)."""
         return l2_distances(query, database, self.dim)
+
+    def distance_matrix(self, queries: np.ndarray, database: np.ndarray) -> np.ndarray:
+        """L2 distances float64 (Q, M) of many queries at once."""
+        return l2_distance_matrix(queries, database, self.dim)
 
     def distance_and_yaw(self, query: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, None]:
         """`distance`; a histogram knows no yaw."""

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spherevlad_ros.descriptors.base import l2_distances
+from spherevlad_ros.descriptors.base import l2_distance_matrix, l2_distances
 from spherevlad_ros.errors import ModelFileError
 from spherevlad_ros.model.model_file import LoadedModel, default_model_path, load_model
 
@@ -55,6 +55,10 @@ class SphereVladDescriptor:
     def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
         """L2 distance float64 (M,) from query (512,) to each row of database (M, 512)."""
         return l2_distances(query, database, self.dim)
+
+    def distance_matrix(self, queries: np.ndarray, database: np.ndarray) -> np.ndarray:
+        """L2 distances float64 (Q, M) of many queries at once."""
+        return l2_distance_matrix(queries, database, self.dim)
 
     def distance_and_yaw(self, query: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, None]:
         """`distance`; the descriptor resolves no yaw (verification reads it from the panoramas)."""

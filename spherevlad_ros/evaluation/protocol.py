@@ -52,6 +52,7 @@ from spherevlad_ros.core.submaps import (
     voxel_downsample,
 )
 from spherevlad_ros.descriptors.base import Descriptor
+from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
 from spherevlad_ros.errors import ConfigError, DatasetError
 from spherevlad_ros.evaluation.metrics import MAX_N, horizontal_distances, positives_within, recall_from_distances
 from spherevlad_ros.model.snr import model_statistics
@@ -384,14 +385,10 @@ def encode(descriptor: Descriptor, clouds: Sequence[np.ndarray], batch_size: int
 
 
 def distance_matrix(descriptor: Descriptor, queries: np.ndarray, database: np.ndarray) -> np.ndarray:
-    """(Q, M) descriptor distances (the descriptor's own distance, e.g. Scan Context's column-shift one;
-    its `distance_matrix(queries, database)` when it has one)."""
+    """(Q, M) descriptor distances, float64 (the descriptor's own distance, e.g. Scan Context's column-shift one)."""
     if len(queries) == 0:
         return np.zeros((0, len(database)))
-    batched = getattr(descriptor, "distance_matrix", None)
-    if callable(batched):
-        return np.asarray(batched(queries, database), np.float64)
-    return np.stack([np.asarray(descriptor.distance(q, database), np.float64) for q in queries])
+    return np.asarray(descriptor.distance_matrix(queries, database), np.float64)
 
 
 def score(
@@ -522,9 +519,9 @@ def prepare(
 
 def snr_report(descriptor: Descriptor, database: Sequence[Submap], config: ProtocolConfig) -> Any:
     """The MODEL helper's SNR diagnostic for SphereVLAD descriptors (None for others)."""
-    model = getattr(descriptor, "model", None)
-    if config.snr_submaps <= 0 or model is None or not hasattr(model, "soft_assignments"):
+    if config.snr_submaps <= 0 or not isinstance(descriptor, SphereVladDescriptor):
         return None
+    model = descriptor.model
     idx = _pick(len(database), config.snr_submaps)
     return model_statistics(model, [database[i].points for i in idx], batch_size=config.batch_size)
 
