@@ -10,17 +10,13 @@ import hashlib
 import json
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from spherevlad_ros.errors import ConfigError
 from spherevlad_ros.evaluation.protocol import Renderer
-from spherevlad_ros.sim.simulation import simulate_drive
-
-SIM_CODE = Path(simulate_drive.__code__.co_filename).parent
-"""The simulator's source folder: its code hash keys the cached drives."""
+from spherevlad_ros.sim.simulation import code_fingerprint, simulate_drive
 
 SEPARATION_M = 10000.0
 """Sequences evaluated together are moved this far apart (x) so their places never coincide."""
@@ -35,13 +31,6 @@ class DriveSource:
     fingerprint: str
     renderer_factory: Callable[[], Renderer] | None = None
     _cache: dict[str, Any] = field(default_factory=dict, repr=False)
-
-
-def _code_hash(package_dir: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(package_dir.glob("*.py")):
-        h.update(p.read_bytes())
-    return h.hexdigest()[:16]
 
 
 def sim_source(
@@ -63,7 +52,7 @@ def sim_source(
         "scan_spacing": scan_spacing,
     }
     fingerprint = hashlib.sha256(
-        json.dumps({"sim": args, "code": _code_hash(SIM_CODE)}, sort_keys=True).encode()
+        json.dumps({"sim": args, "code": code_fingerprint()}, sort_keys=True).encode()
     ).hexdigest()
     source = DriveSource({"kind": "sim", **args}, lambda: [], fingerprint)
 

@@ -23,7 +23,7 @@ VISIT_GAP = 20.0
 SECTORS = 4
 """Moving road users are placed at the mid-time of each quarter of a sweep."""
 _REACH = 125.0
-_KEEP = 0.7
+_KEEP = 0.73
 """Probability that a changing object is, on a later visit, as it was on the first."""
 
 

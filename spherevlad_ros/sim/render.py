@@ -276,6 +276,8 @@ def _detect(
     r, f, refl, cos_inc = ret.r, ret.face, ret.refl, ret.cos_inc
     r50 = model.detection_range * np.sqrt(refl / 0.1) * np.maximum(cos_inc, 0.02) ** 0.2
     p_detect = (1.0 - model.dropout) / (1.0 + (r / r50) ** 4) / (1.0 + (r / model.range_cutoff) ** 12)
+    if model.near_range > 0:
+        p_detect /= 1.0 + (model.near_range / np.maximum(r, 1e-3)) ** 12
     p_detect[f == -3] = 1.0
     r, glass = _windows(r, np.where(f >= 0, ret.mat, -1), f, ret.origins, ret.dirs, ret.nrm, cos_inc)
     p_detect[glass] *= 0.6

@@ -55,6 +55,9 @@ class SensorModel:
     """Relative (log-normal) intensity noise, on top of the additive 0.02."""
     range_cutoff: float = 1000.0
     """Range beyond which returns fade out quickly, whatever the surface (the receiver's practical limit)."""
+    near_range: float = 0.0
+    """Range below which returns fade out quickly (half are lost at it): the emitter and the receiver look along
+    parallel axes a few centimetres apart, so a near spot falls off the receiver's field of view. 0: none."""
 
     @property
     def beams(self) -> int:
@@ -168,6 +171,8 @@ SENSORS: dict[str, SensorModel] = {
         spurious_rate=2e-4,
         intensity_noise=0.2,
         range_cutoff=85.0,
+        # KITTI's HDL-64 returns almost nothing inside 4 m (0.7 % of points): near returns fade (bench/sim_realism.py)
+        near_range=2.7,
         # KITTI's car as the real scans show it (measured on ../shared/data/kitti_mini): returns below -20 deg
         # missing behind, below -22 deg ahead, the lowest beams missing to the front right.
         ego_boxes=((-1.37, 1.24, -0.6, 0.6, -0.5), (-0.5, 0.9, -1.05, -0.6, -0.5)),

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -260,6 +262,16 @@ def _metadata(
         "pose_frame": "world (z up); T_world_lidar at the start of each sweep",
         "point_time": "seconds after the frame stamp (sweep start)",
     }
+
+
+@lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """A hash of the simulator's source files: what a cache of simulated drives is keyed by, so a simulator change
+    is never served stale drives."""
+    h = hashlib.sha256()
+    for path in sorted(Path(__file__).resolve().parent.glob("*.py")):
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def simulate_drive(

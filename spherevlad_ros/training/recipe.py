@@ -28,7 +28,6 @@ import numpy as np
 import torch
 import yaml
 
-from spherevlad_ros import __version__
 from spherevlad_ros.core.geometry import gravity_aligned, transform_points
 from spherevlad_ros.core.submaps import Submap, SubmapCache, SubmapConfig, build_submaps, crop_radius, voxel_downsample
 from spherevlad_ros.io.datasets import KittiDataset, open_dataset
@@ -93,8 +92,10 @@ def sim_frames(spec: dict) -> Any:
 
 
 def sim_source(spec: dict, submap_cfg: SubmapConfig, cache: SubmapCache | None) -> Source:
-    """Submaps of one simulated drive (cached by its arguments and the simulator version)."""
-    fingerprint = "sim:" + json.dumps({**spec, "version": __version__}, sort_keys=True)
+    """Submaps of one simulated drive (cached by its arguments and the simulator's code)."""
+    from spherevlad_ros.sim.simulation import code_fingerprint  # the simulator: seconds to import
+
+    fingerprint = "sim:" + json.dumps({**spec, "code": code_fingerprint()}, sort_keys=True)
     if cache is None:
         submaps = build_submaps(sim_frames(spec), submap_cfg)
     else:
