@@ -150,3 +150,25 @@ def test_canonical_yaw_projection_ignores_bad_points() -> None:
     assert np.isfinite(with_bad).all()
     with pytest.raises(ValueError, match="canonical_yaw"):
         ProjectionConfig(canonical_yaw=1)
+
+
+def test_a_low_canonical_harmonic_makes_the_official_variant_invariant_at_every_yaw(tmp_path) -> None:
+    from spherevlad_ros.core.geometry import yaw_matrix
+
+    net = _trained_like("spherevlad++", "official")
+    rng = np.random.default_rng(5)
+    cloud = np.concatenate([rng.uniform(-30, 30, (4000, 3)), rng.normal([12, -5, 2], 1.5, (800, 3))]).astype(np.float32)
+    path = tmp_path / "h4.pt"
+    # the official grids' last layers hold b/4 azimuth samples (4 at b = 16): a harmonic of 4 (period 90 deg)
+    export_model(
+        net, path, name="spherevlad++", projection=ProjectionConfig(16, 50.0, canonical_yaw=True, canonical_harmonic=4)
+    )
+    model = load_model(path, device="cpu")
+    assert model.projection.canonical_harmonic == 4
+    base = model.encode_points(cloud)
+    for yaw in (0.7, 17.0, 44.9, 123.4, 271.8):
+        turned = (cloud.astype(np.float64) @ yaw_matrix(np.deg2rad(yaw))[:3, :3].T).astype(np.float32)
+        assert float(np.linalg.norm(model.encode_points(turned) - base) / np.linalg.norm(base)) < 1e-5, yaw
+    for bad in (3, -1, True, 2.5):
+        with pytest.raises(ValueError, match="canonical_harmonic"):
+            ProjectionConfig(16, canonical_harmonic=bad)

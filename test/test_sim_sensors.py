@@ -99,3 +99,20 @@ def test_motion_distortion_is_undone_by_deskewing_with_the_true_motion(world):
     fixed_err = np.mean(tree.query(deskewed[above])[0])
     assert raw_err > 0.15
     assert fixed_err < 0.5 * raw_err
+
+
+def test_hdl64_near_returns_fade_like_kittis(world):
+    from dataclasses import replace
+
+    sensor = get_sensor("hdl64").without_ego()
+    assert sensor.near_range > sensor.min_range
+    T = _street_pose(world, sensor)
+    T[2, 3] -= sensor.mount_height - 1.1  # mounted low: the lowest beams reach the road 2.6-2.9 m away
+    ranges = {}
+    for label, model in (("fading", sensor), ("sharp", replace(sensor, near_range=0.0))):
+        pts = render_scan(world, model, T, rng=3)
+        ranges[label] = np.linalg.norm(pts[:, :3], axis=1)
+    near = {k: int(np.sum(r < sensor.near_range + 0.2)) for k, r in ranges.items()}
+    far = {k: int(np.sum(r > 10.0)) for k, r in ranges.items()}
+    assert near["fading"] < 0.65 * near["sharp"] and near["sharp"] > 1000, near
+    assert far["fading"] == pytest.approx(far["sharp"], rel=0.02)  # only near returns fade

@@ -71,6 +71,7 @@ class ScriptedSphereVlad(nn.Module):
         self.voxel = float(projection.voxel)
         self.subcolumns = int(projection.subcolumns)
         self.canonical_yaw = bool(projection.canonical_yaw)
+        self.canonical_harmonic = int(projection.canonical_harmonic)
 
     @torch.jit.export
     def project(self, points: torch.Tensor) -> torch.Tensor:
@@ -83,6 +84,7 @@ class ScriptedSphereVlad(nn.Module):
             self.voxel,
             self.subcolumns,
             self.canonical_yaw,
+            self.canonical_harmonic,
         )
 
     @torch.jit.export
@@ -154,6 +156,7 @@ def export_model(
         "voxel": projection.voxel,
         "subcolumns": projection.subcolumns,
         "canonical_yaw": projection.canonical_yaw,
+        "canonical_harmonic": projection.canonical_harmonic,
         "variant": str(getattr(net, "variant", "official")),
         "descriptor_dim": int(getattr(net, "descriptor_dim", 512)),
         "attention": bool(getattr(net, "use_attention", name == "spherevlad++")),
@@ -267,6 +270,7 @@ def projection_from_metadata(metadata: dict) -> ProjectionConfig:
         float(voxel),
         subcolumns,
         metadata.get("canonical_yaw", False),  # ProjectionConfig refuses anything but a bool
+        metadata.get("canonical_harmonic", 0),
     )
 
 
@@ -291,6 +295,8 @@ class LoadedModel:
             settings += f"|v={p.voxel!r}|{self.variant}|s={p.subcolumns}"
         if p.canonical_yaw:
             settings += "|canonical_yaw"
+        if p.canonical_harmonic:
+            settings += f"|h={p.canonical_harmonic}"
         self.identity: str = hashlib.sha256(settings.encode()).hexdigest()
 
     def __repr__(self) -> str:
@@ -371,8 +377,8 @@ def load_model(
     for method in ("project", "encode_panoramas", "soft_assignments"):
         if not hasattr(module, method):
             raise ModelFileError(f"{path}: archive lacks the {method}() method")
-    defaults = {"voxel": 0.0, "subcolumns": 1, "canonical_yaw": False}
-    for key in ("bandwidth", "radius", "normalisation", "voxel", "subcolumns", "canonical_yaw"):
+    defaults = {"voxel": 0.0, "subcolumns": 1, "canonical_yaw": False, "canonical_harmonic": 0}
+    for key in ("bandwidth", "radius", "normalisation", "voxel", "subcolumns", "canonical_yaw", "canonical_harmonic"):
         stored = getattr(module, key, defaults.get(key))
         wanted = metadata.get(key, defaults.get(key))
         if key in ("radius", "voxel"):

@@ -30,7 +30,10 @@ Yaw canonicalisation: with ``canonical_yaw`` the cloud is first turned about z b
 azimuthal harmonic, ``arg(sum_i r_i^2 exp(i 2b phi_i)) / 2b``. That angle turns with the cloud modulo one
 column (2 pi / 2b), so after the turn a cloud turned by any yaw differs from the unturned one by a whole number
 of columns, which the invariant network's column-roll invariance absorbs: together, the descriptor is the same
-at every yaw, not only at multiples of a column. Weights r^2: the azimuth of far points moves least under a
+at every yaw, not only at multiples of a column. ``canonical_harmonic`` h (0: 2b) turns by the h-th
+harmonic's phase instead, defined modulo 2 pi / h: with h dividing b/4 (8 at b = 32) the official network, whose
+last grids hold b/4 azimuth samples, is then exactly invariant at every yaw by itself (4x cheaper than the
+invariant variant), but the low harmonic's phase is only as stable as the scene's coarse layout. Weights r^2: the azimuth of far points moves least under a
 translation of the sensor (by t / r) and under voxel or beam sampling; under a translation the phase is no
 better than a random turn within a column, which is what the plain projection gets at every yaw.
 
@@ -62,6 +65,7 @@ class ProjectionConfig:
     voxel: float = 0.0
     subcolumns: int = 1
     canonical_yaw: bool = False
+    canonical_harmonic: int = 0
 
     def __post_init__(self) -> None:
         if int(self.bandwidth) != self.bandwidth or self.bandwidth < 1:
@@ -80,6 +84,15 @@ class ProjectionConfig:
         self.subcolumns = int(self.subcolumns)
         if not isinstance(self.canonical_yaw, bool):
             raise ValueError(f"canonical_yaw must be true or false, got {self.canonical_yaw!r}")
+        harmonic = self.canonical_harmonic
+        if (
+            isinstance(harmonic, bool)
+            or int(harmonic) != harmonic
+            or harmonic < 0
+            or (harmonic and 2 * self.bandwidth % harmonic)
+        ):
+            raise ValueError(f"canonical_harmonic must be 0 (2b) or a divisor of 2b, got {harmonic!r}")
+        self.canonical_harmonic = int(harmonic)
 
     def to_dict(self) -> dict:
         """Plain dict (for model file metadata)."""
@@ -103,6 +116,7 @@ def project_tensor(
     voxel: float = 0.0,
     subcolumns: int = 1,
     canonical_yaw: bool = False,
+    canonical_harmonic: int = 0,
 ) -> torch.Tensor:
     """TorchScript-friendly core of `project_points`: (N, >=3) float tensor -> (2b, 2b) tensor, same device.
 
@@ -129,7 +143,7 @@ def project_tensor(
     azimuth = torch.nan_to_num(torch.atan(y / x), nan=0.0) + torch.relu(-torch.sign(x)) * signed_pi
     colatitude = torch.acos(torch.clamp(z / depth, -1.0, 1.0))
     if canonical_yaw:
-        harmonic = float(size)
+        harmonic = float(canonical_harmonic if canonical_harmonic > 0 else size)
         # dropped points (0 * inf, NaN) weigh 0; a NaN azimuth only comes with a NaN weight
         weight = torch.nan_to_num(valid * sq, nan=0.0, posinf=0.0, neginf=0.0)
         phase = torch.nan_to_num(harmonic * azimuth, nan=0.0)
@@ -181,6 +195,7 @@ def project_points(points: torch.Tensor, config: ProjectionConfig | None = None)
         config.voxel,
         config.subcolumns,
         config.canonical_yaw,
+        config.canonical_harmonic,
     )
 
 
