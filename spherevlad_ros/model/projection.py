@@ -26,16 +26,18 @@ the nearest range in each non-empty slice. A turn by a fraction of a column then
 that fraction of a slice's worth, where the nearest-point pixel would jump; 1 (the official setting) is the
 nearest point of the whole pixel.
 
-Yaw canonicalisation: with ``canonical_yaw`` the cloud is first turned about z by the phase of its 2b-th
-azimuthal harmonic, ``arg(sum_i r_i^2 exp(i 2b phi_i)) / 2b``. That angle turns with the cloud modulo one
-column (2 pi / 2b), so after the turn a cloud turned by any yaw differs from the unturned one by a whole number
-of columns, which the invariant network's column-roll invariance absorbs: together, the descriptor is the same
-at every yaw, not only at multiples of a column. ``canonical_harmonic`` h (0: 2b) turns by the h-th
-harmonic's phase instead, defined modulo 2 pi / h: with h dividing b/4 (8 at b = 32) the official network, whose
-last grids hold b/4 azimuth samples, is then exactly invariant at every yaw by itself (4x cheaper than the
-invariant variant), but the low harmonic's phase is only as stable as the scene's coarse layout. Weights r^2: the azimuth of far points moves least under a
-translation of the sensor (by t / r) and under voxel or beam sampling; under a translation the phase is no
-better than a random turn within a column, which is what the plain projection gets at every yaw.
+Yaw canonicalisation: with ``canonical_yaw`` the cloud is first turned about z by the phase of its 2b-th azimuthal
+harmonic, ``arg(sum_i r_i^2 exp(i 2b phi_i)) / 2b``. That angle turns with the cloud modulo one column (2 pi / 2b),
+so after the turn a cloud turned by any yaw differs from the unturned one by a whole number of columns, which the
+invariant network's column-roll invariance absorbs: together, the descriptor is the same at every yaw, not only at
+multiples of a column. Weights r^2: the azimuth of far points moves least under a translation of the sensor (by t /
+r) and under voxel or beam sampling; under a translation the phase is no better than a random turn within a column,
+which is what the plain projection gets at every yaw.
+
+``canonical_harmonic`` h (0: 2b) turns by the h-th harmonic's phase instead, defined modulo 2 pi / h: with h
+dividing b/4 (8 at b = 32) the official network, whose last grids hold b/4 azimuth samples, is then exactly
+invariant at every yaw by itself (4x cheaper than the invariant variant), but the low harmonic's phase is only as
+stable as the scene's coarse layout.
 
 Defined degenerate results: an empty cloud, or one with no point inside the radius, gives an image of all -1
 (``"official"``) or all 0 (``"none"``); if every pixel holds the same range (max == min) the official image is
