@@ -92,3 +92,23 @@ def l2_distance_matrix(queries: np.ndarray, database: np.ndarray, dim: int) -> n
         return np.zeros((0, len(database)))
     # row by row, not |a|^2 + |b|^2 - 2ab: unit descriptors a few 1e-4 apart must not cancel to noise
     return np.stack([l2_distances(q, database, dim) for q in rows])
+
+
+class L2Distances:
+    """`distance`, `distance_matrix` and `distance_and_yaw` of a back end compared by L2 distance (`metric` "l2",
+    no yaw of its own); the class using it sets `dim`."""
+
+    metric = "l2"
+    dim: int
+
+    def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
+        """L2 distance float64 (M,) from query (dim,) to each row of database (M, dim)."""
+        return l2_distances(query, database, self.dim)
+
+    def distance_matrix(self, queries: np.ndarray, database: np.ndarray) -> np.ndarray:
+        """L2 distances float64 (Q, M) of many queries at once."""
+        return l2_distance_matrix(queries, database, self.dim)
+
+    def distance_and_yaw(self, query: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, None]:
+        """`distance`; no yaw (verification reads it from the panoramas)."""
+        return self.distance(query, database), None

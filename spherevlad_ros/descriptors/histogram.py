@@ -13,20 +13,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from spherevlad_ros.descriptors.base import (
-    default_panorama,
-    finite_xyz,
-    l2_distance_matrix,
-    l2_distances,
-    stack_each,
-)
+from spherevlad_ros.descriptors.base import L2Distances, default_panorama, finite_xyz, stack_each
 
 
-class HistogramDescriptor:
+class HistogramDescriptor(L2Distances):
     """Range x height histogram behind the `Descriptor` interface (float32 unit vector, range-major)."""
 
     name = "histogram"
-    metric = "l2"
     device = "cpu"
 
     def __init__(
@@ -60,18 +53,6 @@ class HistogramDescriptor:
     def compute_batch(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
         """Histograms of several clouds: float32 (B, dim)."""
         return stack_each(self, clouds)
-
-    def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
-        """L2 distance float64 (M,) from query (dim,) to each row of database (M, dim)."""
-        return l2_distances(query, database, self.dim)
-
-    def distance_matrix(self, queries: np.ndarray, database: np.ndarray) -> np.ndarray:
-        """L2 distances float64 (Q, M) of many queries at once."""
-        return l2_distance_matrix(queries, database, self.dim)
-
-    def distance_and_yaw(self, query: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, None]:
-        """`distance`; a histogram knows no yaw."""
-        return self.distance(query, database), None
 
     def panorama(self, points: np.ndarray) -> np.ndarray:
         """The default spherical projection (the histogram has none of its own)."""

@@ -7,12 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
-from spherevlad_ros.descriptors.base import l2_distance_matrix, l2_distances
+from spherevlad_ros.descriptors.base import L2Distances
 from spherevlad_ros.errors import ModelFileError
 from spherevlad_ros.model.model_file import LoadedModel, default_model_path, load_model
 
 
-class SphereVladDescriptor:
+class SphereVladDescriptor(L2Distances):
     """512-D unit descriptors of submaps compared by L2 distance.
 
     identity: sha256 of the weights' sha256 and the projection settings (LoadedModel.identity), so databases
@@ -20,8 +20,6 @@ class SphereVladDescriptor:
 
     `model` is a LoadedModel, a model file path, or None for the shipped ``spherevlad++`` file.
     """
-
-    metric = "l2"
 
     def __init__(self, model: LoadedModel | str | Path | None = None, device: str = "auto"):
         if model is None:
@@ -51,18 +49,6 @@ class SphereVladDescriptor:
     def compute_batch(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
         """Descriptors float32 (B, 512) of several submaps, encoded as one batch."""
         return self.model.encode_batch(clouds)
-
-    def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
-        """L2 distance float64 (M,) from query (512,) to each row of database (M, 512)."""
-        return l2_distances(query, database, self.dim)
-
-    def distance_matrix(self, queries: np.ndarray, database: np.ndarray) -> np.ndarray:
-        """L2 distances float64 (Q, M) of many queries at once."""
-        return l2_distance_matrix(queries, database, self.dim)
-
-    def distance_and_yaw(self, query: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, None]:
-        """`distance`; the descriptor resolves no yaw (verification reads it from the panoramas)."""
-        return self.distance(query, database), None
 
     def panorama(self, points: np.ndarray) -> np.ndarray:
         """The panorama float32 (2b, 2b) of a submap, exactly as the model projects it."""
