@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from spherevlad_ros.core.geometry import yaw_of
+from spherevlad_ros.descriptors.base import L2Distances
 from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
 from spherevlad_ros.evaluation.metrics import (
     chance_recall,
@@ -163,7 +164,7 @@ def test_oracle_and_random_through_protocol_sets(drive_data):
         assert rand["recall_at_1"] < 0.35, qs.name
 
 
-class RandomDescriptor:
+class RandomDescriptor(L2Distances):
     name, dim, identity = "random", 16, "random"
 
     def __init__(self) -> None:
@@ -174,12 +175,6 @@ class RandomDescriptor:
 
     def compute_batch(self, clouds):
         return np.stack([self.compute(c) for c in clouds])
-
-    def distance(self, query, database):
-        return np.linalg.norm(database - query, axis=1)
-
-    def distance_matrix(self, queries, database):
-        return np.stack([self.distance(q, database) for q in queries])
 
 
 def test_scancontext_and_random_end_to_end(drive_data):

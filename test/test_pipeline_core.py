@@ -16,17 +16,16 @@ from spherevlad_ros.core.runner import ScanRunner
 from spherevlad_ros.core.types import Scan
 from spherevlad_ros.core.verification import bev_translation, panorama_yaws, prepare_cloud, verify
 from spherevlad_ros.core.worker import ThreadedPipeline
-from spherevlad_ros.descriptors.base import default_panorama
+from spherevlad_ros.descriptors.base import L2Distances, default_panorama
 from spherevlad_ros.evaluation.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
 
 
-class TinyDescriptor:
+class TinyDescriptor(L2Distances):
     """A fast stand-in descriptor (a height histogram), optionally slow, for queue and input tests."""
 
     name = "tiny"
     dim = 8
     identity = "tiny-v1"
-    metric = "l2"
     device = "cpu"
 
     def __init__(self, delay: float = 0.0) -> None:
@@ -44,15 +43,6 @@ class TinyDescriptor:
 
     def compute_batch(self, clouds):
         return np.stack([self.compute(c) for c in clouds])
-
-    def distance_matrix(self, queries, database):
-        return np.stack([self.distance(q, database) for q in queries])
-
-    def distance(self, query, database):
-        return np.linalg.norm(np.asarray(database) - query, axis=1)
-
-    def distance_and_yaw(self, query, database):
-        return self.distance(query, database), None
 
     def panorama(self, points):
         return default_panorama(points)
