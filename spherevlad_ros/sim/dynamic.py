@@ -38,9 +38,9 @@ def _mix(x: np.ndarray) -> np.ndarray:
 
 def hash_uniform(seed: int, ids: np.ndarray, visits: np.ndarray, channel: int) -> np.ndarray:
     """Uniform [0, 1) numbers, a pure function of (seed, id, visit, channel), element-wise."""
-    x = _mix(np.full(np.shape(ids), np.uint64(seed & 0xFFFFFFFF) + np.uint64(channel << 40), np.uint64))
+    x = _mix(np.full(1, np.uint64(seed & 0xFFFFFFFF) + np.uint64(channel << 40), np.uint64))
     with np.errstate(over="ignore"):
-        x = _mix(x + np.asarray(ids, np.int64).astype(np.uint64))
+        x = _mix(x.reshape(()) + np.asarray(ids, np.int64).astype(np.uint64))
         x = _mix(x + np.asarray(visits, np.int64).astype(np.uint64) * np.uint64(0x632BE59BD9B4E019))
     return (x >> np.uint64(11)).astype(np.float64) * 2.0**-53
 
@@ -327,8 +327,8 @@ class FrameLayer:
                 rays = rays[(rays >= lo) & (rays < (hi if k < SECTORS else n_rays))]
             if not len(rays):
                 continue
-            o = origins[rays] if origins.strides[0] else np.broadcast_to(origins[0], (len(rays), 3))
-            d, f = scene.caster.cast(o, dirs[rays])
+            o = np.take(origins, rays, axis=0) if origins.strides[0] else np.broadcast_to(origins[0], (len(rays), 3))
+            d, f = scene.caster.cast(o, np.take(dirs, rays, axis=0))
             hit = (f >= 0) & (d < dist[rays])
             if hit.any():
                 r, ff = rays[hit], f[hit]
@@ -337,7 +337,7 @@ class FrameLayer:
                 out_d.append(d[hit])
                 out_m.append(scene.material[ff])
                 out_r.append(scene.refl[ff])
-                out_n.append(scene.normals[ff])
+                out_n.append(np.take(scene.normals, ff, axis=0))
         if not out_i:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3), np.float32)
         # Later scenes only replace hits they are nearer than, so keep each ray's last (nearest) hit.

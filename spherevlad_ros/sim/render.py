@@ -24,6 +24,11 @@ _EXTRA_NOISE = np.zeros(N_MATERIALS)
 _EXTRA_NOISE[[Material.FOLIAGE, Material.HEDGE, Material.GROUND]] = [0.05, 0.03, 0.01]
 
 
+def _rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """a[idx] for an index array over the first axis: np.take is several times faster than fancy indexing of rows."""
+    return np.take(a, idx, axis=0)
+
+
 @lru_cache(maxsize=16)
 def _float32_dirs(sensor: SensorModel) -> np.ndarray:
     return sensor.ray_table()[0].astype(np.float32)
@@ -41,8 +46,8 @@ def _windows(
     glass = np.zeros(r.shape, dtype=bool)
     if on.size == 0:
         return r, glass
-    p = (origins if len(origins) == 1 else origins[on]) + dirs[on] * r[on, None]
-    n = normals[on]
+    p = (origins if len(origins) == 1 else _rows(origins, on)) + _rows(dirs, on) * r[on, None]
+    n = _rows(normals, on)
     u = p[:, 0] * -n[:, 1] + p[:, 1] * n[:, 0]
     bay = 2.5 + (face[on] // 12 % 7) * 0.25  # one bay width per building box (12 faces each)
     fu = np.mod(u / bay, 1.0)
@@ -106,7 +111,7 @@ class _Sweep:
 
     def hit_origins(self, idx: np.ndarray) -> np.ndarray:
         """Origins of rays idx: (1, 3) for a sweep from one pose, else (len(idx), 3)."""
-        return self.origins[idx] if self.moving else self.origins[:1]
+        return _rows(self.origins, idx) if self.moving else self.origins[:1]
 
 
 def _fire(model: SensorModel, T: np.ndarray, Rz: np.ndarray, pose_at) -> tuple[np.ndarray, np.ndarray]:
@@ -125,8 +130,12 @@ def _fire(model: SensorModel, T: np.ndarray, Rz: np.ndarray, pose_at) -> tuple[n
     M = poses[:, :3, :3] @ Rz
     dx, dy, dz = _column_dirs(model)
     world_dirs = np.empty((len(col_times), n_beams, 3))
+    acc, term = np.empty(dx.shape), np.empty(dx.shape)
     for i in range(3):  # each column's rotation applied to its beams (explicit sums: twice as fast as einsum)
-        world_dirs[..., i] = M[:, i, 0:1] * dx + M[:, i, 1:2] * dy + M[:, i, 2:3] * dz
+        np.multiply(M[:, i, 0:1], dx, out=acc)
+        acc += np.multiply(M[:, i, 1:2], dy, out=term)
+        acc += np.multiply(M[:, i, 2:3], dz, out=term)
+        world_dirs[..., i] = acc
     return np.repeat(poses[:, :3, 3], n_beams, axis=0), world_dirs.reshape(-1, 3)
 
 
@@ -163,8 +172,9 @@ def _porous(world: World, sw: _Sweep, gen: np.random.Generator, layer) -> None:
     if vol.any():
         vi = porous_idx[vol]
         entry = dist[vi]
-        start = origins[vi] + world_dirs[vi] * (entry[:, None] + 1e-3)
-        exit_d, _ = caster.cast(start, world_dirs[vi])
+        dirs_vi = _rows(world_dirs, vi)
+        start = _rows(origins, vi) + dirs_vi * (entry[:, None] + 1e-3)
+        exit_d, _ = caster.cast(start, dirs_vi)
         depth = gen.exponential(1.0, vi.size) * POROSITY[mat[vi]]
         inside = depth < exit_d
         dist[vi[inside]] = entry[inside] + depth[inside]
@@ -174,7 +184,8 @@ def _porous(world: World, sw: _Sweep, gen: np.random.Generator, layer) -> None:
     if passing.any():
         pi = porous_idx[passing]
         skip = dist[pi] + restart[passing] + 0.02
-        d2, f2 = caster.cast(origins[pi] + world_dirs[pi] * skip[:, None], world_dirs[pi])
+        dirs_pi = _rows(world_dirs, pi)
+        d2, f2 = caster.cast(_rows(origins, pi) + dirs_pi * skip[:, None], dirs_pi)
         dist[pi] = skip + d2
         face[pi] = f2
         hit[pi] = f2 >= 0
@@ -244,25 +255,25 @@ def _surfaces(world: World, sw: _Sweep, model: SensorModel, wetness: float) -> _
     hit = sw.hit & ~_ego(model) if model.ego_boxes else sw.hit
     sel = np.flatnonzero(hit)
     f = sw.face[sel]
-    wd = sw.dirs[sel]
+    wd = _rows(sw.dirs, sel)
     # Looked up for every return (static faces are most of them), then replaced where no static face was hit.
     fi = np.maximum(f, 0)
     refl = world.face_reflectivity[fi].astype(np.float64)
-    nrm = world.raycaster.face_normals[fi]
+    nrm = _rows(world.raycaster.face_normals, fi)
     other = np.flatnonzero(f < 0)
     refl[other] = 0.05
     nrm[other] = -wd[other]
     if sw.dyn_refl is not None:
         dyn = f == -2
         refl[dyn] = sw.dyn_refl[sel[dyn]]
-        nrm[dyn] = sw.dyn_nrm[sel[dyn]]
+        nrm[dyn] = _rows(sw.dyn_nrm, sel[dyn])
     cos_inc = np.abs(nrm[:, 0] * wd[:, 0] + nrm[:, 1] * wd[:, 1] + nrm[:, 2] * wd[:, 2])
     ret = _Returns(sel, sw.dist[sel], f, sw.mat[sel], wd, refl, nrm, cos_inc, sw.hit_origins(sel))
     if wetness > 0:
         road = np.flatnonzero(ret.mat == Material.ROAD)
         if road.size:
-            o = ret.origins if len(ret.origins) == 1 else ret.origins[road]
-            xy = (o + wd[road] * ret.r[road, None])[:, :2]
+            o = ret.origins if len(ret.origins) == 1 else _rows(ret.origins, road)
+            xy = (o + _rows(wd, road) * ret.r[road, None])[:, :2]
             refl[road] *= np.where(_wet_patch(xy, world.seed), 1.0 - 0.8 * wetness, 1.0)
     return ret
 
@@ -298,7 +309,7 @@ def _points(
         intensity = intensity * np.exp(gen.normal(0.0, model.intensity_noise, sel.size))
     intensity = intensity + gen.normal(0.0, 0.02, sel.size)
     points = np.empty((sel.size, 4), dtype=np.float32)
-    d_sel = model.ray_table()[0][sel]
+    d_sel = _rows(model.ray_table()[0], sel)
     points[:, 0] = (Rz[0, 0] * d_sel[:, 0] + Rz[0, 1] * d_sel[:, 1]) * r
     points[:, 1] = (Rz[1, 0] * d_sel[:, 0] + Rz[1, 1] * d_sel[:, 1]) * r
     points[:, 2] = d_sel[:, 2] * r
