@@ -74,6 +74,17 @@ def test_same_rng_same_scan_other_rng_other_noise(world):
     assert not np.array_equal(a, render_scan(world, sensor, T, rng=6))
 
 
+def test_wet_patches_from_the_table_are_the_hashed_ones():
+    from spherevlad_ros.sim.render import _wet_cells, _wet_patch
+
+    xy = np.random.default_rng(0).uniform(-590.0, 590.0, (5000, 2))
+    cell = np.floor(xy / 3.0).astype(np.int64)
+    hashed = _wet_cells(5, cell[:, 0] * 1_000_003 + cell[:, 1])
+    assert np.array_equal(_wet_patch(xy, 5), hashed)
+    assert np.array_equal(_wet_patch(np.vstack([xy, [[900.0, 0.0]]]), 5)[:-1], hashed)  # outside the table
+    assert 0.3 < hashed.mean() < 0.37
+
+
 def test_bad_pose_is_rejected(world):
     with pytest.raises(ValueError, match="4x4"):
         render_scan(world, "vlp16", np.full((4, 4), np.nan))

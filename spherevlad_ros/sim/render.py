@@ -62,8 +62,8 @@ def _windows(
 
 @lru_cache(maxsize=16)
 def _column_dirs(sensor: SensorModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """x, y, z of the sensor-frame rays as contiguous (columns, beams) arrays."""
-    d = sensor.ray_table()[0].reshape(sensor.columns, sensor.beams, 3)
+    """x, y, z of the sensor-frame rays as contiguous (columns, beams) float32 arrays."""
+    d = _float32_dirs(sensor).reshape(sensor.columns, sensor.beams, 3)
     return tuple(np.ascontiguousarray(d[..., j]) for j in range(3))
 
 
@@ -83,12 +83,31 @@ def _ring_offsets(sensor: SensorModel) -> tuple[np.ndarray, np.ndarray]:
     return ring.astype(np.uint16), beam_range_offsets(sensor)[ring]
 
 
-def _wet_patch(xy: np.ndarray, seed: int) -> np.ndarray:
-    """True where the ground at xy is in a wet patch (3 m cells, a third of them, fixed in the world)."""
+def _wet_cells(seed: int, keys: np.ndarray) -> np.ndarray:
     from .dynamic import hash_uniform
 
+    return hash_uniform(seed, keys, np.zeros(len(keys), np.int64), 11) < 0.33
+
+
+_WET_TABLE_CELLS = 200
+"""The wet-patch table covers cells -200..199 (+-600 m); points outside are hashed one by one."""
+
+
+@lru_cache(maxsize=4)
+def _wet_table(seed: int, lo: int, hi: int) -> np.ndarray:
+    """_wet_cells of the cells lo..hi-1 on both axes, as a [x, y] table (hashing per point is the slow part)."""
+    c = np.arange(lo, hi, dtype=np.int64)
+    return _wet_cells(seed, (c[:, None] * 1_000_003 + c[None, :]).ravel()).reshape(len(c), len(c))
+
+
+def _wet_patch(xy: np.ndarray, seed: int) -> np.ndarray:
+    """True where the ground at xy is in a wet patch (3 m cells, a third of them, fixed in the world)."""
     cell = np.floor(xy / 3.0).astype(np.int64)
-    return hash_uniform(seed, cell[:, 0] * 1_000_003 + cell[:, 1], np.zeros(len(cell), np.int64), 11) < 0.33
+    lo, hi = -_WET_TABLE_CELLS, _WET_TABLE_CELLS
+    inside = np.all((cell >= lo) & (cell < hi), axis=1)
+    if not inside.all():
+        return _wet_cells(seed, cell[:, 0] * 1_000_003 + cell[:, 1])
+    return _wet_table(seed, lo, hi)[cell[:, 0] - lo, cell[:, 1] - lo]
 
 
 @dataclass
@@ -127,10 +146,10 @@ def _fire(model: SensorModel, T: np.ndarray, Rz: np.ndarray, pose_at) -> tuple[n
     n_beams = model.beams
     col_times = times[::n_beams]
     poses = np.asarray(pose_at(col_times), dtype=np.float64)
-    M = poses[:, :3, :3] @ Rz
+    M = (poses[:, :3, :3] @ Rz).astype(np.float32)  # float32 like the rays Embree casts
     dx, dy, dz = _column_dirs(model)
-    world_dirs = np.empty((len(col_times), n_beams, 3))
-    acc, term = np.empty(dx.shape), np.empty(dx.shape)
+    world_dirs = np.empty((len(col_times), n_beams, 3), np.float32)
+    acc, term = np.empty_like(dx), np.empty_like(dx)
     for i in range(3):  # each column's rotation applied to its beams (explicit sums: twice as fast as einsum)
         np.multiply(M[:, i, 0:1], dx, out=acc)
         acc += np.multiply(M[:, i, 1:2], dy, out=term)
