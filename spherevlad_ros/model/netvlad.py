@@ -12,6 +12,14 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def l2_normalize(x: torch.Tensor, dim: int, eps: float = 1e-12) -> torch.Tensor:
+    """F.normalize(x, p=2, dim=dim): x / max(||x||, eps), as one sum of squares (F.normalize's norm kernel is
+    much slower, forward and backward, when `dim` is not the innermost dimension)."""
+    return (
+        x / (x * x).sum(dim, keepdim=True).clamp_min(eps * eps).sqrt()
+    )  # clamped before the root: finite gradients at 0
+
+
 class NetVLAD(nn.Module):
     """NetVLAD with parameters `centroids` (K, D), `conv.weight` (K, D, 1, 1), `conv.bias` (K,)."""
 
@@ -45,18 +53,18 @@ class NetVLAD(nn.Module):
     def soft_assignments(self, x: torch.Tensor) -> torch.Tensor:
         """Soft assignment of every local feature to every cluster: [B, K, H*W], sums to 1 over K."""
         if self.normalize_input:
-            x = F.normalize(x, p=2.0, dim=1)
+            x = l2_normalize(x, 1)
         return self._assign(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """[B, D, H, W] local features -> [B, K*D] unit descriptors."""
         if self.normalize_input:
-            x = F.normalize(x, p=2.0, dim=1)
+            x = l2_normalize(x, 1)
         n, c = x.size(0), x.size(1)
         soft_assign = self._assign(x)
         x_flat = x.view(n, c, -1)
         # sum_i a_ki (x_i - c_k) = (A X^T)_k - (sum_i a_ki) c_k: same value as the official broadcast, less memory
         vlad = torch.bmm(soft_assign, x_flat.transpose(1, 2)) - soft_assign.sum(dim=2).unsqueeze(2) * self.centroids
-        vlad = F.normalize(vlad, p=2.0, dim=2)
+        vlad = l2_normalize(vlad, 2)
         vlad = vlad.reshape(n, -1)
-        return F.normalize(vlad, p=2.0, dim=1)
+        return l2_normalize(vlad, 1)

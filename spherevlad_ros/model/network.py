@@ -23,11 +23,10 @@ import copy
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from spherevlad_ros.model.attention import SpatialAttention
-from spherevlad_ros.model.netvlad import NetVLAD
+from spherevlad_ros.model.netvlad import NetVLAD, l2_normalize
 
 MODEL_NAMES = ("spherevlad++", "spherevlad")
 VARIANTS = ("invariant", "official")
@@ -44,7 +43,8 @@ class FoldedBatchNorm3d(nn.BatchNorm3d):
 
 
 def _block(conv: nn.Module, features: int, batch_norm: bool) -> nn.Sequential:
-    return nn.Sequential(conv, nn.BatchNorm3d(features) if batch_norm else nn.Identity(), nn.ReLU())
+    # In place: the block's output is the largest tensor of the network and nothing keeps its input.
+    return nn.Sequential(conv, nn.BatchNorm3d(features) if batch_norm else nn.Identity(), nn.ReLU(inplace=True))
 
 
 class SphereVLADNet(nn.Module):
@@ -129,7 +129,7 @@ class SphereVLADNet(nn.Module):
         n = x.size(0)
         y = self.encode_grid(x)
         y = y.reshape(y.size(0), y.size(1), y.size(2), y.size(3) * y.size(4))
-        y = self.attention(F.normalize(y, p=2.0, dim=1))
+        y = self.attention(l2_normalize(y, 1))
         if self.invariant:
             k, c, h, w = y.size(0) // n, y.size(1), y.size(2), y.size(3)
             y = y.reshape(k, n, c, h, w).permute(1, 2, 3, 0, 4).reshape(n, c, h, k * w)

@@ -46,7 +46,7 @@ def official_conv_blocks(bandwidth: int = 32, batch_norm: bool = True) -> nn.Mod
         parts: list[nn.Module] = [conv]
         if batch_norm:
             parts.append(nn.BatchNorm3d(s["nfeature_out"]))
-        parts.append(nn.ReLU())
+        parts.append(nn.ReLU(inplace=True))  # the block's output is the largest tensor; nothing keeps its input
         blocks.append(nn.Sequential(*parts))
     return nn.ModuleList(blocks)
 

@@ -134,12 +134,24 @@ def _s2_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Constan
         arg = np.outer(n, ang + a)
         phase[g, ring, :, 0] = _gamma_weights(n_l)[:, None] * np.cos(arg)
         phase[g, ring, :, 1] = -_gamma_weights(n_l)[:, None] * np.sin(arg)
+    # Beta synthesis of slot m and of slot -m side by side for every m >= 0, as [m, l, (+m / -m, ring, n, beta)]:
+    # the real input's x^l_{-m} = (-1)^m conj(x^l_m) is applied after it, in the alpha synthesis's columns.
+    syn = syn.reshape(2 * n_l, len(rings) * (n_l + 1) * b2, n_l).transpose(0, 2, 1)  # [slot, l, K']
+    pos_neg = np.zeros((n_l, n_l, 2, syn.shape[2]))
+    pos_neg[:, :, 0] = syn[:n_l]
+    pos_neg[1:, :, 1] = syn[2 * n_l - np.arange(1, n_l)]  # slot of -m
+    # Alpha synthesis [(alpha, re/im), (m >= 0, re/im of x_m, +m / -m)] with the mirror's signs folded in.
+    a_full = _inverse_alpha_complex(b_out, n_l).reshape(4 * b_out, 2 * n_l, 2)  # [(alpha, ri'), slot, ri]
+    a_syn = np.zeros((4 * b_out, n_l, 2, 2))
+    a_syn[:, :, :, 0] = a_full[:, :n_l]
+    m = np.arange(1, n_l)
+    sign = (-1.0) ** m[:, None] * np.array([1.0, -1.0])[None, :]  # (-1)^m, and conj for the imaginary part
+    a_syn[:, 1:, :, 1] = a_full[:, 2 * n_l - m] * sign[None]
     return {
         "e_alpha": e_alpha,
-        "w_analysis": w,
-        "m_sign": (-1.0) ** np.arange(1, n_l)[::-1, None],  # (-1)^m for the m < 0 slots, from m = L-1 down to 1
-        "d_ring": syn.reshape(2 * n_l, len(rings) * (n_l + 1) * b2, n_l),
-        "a_synthesis": _inverse_alpha_complex(b_out, n_l),
+        "w_analysis": w.transpose(0, 2, 1),  # [m, beta, l]
+        "d_ring": pos_neg.reshape(n_l, n_l, -1),
+        "a_synthesis": a_syn.reshape(4 * b_out, 4 * n_l),
         "g_phase": phase.reshape(len(grid), -1),
     }
 
@@ -169,8 +181,10 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
         "e_gamma": e_gamma,
         "w_analysis": w,
         "mp_sign": mp_sign,
-        # cos / sin of m * (one input alpha step), to turn the alpha DFT of a signal into that of its roll by one
-        "roll_phase": np.stack([np.cos(m * np.pi / b_in), np.sin(m * np.pi / b_in)], 1),
+        # the alpha DFT of the signal rolled by one sample (torch.roll(x, 1, dims=3)): angles one step later
+        "e_alpha_roll": np.stack(
+            [np.cos(np.outer(m, ang + np.pi / b_in)), np.sin(np.outer(m, ang + np.pi / b_in))], 1
+        ).reshape(2 * n_l, b2),
         "k_spectrum": _complex(k).reshape(len(grid), -1),
         "d_synthesis": _synthesis_matrix(b_out, n_l),
         "g_synthesis": _inverse_gamma(b_out, n_l),
@@ -340,22 +354,31 @@ class S2Convolution(_SphericalConvolution):
         bo2 = 2 * n_l
         nb = x.shape[0]
         fi, fo = self.nfeature_in, self.nfeature_out
-        xf = torch.mm(x.reshape(nb * fi * b2, b2), self.e_alpha)  # [(B, I, beta), (m, re/im)]
-        xf = torch.view_as_complex(xf.reshape(nb * fi, b2, n_l, 2)).permute(2, 1, 0).contiguous()  # [m, beta, B*I]
-        xh = torch.bmm(self.w_analysis, torch.view_as_real(xf).reshape(n_l, b2, nb * fi * 2))  # [m >= 0, l, B*I*2]
-        xh = torch.view_as_complex(xh.reshape(n_l, n_l, nb * fi, 2))
-        # m < 0 from the real input's symmetry x^l_{-m} = (-1)^m conj(x^l_m); slot L (Nyquist) stays zero.
-        neg = torch.conj(xh[1:].flip(0)) * self.m_sign.reshape(n_l - 1, 1, 1)
-        xh = torch.cat([xh, torch.zeros_like(xh[:1]), neg], 0)  # [m slot, l, B*I]
-        # Beta synthesis per (m, ring, n), then alpha, then gamma with the kernel folded in.
-        g = torch.bmm(self.d_ring, torch.view_as_real(xh).reshape(2 * n_l, n_l, nb * fi * 2))
-        g = g.reshape(2 * n_l, -1, nb * fi, 2).permute(0, 3, 1, 2).reshape(4 * n_l, -1)  # [(m, re/im), ...]
-        a = torch.mm(self.a_synthesis, g)  # [(alpha, re/im), (ring, n, beta, B, I)]
-        rings = a.shape[1] // ((n_l + 1) * bo2 * nb * fi)
-        a = a.reshape(bo2, 2, rings, n_l + 1, bo2, nb, fi).permute(5, 4, 0, 6, 2, 3, 1).reshape(nb * bo2 * bo2, -1)
-        w = self.frozen_spectrum if self.frozen else self.kernel_spectrum()
-        out = torch.mm(a, w).reshape(nb, bo2, bo2, fo, bo2).permute(0, 3, 1, 2, 4).contiguous()
-        return out.add_(self.frozen_bias if self.frozen else self.bias)
+        bi = nb * fi
+        xf = torch.mm(x.reshape(bi * b2, b2), self.e_alpha)  # [(B, I, beta), (m, re/im)]
+        xf = xf.reshape(bi, b2, n_l, 2).permute(2, 0, 3, 1).reshape(n_l, bi * 2, b2)  # [m, (B, I, re/im), beta]
+        xh = torch.bmm(xf, self.w_analysis)  # [m >= 0, (B, I, re/im), l]
+        # Beta synthesis of slots m and -m, then alpha (the mirror's signs are in a_synthesis), then gamma with
+        # the kernel folded in.
+        g = torch.bmm(xh, self.d_ring)  # [m, (B, I, re/im), (+m / -m, ring, n, beta)]
+        kp = g.shape[2] // 2
+        g = g.reshape(n_l, bi, 2, 2, kp).permute(1, 0, 2, 3, 4).reshape(bi, 4 * n_l, kp)
+        a = torch.bmm(self.a_synthesis.expand(bi, 4 * n_l, 4 * n_l), g)  # [(B, I), (alpha, re/im), (ring, n, beta)]
+        rings = kp // ((n_l + 1) * bo2)
+        a = a.reshape(nb, fi, bo2, 2, rings, n_l + 1, bo2).permute(0, 6, 2, 1, 4, 5, 3).reshape(nb, bo2 * bo2, -1)
+        w = self.frozen_spectrum if self.frozen else self.kernel_spectrum()  # [(I, ring, n, re/im), (O, gamma)]
+        bias = self.frozen_bias if self.frozen else self.bias
+        k = w.shape[0]
+        if torch.is_grad_enabled() or torch.jit.is_tracing() or torch.compiler.is_compiling():
+            out = torch.mm(a.reshape(nb * bo2 * bo2, k), w).reshape(nb, bo2, bo2, fo, bo2).permute(0, 3, 1, 2, 4)
+            return out.contiguous().add_(bias)
+        # Eager without autograd: each panorama's GEMM writes its output in place, one output channel per batch entry
+        # (a trace or export would fix the loop's length, so they take the branch above).
+        w3 = w.reshape(k, fo, bo2).permute(1, 0, 2).contiguous()
+        out = x.new_empty(nb, fo, bo2 * bo2, bo2)
+        for i in range(nb):
+            torch.bmm(a[i].expand(fo, bo2 * bo2, k), w3, out=out[i])
+        return out.view(nb, fo, bo2, bo2, bo2).add_(bias)
 
 
 class SO3Convolution(_SphericalConvolution):
@@ -389,14 +412,10 @@ class SO3Convolution(_SphericalConvolution):
         n_l = self.b_out
         nb = x.shape[0]
         fi, fo = self.nfeature_in, self.nfeature_out
-        y = torch.matmul(self.e_alpha, x.reshape(nb * fi * b2, b2, b2))  # [(B, I, beta), (m, cos/sin), gamma]
+        xs = x.reshape(nb * fi * b2, b2, b2)
+        y = torch.matmul(self.e_alpha, xs)  # [(B, I, beta), (m, cos/sin), gamma]
         if with_roll:
-            # a roll by one step multiplies the alpha spectrum by e^{-i m step}: a rotation of each (cos, sin) pair
-            yc = y.reshape(nb, fi * b2, n_l, 2, b2)
-            c = self.roll_phase[:, 0].reshape(n_l, 1)
-            s = self.roll_phase[:, 1].reshape(n_l, 1)
-            rolled = torch.stack([c * yc[:, :, :, 0] - s * yc[:, :, :, 1], s * yc[:, :, :, 0] + c * yc[:, :, :, 1]], 3)
-            y = torch.cat([yc, rolled], 0)
+            y = torch.cat([y, torch.matmul(self.e_alpha_roll, xs)], 0)
             nb = 2 * nb
         y = torch.mm(y.reshape(nb * fi * b2 * n_l, 2 * b2), self.e_gamma)  # [(B, I, beta, m), (p, re/im)]
         xf = torch.view_as_complex(y.reshape(nb * fi, b2, n_l * 2 * n_l, 2)).permute(2, 1, 0).contiguous()
