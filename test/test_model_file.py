@@ -20,6 +20,7 @@ from spherevlad_ros.model import (
     export_model,
     export_untrained_model,
     load_model,
+    rescript_model,
     resolve_device,
 )
 from spherevlad_ros.model.model_file import METADATA_FILE
@@ -81,6 +82,18 @@ def test_export_matches_eager_model_and_is_reproducible(tmp_path, loaded):
     assert again["weights_sha256"] == loaded.sha256
     other = export_untrained_model(tmp_path / "other.pt", "spherevlad++", seed=4, bandwidth=BANDWIDTH)
     assert other["weights_sha256"] != loaded.sha256
+
+
+def test_rescript_keeps_weights_record_and_descriptors(tmp_path, model_path, loaded):
+    out = tmp_path / "rescripted.pt"
+    meta = rescript_model(model_path, out)
+    again = load_model(out, device="cpu")
+    assert meta["weights_sha256"] == loaded.metadata["weights_sha256"] == again.metadata["weights_sha256"]
+    assert again.metadata["training"] == loaded.metadata["training"]
+    for key in ("name", "variant", "bandwidth", "radius", "voxel", "subcolumns", "canonical_yaw"):
+        assert again.metadata[key] == loaded.metadata[key], key
+    for seed in range(3):
+        assert np.allclose(again.encode_points(cloud(seed)), loaded.encode_points(cloud(seed)), atol=1e-5)
 
 
 def test_encode_api(loaded):

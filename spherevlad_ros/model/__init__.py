@@ -9,6 +9,7 @@ from spherevlad_ros.model.model_file import (
     export_model,
     export_untrained_model,
     load_model,
+    rescript_model,
     resolve_device,
 )
 from spherevlad_ros.model.network import MODEL_NAMES, SphereVLADNet, build_model, from_official_state_dict
@@ -27,5 +28,6 @@ __all__ = [
     "load_model",
     "project_numpy",
     "project_points",
+    "rescript_model",
     "resolve_device",
 ]

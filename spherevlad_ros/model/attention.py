@@ -46,10 +46,15 @@ class SpatialAttention(nn.Module):
         query = self.query_conv(x).view(b, -1, h * w).permute(0, 2, 1)
         key = self.key_conv(x).view(b, -1, h * w)
         value = self.value_conv(x).view(b, -1, h * w)
-        # unbind / stack rather than indexing and writing into a preallocated output: the backward of x[i] is a
-        # zero tensor of x's full size per sample, quadratic in the batch.
-        qs, ks, vs = query.unbind(0), key.unbind(0), value.unbind(0)
-        outs: list[torch.Tensor] = []
+        if torch.is_grad_enabled():
+            # unbind / stack: the backward of indexing x[i] is a zero tensor of x's full size per sample
+            qs, ks, vs = query.unbind(0), key.unbind(0), value.unbind(0)
+            outs: list[torch.Tensor] = []
+            for i in range(b):
+                outs.append(torch.mm(vs[i], torch.softmax(torch.mm(qs[i], ks[i]), dim=-1).t()))
+            return self.gamma * torch.stack(outs).view(b, c, h, w) + x
+        out = torch.empty_like(value)  # without autograd, writing in place is faster (TorchScript: twice)
         for i in range(b):
-            outs.append(torch.mm(vs[i], torch.softmax(torch.mm(qs[i], ks[i]), dim=-1).t()))
-        return self.gamma * torch.stack(outs).view(b, c, h, w) + x
+            attention = torch.softmax(torch.mm(query[i], key[i]), dim=-1)
+            out[i] = torch.mm(value[i], attention.t())
+        return self.gamma * out.view(b, c, h, w) + x

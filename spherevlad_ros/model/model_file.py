@@ -408,3 +408,34 @@ def load_model(
     if probe.shape != (loaded.dim,):
         raise ModelFileError(f"{path}: model returns shape {probe.shape}, metadata says ({loaded.dim},)")
     return loaded
+
+
+def rescript_model(src: str | Path, dst: str | Path | None = None) -> dict:
+    """Export the weights, projection and training record of model file `src` again with this version's code.
+
+    A model file carries the network code it was scripted with; this gives a file that runs the current one (for
+    example after a speed-up of the spherical core) with the same weights (same `weights_sha256`). Writes `dst`
+    (default: `src`, atomically) and returns the new metadata.
+    """
+    old = load_model(src, device="cpu")
+    meta = old.metadata
+    net = build_model(
+        meta["name"],
+        int(meta["bandwidth"]),
+        batch_norm=bool(meta["batch_norm"]),
+        attention=bool(meta["attention"]),
+        variant=str(meta.get("variant", "official")),
+    )
+    tensors = {k.removeprefix("net."): v for k, v in old.module.state_dict().items()}
+    net.load_state_dict({k: tensors[k] for k in net.state_dict()})
+    new = export_model(
+        net.eval(),
+        src if dst is None else dst,
+        name=meta["name"],
+        projection=projection_from_metadata(meta),
+        training=meta.get("training", {}),
+    )
+    if new["weights_sha256"] != meta["weights_sha256"]:
+        raise ModelFileError(f"re-scripting {src} changed its weights: {meta['weights_sha256'][:12]} -> "
+                             f"{new['weights_sha256'][:12]}")  # fmt: skip
+    return new
