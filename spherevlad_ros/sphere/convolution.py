@@ -16,7 +16,7 @@ weights, with their gamma shifts, are folded into the last GEMM (exactly the sam
 Packing: only degrees l < L = b_out are used. The alpha frequency m (and the contracted p of SO(3) inputs) runs over
 2L slots in FFT order 0..L-1, -L..-1 whose Nyquist slot -L has zero coefficients; the output's gamma frequency n is
 kept for n = 0..L only (the output is real, so n < 0 are the conjugates). Inputs are real, so their spectra are
-computed for m >= 0 and mirrored to m < 0.
+computed for m >= 0: SO(3) layers mirror them to m < 0, S2 layers fold the mirror into their synthesis constants.
 Complex constants are stored as real tensors with a trailing (re, im) axis, because nn.Module.to(dtype) would drop
 the imaginary part of complex buffers.
 """
