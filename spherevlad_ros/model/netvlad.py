@@ -14,10 +14,9 @@ from torch import nn
 
 def l2_normalize(x: torch.Tensor, dim: int, eps: float = 1e-12) -> torch.Tensor:
     """F.normalize(x, p=2, dim=dim): x / max(||x||, eps), as one sum of squares (F.normalize's norm kernel is
-    much slower, forward and backward, when `dim` is not the innermost dimension)."""
-    return (
-        x / (x * x).sum(dim, keepdim=True).clamp_min(eps * eps).sqrt()
-    )  # clamped before the root: finite gradients at 0
+    much slower, forward and backward, when `dim` is not the innermost dimension). The sum is clamped before the
+    root, so the gradient stays finite where x is 0."""
+    return x / (x * x).sum(dim, keepdim=True).clamp_min(eps * eps).sqrt()
 
 
 class NetVLAD(nn.Module):

@@ -94,20 +94,19 @@ _WET_TABLE_CELLS = 200
 
 
 @lru_cache(maxsize=4)
-def _wet_table(seed: int, lo: int, hi: int) -> np.ndarray:
-    """_wet_cells of the cells lo..hi-1 on both axes, as a [x, y] table (hashing per point is the slow part)."""
-    c = np.arange(lo, hi, dtype=np.int64)
+def _wet_table(seed: int) -> np.ndarray:
+    """_wet_cells of the table's cells on both axes, as an [x, y] table (hashing per point is the slow part)."""
+    c = np.arange(-_WET_TABLE_CELLS, _WET_TABLE_CELLS, dtype=np.int64)
     return _wet_cells(seed, (c[:, None] * 1_000_003 + c[None, :]).ravel()).reshape(len(c), len(c))
 
 
 def _wet_patch(xy: np.ndarray, seed: int) -> np.ndarray:
     """True where the ground at xy is in a wet patch (3 m cells, a third of them, fixed in the world)."""
     cell = np.floor(xy / 3.0).astype(np.int64)
-    lo, hi = -_WET_TABLE_CELLS, _WET_TABLE_CELLS
-    inside = np.all((cell >= lo) & (cell < hi), axis=1)
-    if not inside.all():
+    if not np.all((cell >= -_WET_TABLE_CELLS) & (cell < _WET_TABLE_CELLS)):
         return _wet_cells(seed, cell[:, 0] * 1_000_003 + cell[:, 1])
-    return _wet_table(seed, lo, hi)[cell[:, 0] - lo, cell[:, 1] - lo]
+    index = cell + _WET_TABLE_CELLS
+    return _wet_table(seed)[index[:, 0], index[:, 1]]
 
 
 @dataclass
