@@ -172,3 +172,23 @@ def test_a_low_canonical_harmonic_makes_the_official_variant_invariant_at_every_
     for bad in (3, -1, True, 2.5):
         with pytest.raises(ValueError, match="canonical_harmonic"):
             ProjectionConfig(16, canonical_harmonic=bad)
+
+
+def test_a_height_signal_model_file_states_its_input_and_is_invariant_at_every_yaw(tmp_path) -> None:
+    from spherevlad_ros.core.geometry import yaw_matrix
+
+    net = _trained_like("spherevlad++", "invariant")
+    rng = np.random.default_rng(6)
+    cloud = np.concatenate([rng.uniform(-30, 30, (4000, 3)), rng.normal([12, -5, 2], 1.5, (800, 3))]).astype(np.float32)
+    projection = ProjectionConfig(16, 50.0, subcolumns=4, canonical_yaw=True, signal="height", height_offset=1.5)
+    export_model(net, tmp_path / "height.pt", name="spherevlad++", projection=projection)
+    export_model(net, tmp_path / "range.pt", name="spherevlad++", projection=ProjectionConfig(16, 50.0))
+    model = load_model(tmp_path / "height.pt", device="cpu")
+    assert model.metadata["signal"] == "height" and model.metadata["height_offset"] == 1.5
+    assert model.projection == projection
+    assert model.identity != load_model(tmp_path / "range.pt", device="cpu").identity
+    base = model.encode_points(cloud)
+    # turns where no point of this cloud crosses a cell border by rounding
+    for yaw in (0.7, 10.0, 44.9, 200.0):
+        turned = (cloud.astype(np.float64) @ yaw_matrix(np.deg2rad(yaw))[:3, :3].T).astype(np.float32)
+        assert float(np.linalg.norm(model.encode_points(turned) - base) / np.linalg.norm(base)) < 1e-5, yaw

@@ -275,3 +275,22 @@ def test_runner_resets_on_a_backwards_time_jump_when_asked(frames):
             # bag's three clouds only without the option
             assert warned.count("stamp_backwards") == (3 if resets else 6)
             assert runner.guard.stamps.last_stamp == (90.2 if resets else 100.8)
+
+
+@pytest.mark.parametrize("signal", ["range", "height"])
+def test_panorama_yaw_from_a_canonical_yaw_model_is_the_submaps_own(frames, tmp_path, signal):
+    from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
+    from spherevlad_ros.model import build_model, export_model
+    from spherevlad_ros.model.projection import ProjectionConfig
+
+    # the model turns every cloud to a canonical yaw modulo 45 deg (8th harmonic); the yaw hypotheses must still be
+    # the submaps' relative yaw
+    projection = ProjectionConfig(subcolumns=4, canonical_yaw=True, canonical_harmonic=8, signal=signal)
+    path = tmp_path / "canonical.pt"
+    export_model(build_model("spherevlad", variant="invariant"), path, name="spherevlad", projection=projection)
+    descriptor = SphereVladDescriptor(path, device="cpu")
+    pts = frames[0].points
+    for yaw in (0.4, -1.9, 3.0):
+        q = (pts @ yaw_matrix(-yaw)[:3, :3].T).astype(np.float32)  # T_match_query = Rz(yaw)
+        best = panorama_yaws(descriptor.panorama(q), descriptor.panorama(pts), 1)[0]
+        assert abs(np.angle(np.exp(1j * (best - yaw)))) < 2 * np.pi / 64 + 1e-6

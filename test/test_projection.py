@@ -209,3 +209,38 @@ def test_subcolumns_average_the_nearest_range_of_azimuth_slices():
                                   project_numpy(pts, RAW))  # fmt: skip
     with pytest.raises(ValueError, match="subcolumns"):
         ProjectionConfig(subcolumns=0)
+
+
+HEIGHT = ProjectionConfig(normalisation="none", signal="height")
+
+
+def test_height_signal_puts_the_highest_point_of_a_polar_cell_in_its_pixel():
+    # rho 10 m at azimuth 0 (column 32), row floor(10 / 50 * 64) = 12; heights above 2 m below the sensor
+    points = np.array([[10.0, 0.0, -1.0], [10.1, 0.0, 1.5], [10.15, 0.0, 0.3], [30.0, 0.0, 20.0]], np.float32)
+    image = project_numpy(points, HEIGHT)
+    assert image[12, 32] == pytest.approx(3.5)
+    assert image[38, 32] == pytest.approx(8.0)  # clipped at height_span
+    assert np.count_nonzero(image) == 2
+    # the same cells in any order, and with many more points below the top one, hold the same value
+    below = np.random.default_rng(0).uniform([-0.05, 0.0, -0.5], [0.05, 0.0, 0.5], (200, 3))
+    denser = np.concatenate([points, points[:1] + below])
+    np.testing.assert_array_equal(project_numpy(denser[::-1].astype(np.float32), HEIGHT), image)
+    # fixed normalisation: height / span to [-1, 1], empty pixels -1
+    official = project_numpy(points, ProjectionConfig(signal="height"))
+    assert official[12, 32] == pytest.approx(3.5 / 8.0 * 2 - 1)
+    assert official[0, 0] == -1.0
+
+
+def test_height_signal_turns_by_column_rolls_and_drops_bad_points():
+    rng = np.random.default_rng(4)
+    points = rng.uniform([-40, -40, -2], [40, 40, 6], (5000, 3)).astype(np.float32)
+    turn = 2 * math.pi / 64 * 5
+    rot = np.array([[math.cos(turn), -math.sin(turn), 0], [math.sin(turn), math.cos(turn), 0], [0, 0, 1]])
+    a = project_numpy(points, HEIGHT)
+    b = project_numpy((points @ rot.T).astype(np.float32), HEIGHT)
+    assert (np.roll(a, -5, 1) == b).mean() > 0.98  # a few points sit on a column border
+    bad = np.concatenate([points, [[5.0, 0.0, np.nan], [np.nan, 1.0, 1.0], [0.0, 0.0, 3.0], [60.0, 0.0, 1.0]]])
+    np.testing.assert_array_equal(project_numpy(bad.astype(np.float32), HEIGHT), a)
+    for kwargs in ({"signal": "intensity"}, {"height_span": 0.0}, {"height_offset": float("inf")}):
+        with pytest.raises(ValueError):
+            ProjectionConfig(**kwargs)

@@ -339,6 +339,9 @@ def test_export_command_writes_a_loadable_model(tmp_path) -> None:
     pano = torch.zeros(2, 1, 16, 16)
     with torch.no_grad():
         assert torch.allclose(loaded.encode_panoramas(pano), net.eval()(pano), atol=1e-5)
+    assert main([*args, "--bandwidth", "8", "--signal", "height", "--height-offset", "1.7"]) == 0
+    height = load_model(out, device="cpu").projection
+    assert (height.signal, height.height_offset, height.height_span) == ("height", 1.7, 8.0)
 
 
 def _random_training_data(seed: int = 0):

@@ -75,6 +75,8 @@ def cmd_export(args: argparse.Namespace) -> int:
         voxel=args.voxel,
         subcolumns=args.subcolumns,
         canonical_yaw=args.canonical_yaw,
+        signal=args.signal,
+        height_offset=args.height_offset,
     )
     net = build_model(args.model, projection.bandwidth, variant=args.variant)
     net.load_state_dict(state["model"] if "model" in state else state)
@@ -130,6 +132,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action=argparse.BooleanOptionalAction,
         default=True,
         help="turn each cloud by the phase of its azimuthal harmonic first (model/projection.py; default on)",
+    )
+    e.add_argument(
+        "--signal",
+        default="range",
+        choices=["range", "height"],
+        help="what a pixel holds: the nearest range (official) or the highest point of a polar cell",
+    )
+    e.add_argument(
+        "--height-offset", type=float, default=2.0, help="height signal: metres below the sensor where a pixel is 0"
     )
     e.add_argument(
         "--variant", default="invariant", choices=["invariant", "official"], help="network variant (default invariant)"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import numpy as np
 from spherevlad_ros.descriptors.base import L2Distances
 from spherevlad_ros.errors import ModelFileError
 from spherevlad_ros.model.model_file import LoadedModel, default_model_path, load_model
+from spherevlad_ros.model.projection import project_numpy
 
 
 class SphereVladDescriptor(L2Distances):
@@ -51,5 +53,6 @@ class SphereVladDescriptor(L2Distances):
         return self.model.encode_batch(clouds)
 
     def panorama(self, points: np.ndarray) -> np.ndarray:
-        """The panorama float32 (2b, 2b) of a submap, exactly as the model projects it."""
-        return self.model.project(points)
+        """The panorama float32 (2b, 2b) of a submap in its own frame: the model's projection without its
+        canonical turn, which differs between two views of a place, so column shifts between panoramas are yaws."""
+        return project_numpy(points, dataclasses.replace(self.model.projection, canonical_yaw=False))

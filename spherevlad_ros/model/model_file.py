@@ -72,6 +72,9 @@ class ScriptedSphereVlad(nn.Module):
         self.subcolumns = int(projection.subcolumns)
         self.canonical_yaw = bool(projection.canonical_yaw)
         self.canonical_harmonic = int(projection.canonical_harmonic)
+        self.signal = str(projection.signal)
+        self.height_offset = float(projection.height_offset)
+        self.height_span = float(projection.height_span)
 
     @torch.jit.export
     def project(self, points: torch.Tensor) -> torch.Tensor:
@@ -85,6 +88,9 @@ class ScriptedSphereVlad(nn.Module):
             self.subcolumns,
             self.canonical_yaw,
             self.canonical_harmonic,
+            self.signal,
+            self.height_offset,
+            self.height_span,
         )
 
     @torch.jit.export
@@ -157,6 +163,9 @@ def export_model(
         "subcolumns": projection.subcolumns,
         "canonical_yaw": projection.canonical_yaw,
         "canonical_harmonic": projection.canonical_harmonic,
+        "signal": projection.signal,
+        "height_offset": projection.height_offset,
+        "height_span": projection.height_span,
         "variant": str(getattr(net, "variant", "official")),
         "descriptor_dim": int(getattr(net, "descriptor_dim", 512)),
         "attention": bool(getattr(net, "use_attention", name == "spherevlad++")),
@@ -271,6 +280,9 @@ def projection_from_metadata(metadata: dict) -> ProjectionConfig:
         subcolumns,
         metadata.get("canonical_yaw", False),  # ProjectionConfig refuses anything but a bool
         metadata.get("canonical_harmonic", 0),
+        metadata.get("signal", "range"),
+        metadata.get("height_offset", 2.0),
+        metadata.get("height_span", 8.0),
     )
 
 
@@ -297,6 +309,8 @@ class LoadedModel:
             settings += "|canonical_yaw"
         if p.canonical_harmonic:
             settings += f"|h={p.canonical_harmonic}"
+        if p.signal != "range":
+            settings += f"|signal={p.signal}|{p.height_offset!r}|{p.height_span!r}"
         self.identity: str = hashlib.sha256(settings.encode()).hexdigest()
 
     def __repr__(self) -> str:

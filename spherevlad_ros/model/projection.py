@@ -39,6 +39,13 @@ dividing b/4 (8 at b = 32) the official network, whose last grids hold b/4 azimu
 invariant at every yaw by itself (4x cheaper than the invariant variant), but the low harmonic's phase is only as
 stable as the scene's coarse layout.
 
+Signal: ``"range"`` (default, the official one) is the spherical range image above. ``"height"`` is a polar
+bird's-eye view put on the same grid, the Scan Context bins on the sphere: row ``floor(rho / radius * 2b)`` of the
+horizontal range rho (row 0 at the sensor, the north pole), the same columns, and each pixel the HIGHEST point of its
+cell, as height above ``height_offset`` metres below the sensor clipped to [0, ``height_span``]. A maximum does not
+depend on how many points a cell holds, so voxel size and raw accumulation change it little, and a yaw is still a
+column roll. Its ``"official"`` normalisation is fixed, not min-max: height / span mapped to [-1, 1], empty -1.
+
 Defined degenerate results: an empty cloud, or one with no point inside the radius, gives an image of all -1
 (``"official"``) or all 0 (``"none"``); if every pixel holds the same range (max == min) the official image is
 all -1 too, instead of the NaN the official code would produce.
@@ -55,6 +62,7 @@ import torch
 from spherevlad_ros.errors import PointCloudError
 
 NORMALISATIONS = ("official", "none")
+SIGNALS = ("range", "height")
 
 
 @dataclass
@@ -68,6 +76,11 @@ class ProjectionConfig:
     subcolumns: int = 1
     canonical_yaw: bool = False
     canonical_harmonic: int = 0
+    signal: str = "range"
+    height_offset: float = 2.0
+    """Height signal: metres below the sensor where a pixel is 0 (Scan Context's lidar height)."""
+    height_span: float = 8.0
+    """Height signal: metres of height above that a pixel spans before it is clipped."""
 
     def __post_init__(self) -> None:
         if int(self.bandwidth) != self.bandwidth or self.bandwidth < 1:
@@ -95,6 +108,14 @@ class ProjectionConfig:
         ):
             raise ValueError(f"canonical_harmonic must be 0 (2b) or a divisor of 2b, got {harmonic!r}")
         self.canonical_harmonic = int(harmonic)
+        if self.signal not in SIGNALS:
+            raise ValueError(f"signal must be one of {SIGNALS}, got {self.signal!r}")
+        self.height_offset = float(self.height_offset)
+        self.height_span = float(self.height_span)
+        if not math.isfinite(self.height_offset):
+            raise ValueError(f"height_offset must be a finite number of metres, got {self.height_offset!r}")
+        if not math.isfinite(self.height_span) or self.height_span <= 0.0:
+            raise ValueError(f"height_span must be a positive finite number of metres, got {self.height_span!r}")
 
     def to_dict(self) -> dict:
         """Plain dict (for model file metadata)."""
@@ -119,6 +140,9 @@ def project_tensor(
     subcolumns: int = 1,
     canonical_yaw: bool = False,
     canonical_harmonic: int = 0,
+    signal: str = "range",
+    height_offset: float = 2.0,
+    height_span: float = 8.0,
 ) -> torch.Tensor:
     """TorchScript-friendly core of `project_points`: (N, >=3) float tensor -> (2b, 2b) tensor, same device.
 
@@ -137,13 +161,15 @@ def project_tensor(
     y = xyz[1]
     z = xyz[2]
     sq = x * x + y * y + z * z
+    height = signal == "height"
+    flat = x * x + y * y if height else sq
     # 1.0 for 0 < range <= radius, 0.0 beyond (inf too); NaN for NaN ranges (caught below)
-    valid = torch.sign(sq) * torch.sign(torch.relu(radius * radius - sq))
-    depth = torch.sqrt(sq)
+    valid = torch.sign(flat) * torch.sign(torch.relu(radius * radius - flat))
+    if height:
+        valid = valid + 0.0 * z  # NaN (dropped below) for a non-finite z as well
     # atan2(y, x) = atan(y / x) + pi * [x < 0] * sign(y); atan(0 / 0) -> 0 as atan2(0, 0) = 0
     signed_pi = torch.copysign(torch.full([1], math.pi, dtype=y.dtype, device=y.device), y)
     azimuth = torch.nan_to_num(torch.atan(y / x), nan=0.0) + torch.relu(-torch.sign(x)) * signed_pi
-    colatitude = torch.acos(torch.clamp(z / depth, -1.0, 1.0))
     if canonical_yaw:
         harmonic = float(canonical_harmonic if canonical_harmonic > 0 else size)
         # dropped points (0 * inf, NaN) weigh 0; a NaN azimuth only comes with a NaN weight
@@ -157,12 +183,20 @@ def project_tensor(
     # official: col = floor(0.5 * (-atan2(y, x) / pi + 1) * 2b), row = floor((1 - (asin(z / r) + pi/2) / pi) * 2b)
     cols = size * subcolumns
     col = torch.clamp(torch.floor(azimuth * (-0.5 * cols / math.pi) + 0.5 * cols), 0.0, float(cols - 1))
-    row = torch.clamp(torch.floor(colatitude * (size / math.pi)), 0.0, float(size - 1))
+    if height:
+        row = torch.clamp(torch.floor(torch.sqrt(flat) * (size / radius)), 0.0, float(size - 1))
+        value = torch.clamp(z + height_offset, 0.0, height_span)
+        fill, reduce = -math.inf, "amax"
+    else:
+        value = torch.sqrt(sq)
+        colatitude = torch.acos(torch.clamp(z / value, -1.0, 1.0))
+        row = torch.clamp(torch.floor(colatitude * (size / math.pi)), 0.0, float(size - 1))
+        fill, reduce = math.inf, "amin"
     # dropped points (and any NaN) go to the spare cell size * cols
     spare = float(size * cols)
     index = torch.nan_to_num(valid * (row * cols + col - spare) + spare, nan=spare).to(torch.int64)
-    grid = torch.full([size * cols + 1], math.inf, dtype=depth.dtype, device=depth.device)
-    grid = grid.scatter_reduce(0, index, depth, reduce="amin", include_self=True)[: size * cols]
+    grid = torch.full([size * cols + 1], fill, dtype=value.dtype, device=value.device)
+    grid = grid.scatter_reduce(0, index, value, reduce=reduce, include_self=True)[: size * cols]
     if subcolumns == 1:
         image = torch.where(torch.isinf(grid), torch.zeros_like(grid), grid).view(size, size)
     else:
@@ -173,6 +207,8 @@ def project_tensor(
         image = total / torch.clamp(count, min=1.0)
     if normalisation == "none":
         return image
+    if height:
+        return (image * (1.0 / height_span) - 0.5) / 0.5
     low = image.min()
     span = image.max() - low
     positive = span > 0.0
@@ -198,6 +234,9 @@ def project_points(points: torch.Tensor, config: ProjectionConfig | None = None)
         config.subcolumns,
         config.canonical_yaw,
         config.canonical_harmonic,
+        config.signal,
+        config.height_offset,
+        config.height_span,
     )
 
 
