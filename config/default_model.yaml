@@ -5,81 +5,111 @@
 seed: 0
 models: [spherevlad++, spherevlad]
 
-projection: {bandwidth: 32, radius: 50.0, normalisation: official, subcolumns: 1}   # the official projection
+# The height signal (model/projection.py): each pixel of the 64 x 64 grid is the highest point of a polar cell
+# (row: horizontal range over 50 m, column: azimuth), Scan Context's bins on the sphere. A maximum does not depend
+# on how many points a cell holds, so it keeps its value across densities, and it fills about three times the
+# pixels of the range image of one HDL-64 sweep. 4 azimuth slices per pixel and the canonical turn, as shipped.
+projection: {bandwidth: 32, radius: 50.0, normalisation: official, subcolumns: 4, canonical_yaw: true, signal: height}
 network: {variant: official}   # the variant trained; `export` below says what ships
-submap: {spacing: 3.0, window: 20.0, radius: 50.0, voxel_size: 0.4, max_scans: 40}
+submap: {spacing: 3.0, window: 20.0, radius: 50.0, voxel_size: 0.2, max_scans: 40}
 
 data:
-  # Simulated drives: three town presets x four sensors, same- and reverse-direction revisits.
-  # scan_spacing 2 m keeps every 2nd metre's sweep: 10 sweeps per 20 m submap, halving the rendering time;
-  # a 64 x 64 panorama (5.6 deg pixels) of the voxelised submap hardly changes with denser sweeps.
+  # Simulated drives of the harder world (docs/simulation.md): 40 drives of 300 m, the five presets against the
+  # four sensors in turn, same- and reverse-direction revisits, about 2,600 submaps. scan_spacing 2 m keeps every
+  # 2nd metre's sweep (10 sweeps per 20 m submap), halving the rendering time.
   sim:
-    - {preset: urban, sensor: hdl64, seed: 1, length: 500, revisit: both, scan_spacing: 2.0}
-    - {preset: suburban, sensor: vlp16, seed: 2, length: 500, revisit: both, scan_spacing: 2.0}
-    - {preset: campus, sensor: os1_64, seed: 3, length: 500, revisit: both, scan_spacing: 2.0}
-    - {preset: urban, sensor: os1_128, seed: 4, length: 500, revisit: both, scan_spacing: 2.0}
-    - {preset: suburban, sensor: hdl64, seed: 5, length: 500, revisit: both, scan_spacing: 2.0}
-    - {preset: campus, sensor: vlp16, seed: 6, length: 500, revisit: both, scan_spacing: 2.0}
+    - {preset: urban, sensor: hdl64, seed: 31, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: suburban, sensor: vlp16, seed: 32, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: campus, sensor: os1_64, seed: 33, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: highway, sensor: os1_128, seed: 34, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: village, sensor: hdl64, seed: 35, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: urban, sensor: os1_64, seed: 36, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: suburban, sensor: vlp16, seed: 37, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: campus, sensor: os1_128, seed: 38, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: highway, sensor: hdl64, seed: 39, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: village, sensor: vlp16, seed: 40, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: urban, sensor: os1_64, seed: 41, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: suburban, sensor: os1_128, seed: 42, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: campus, sensor: hdl64, seed: 43, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: highway, sensor: os1_64, seed: 44, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: village, sensor: vlp16, seed: 45, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: urban, sensor: os1_128, seed: 46, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: suburban, sensor: hdl64, seed: 47, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: campus, sensor: vlp16, seed: 48, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: highway, sensor: os1_64, seed: 49, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: village, sensor: os1_128, seed: 50, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: urban, sensor: hdl64, seed: 51, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: suburban, sensor: os1_64, seed: 52, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: campus, sensor: vlp16, seed: 53, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: highway, sensor: os1_128, seed: 54, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: village, sensor: hdl64, seed: 55, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: urban, sensor: vlp16, seed: 56, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: suburban, sensor: os1_64, seed: 57, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: campus, sensor: os1_128, seed: 58, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: highway, sensor: hdl64, seed: 59, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: village, sensor: os1_64, seed: 60, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: urban, sensor: vlp16, seed: 61, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: suburban, sensor: os1_128, seed: 62, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: campus, sensor: hdl64, seed: 63, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: highway, sensor: vlp16, seed: 64, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: village, sensor: os1_64, seed: 65, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: urban, sensor: os1_128, seed: 66, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: suburban, sensor: hdl64, seed: 67, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: campus, sensor: os1_64, seed: 68, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: highway, sensor: vlp16, seed: 69, length: 300, revisit: both, scan_spacing: 2.0}
+    - {preset: village, sensor: os1_128, seed: 70, length: 300, revisit: both, scan_spacing: 2.0}
   # Real KITTI scans (skipped with a warning when ../shared is absent): sequences 00-02 for training; 03-05
   # stay held out for the evaluation. Each sequence gives its accumulated submaps plus every single scan;
   # a place seen once gets its positives from yaw / translation augmentation of itself.
   kitti: {root: ../shared/data/kitti_mini/sequences, sequences: ["00", "01", "02"], scans: true}
-  # Points kept per submap for re-projection. 40000 (all of them here: 10-25k per submap) since the SphereVLAD++
-  # fine-tuning; the main stages of the shipped models ran with 20000, which subsampled a few of the largest.
-  reproject_max_points: 40000
+  # Points kept per submap for re-projection (all of them at the 0.2 m submap voxel).
+  reproject_max_points: 80000
 
 tuples: {positive_radius: 8.0, negative_radius: 16.0, num_positives: 2, num_negatives: 18}
-augment: {roll: true, reproject_probability: 0.15, max_translation: 1.0}
-# From step 700 on: re-project half of the tuple members, from origins moved by up to +-3 m (translation is the
-# harder perturbation; see docs/model_card.md). Step-based, so a fresh run reproduces it.
+# Every re-projected member is turned to a continuous yaw, moved by up to +-3 m and built from a random 30-100 %
+# of its points, re-voxelised at one of kept / kept / 0.25 / 0.4 / 0.8 m: the densities and offsets users feed.
+# Half the members at first, all of them from step 1000 on (step-based, so a fresh run reproduces it).
+augment: {roll: true, reproject_probability: 0.5, max_translation: 3.0, revoxel: 0.0,
+          revoxel_choices: [0.0, 0.0, 0.25, 0.4, 0.8], keep_fraction: 0.3}
 augment_schedule:
-  - {step: 700, reproject_probability: 0.5, max_translation: 3.0}
+  - {step: 1000, reproject_probability: 1.0}
 
-# Adam at 1e-3 (the paper: 1e-4, for days on a GPU): chosen for this CPU budget (about an hour per model);
-# a 5-minute trial at 1e-3 lifted the monitor drive's revisit Recall@1 from 0.79 to 0.97 within 250 tuples.
-# StepLR halves it every 300 steps. "max" (paper) loss with cached hard mining: 5 of 22 panoramas per
-# tuple are forwarded (spherevlad_ros/training/trainer.py), 5x the tuples/s of "mean" (bench/train.py).
+# Adam at 1e-3, halved every 1500 steps, for 5100 s. "max" (paper) loss with cached hard mining: 5 of 22
+# panoramas per tuple are forwarded (spherevlad_ros/training/trainer.py); a consistency term pulls the anchor's
+# descriptor towards that of a second augmented view of it.
 train:
   lr: 1.0e-3
-  lr_step: 300
+  lr_step: 1500
   lr_gamma: 0.5
   batch_tuples: 4
   epochs: 1000
-  max_time_s: 4200
+  max_time_s: 5100
   reduction: max
   mining: cached
-  cache_refresh: 150
-  threads: 1
-  checkpoint_every: 25
-  log_every: 25
+  cache_refresh: 200
+  consistency_weight: 1.0
+  threads: 2
+  checkpoint_every: 100
+  log_every: 50
+
+# SphereVLAD++ ships the checkpoint of step 1000 of this run: of its checkpoints at steps 800, 1000, 1700, 2200,
+# 2900 and the last (4385, 5100 s), step 1000 scored best on the selection sets (validation drives 301-306 and
+# KITTI 00-02, docs/model_card.md "Round 6"), by a rule fixed before any result was seen.
+train_per_model:
+  spherevlad++: {max_steps: 1000}
 
 # Monitor only (not used for model selection): a held-out drive checked during training.
 validation:
-  every: 150
+  every: 200
   sim:
-    - {preset: urban, sensor: vlp16, seed: 201, length: 400, revisit: both, scan_spacing: 2.0}
-
-# Fine-tuning of SphereVLAD++ (spherevlad_ros/training/run.py, `finetune`): after the main stage above (which
-# resumes, so a finished one takes no step), a second run starts from its last checkpoint with a fresh Adam and
-# learning rate, in runs/default_model/spherevlad++-finetune. Why: the network is exactly yaw invariant only at
-# multiples of 45 deg (its last SO(3) grids have 8 azimuth samples); an exact one-column roll (5.6 deg) of a
-# held-out panorama moved the main stage's descriptor by 0.28, half the distance to the nearest other place,
-# and held-out Recall@1 fell by ~20 points at 30/60/120/150 deg. So every tuple member is re-projected at a
-# continuous yaw and a translation of up to +-3 m, re-voxelised in its turned frame like the evaluation's
-# queries, and a consistency term pulls the anchor's descriptor towards that of a second such view of it.
-finetune:
-  spherevlad++:
-    checkpoint: spherevlad++-finetune
-    train: {lr: 5.0e-4, lr_step: 600, lr_gamma: 0.5, max_time_s: 4200, consistency_weight: 1.0}
-    augment: {roll: true, reproject_probability: 1.0, max_translation: 3.0, revoxel: 0.4}
+    - {preset: village, sensor: os1_128, seed: 201, length: 400, revisit: both, scan_spacing: 2.0}
 
 # What ships (docs/model_card.md): the trained weights in the invariant variant (spherevlad_ros/model/network.py:
-# NetVLAD over the 8 column-rolled copies, the same descriptor for every column roll) with a 4-slice azimuth
-# anti-aliased projection (model/projection.py, `subcolumns`) that first turns each cloud by the phase of its
-# azimuthal harmonic (`canonical_yaw`), so the descriptor is the same at every yaw. None changes the weights.
+# NetVLAD over the 8 column-rolled copies, the same descriptor for every column roll) with the training projection,
+# whose canonical turn (`canonical_yaw`) makes the descriptor the same at every yaw. None changes the weights.
 export:
   variant: invariant
-  projection: {subcolumns: 4, canonical_yaw: true}
+  projection: {subcolumns: 4, canonical_yaw: true, signal: height}
 
 output: {dir: spherevlad_ros/models, checkpoint_dir: runs/default_model, cache_dir: cache/submaps}
 

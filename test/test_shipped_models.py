@@ -16,7 +16,6 @@ import pytest
 import torch
 
 from spherevlad_ros.model import build_model, default_model_path, load_model
-from spherevlad_ros.model.projection import ProjectionConfig, project_numpy
 
 MARGIN = 0.15
 """Recall@1 (as a fraction) the trained model must gain over the mean of untrained networks on the test drive."""
@@ -55,16 +54,15 @@ def test_shipped_model_loads_with_complete_metadata(name: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def held_out_drive() -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:
-    """Panoramas, positions, headings and travelled distances of a held-out drive's submaps."""
+def held_out_drive() -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """Points, positions, headings and travelled distances of a held-out drive's submaps."""
     from spherevlad_ros.core.submaps import SubmapConfig, build_submaps
     from spherevlad_ros.sim.simulation import simulate_drive
 
     drive = simulate_drive("urban", "vlp16", seed=4242, length=300.0, revisit="both", scan_spacing=2.0)
     submaps = build_submaps(drive.frames, SubmapConfig())
-    pano = torch.from_numpy(np.stack([project_numpy(s.points, ProjectionConfig()) for s in submaps]))
     pos = np.array([s.pose[:3, 3] for s in submaps])
-    return pano, pos, np.array([s.yaw for s in submaps]), np.array([s.distance for s in submaps])
+    return [s.points for s in submaps], pos, np.array([s.yaw for s in submaps]), np.array([s.distance for s in submaps])
 
 
 @pytest.mark.slow
@@ -72,8 +70,10 @@ def held_out_drive() -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:
 def test_shipped_model_beats_untrained_networks(name: str, held_out_drive) -> None:
     from spherevlad_ros.training.validate import revisit_recall
 
-    pano, pos, yaw, dist = held_out_drive
+    clouds, pos, yaw, dist = held_out_drive
     loaded = load_model(default_model_path(name), device="cpu")
+    # every network sees the panoramas of the shipped file's own projection
+    pano = torch.from_numpy(np.stack([loaded.project(c) for c in clouds]))
     trained = revisit_recall(loaded.encode_panoramas(pano.unsqueeze(1)).numpy(), pos, yaw, dist)
     assert trained["n_same"] + trained["n_reverse"] >= 20
     untrained = []

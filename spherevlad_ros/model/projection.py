@@ -131,6 +131,28 @@ def _columns(points: torch.Tensor) -> torch.Tensor:
     return points[:, :3].t().contiguous()
 
 
+def _canonical_azimuth(azimuth: torch.Tensor, weight: torch.Tensor, harmonic: float) -> torch.Tensor:
+    """Azimuths turned by the phase of the weighted `harmonic`-th azimuthal harmonic, back in (-pi, pi]."""
+    # dropped points (0 * inf, NaN) weigh 0; a NaN azimuth only comes with a NaN weight
+    weight = torch.nan_to_num(weight, nan=0.0, posinf=0.0, neginf=0.0)
+    phase = torch.nan_to_num(harmonic * azimuth, nan=0.0)
+    c = (weight * torch.cos(phase)).sum()
+    s = (weight * torch.sin(phase)).sum()
+    azimuth = azimuth - torch.atan2(s, c) / harmonic
+    return azimuth - (2.0 * math.pi) * torch.ceil((azimuth - math.pi) / (2.0 * math.pi))
+
+
+def _pixels(grid: torch.Tensor, size: int, subcolumns: int) -> torch.Tensor:
+    """(size, size) image of the per-slice grid (inf = empty): the mean of each pixel's non-empty slices, 0 if none."""
+    if subcolumns == 1:
+        return torch.where(torch.isinf(grid), torch.zeros_like(grid), grid).view(size, size)
+    slices = grid.view(size, size, subcolumns)
+    filled = torch.isfinite(slices)
+    total = torch.where(filled, slices, torch.zeros_like(slices)).sum(-1)
+    count = filled.sum(-1).to(total.dtype)
+    return total / torch.clamp(count, min=1.0)
+
+
 def project_tensor(
     points: torch.Tensor,
     bandwidth: int,
@@ -171,15 +193,7 @@ def project_tensor(
     signed_pi = torch.copysign(torch.full([1], math.pi, dtype=y.dtype, device=y.device), y)
     azimuth = torch.nan_to_num(torch.atan(y / x), nan=0.0) + torch.relu(-torch.sign(x)) * signed_pi
     if canonical_yaw:
-        harmonic = float(canonical_harmonic if canonical_harmonic > 0 else size)
-        # dropped points (0 * inf, NaN) weigh 0; a NaN azimuth only comes with a NaN weight
-        weight = torch.nan_to_num(valid * sq, nan=0.0, posinf=0.0, neginf=0.0)
-        phase = torch.nan_to_num(harmonic * azimuth, nan=0.0)
-        c = (weight * torch.cos(phase)).sum()
-        s = (weight * torch.sin(phase)).sum()
-        azimuth = azimuth - torch.atan2(s, c) / harmonic
-        # back into (-pi, pi], where the column formula below expects it
-        azimuth = azimuth - (2.0 * math.pi) * torch.ceil((azimuth - math.pi) / (2.0 * math.pi))
+        azimuth = _canonical_azimuth(azimuth, valid * sq, float(canonical_harmonic if canonical_harmonic > 0 else size))
     # official: col = floor(0.5 * (-atan2(y, x) / pi + 1) * 2b), row = floor((1 - (asin(z / r) + pi/2) / pi) * 2b)
     cols = size * subcolumns
     col = torch.clamp(torch.floor(azimuth * (-0.5 * cols / math.pi) + 0.5 * cols), 0.0, float(cols - 1))
@@ -197,14 +211,7 @@ def project_tensor(
     index = torch.nan_to_num(valid * (row * cols + col - spare) + spare, nan=spare).to(torch.int64)
     grid = torch.full([size * cols + 1], fill, dtype=value.dtype, device=value.device)
     grid = grid.scatter_reduce(0, index, value, reduce=reduce, include_self=True)[: size * cols]
-    if subcolumns == 1:
-        image = torch.where(torch.isinf(grid), torch.zeros_like(grid), grid).view(size, size)
-    else:
-        slices = grid.view(size, size, subcolumns)
-        filled = torch.isfinite(slices)
-        total = torch.where(filled, slices, torch.zeros_like(slices)).sum(-1)
-        count = filled.sum(-1).to(total.dtype)
-        image = total / torch.clamp(count, min=1.0)
+    image = _pixels(grid, size, subcolumns)
     if normalisation == "none":
         return image
     if height:
