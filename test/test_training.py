@@ -472,3 +472,11 @@ def test_recipe_stage_trains_on_its_own_data_section(tmp_path, monkeypatch) -> N
     assert loaded == [("data", 0.2, 4), ("validation", 0.2, 4)]
     assert record["data"]["fingerprint"] == own.fingerprint() != data.fingerprint()
     assert record["steps"] == 2 and record["stages"][0]["steps"] == 1
+
+
+def test_report_tables_read_a_held_out_section() -> None:
+    from spherevlad_ros.training.report import markdown_tables
+
+    cell = {"spherevlad++": {"queries": 9, "recall_at_1": 0.5}, "histogram": {"queries": 9, "recall_at_1": 1.0}}
+    text = markdown_tables({"sim_heldout": {"urban/vlp16/seed101": {"revisits_same": cell}}})
+    assert "| urban/vlp16/seed101 | revisits_same | 50.0 | n/a | n/a | 100.0 | 9 |" in text

@@ -144,10 +144,24 @@ def _pct(v: Any) -> str:
     return "n/a" if not isinstance(v, (int, float)) or not np.isfinite(v) else f"{100 * v:.1f}"
 
 
+def _held_out_rows(sim: dict[str, Any], labels: list[str]) -> list[str]:
+    """Rows of a `sim_heldout` section: {drive: {set: {descriptor: {"queries", "recall_at_1"}}}}."""
+    lines = []
+    for drive, sets in sim.items():
+        for name in sorted(sets, key=lambda k: (not k.startswith("revisits"), k)):
+            row = [_pct(sets[name].get(lab, {}).get("recall_at_1")) for lab in labels]
+            n = next(iter(sets[name].values()), {}).get("queries", "")
+            lines.append(f"| {drive} | {name} | " + " | ".join(row) + f" | {n} |")
+    return lines
+
+
 def markdown_tables(metrics: dict[str, Any]) -> str:
-    """The model card's tables (Recall@1 in %) from the metrics of `evaluate_models`."""
+    """The model card's tables (Recall@1 in %) from the metrics of `evaluate_models` (or a `sim_heldout` section)."""
     labels = ["spherevlad++", "spherevlad", "scancontext", "untrained spherevlad++"]
+    if "sim_heldout" in metrics:
+        labels[-1] = "histogram"
     lines = ["| drive | set | " + " | ".join(labels) + " | queries |", "|---|---|" + "---|" * (len(labels) + 1)]
+    lines += _held_out_rows(metrics.get("sim_heldout", {}), labels)
     for drive, summary in metrics.get("sim", {}).items():
         sets = [k for k in next(iter(summary.values())) if not k.endswith("_queries") and k != "snr"]
         for name in sorted(sets, key=lambda k: (not k.startswith("revisits"), k)):
