@@ -43,9 +43,10 @@ def test_kill_9_during_save_leaves_old_or_new(tmp_path):
     path = tmp_path / "db"
     rng = random.Random(0)
     seen = {300: 0, 500: 0}
-    kills = 15
-    mid_save = 0
-    for _ in range(kills):
+    kills = mid_save = 0
+    # kill until 8 kills have landed in the middle of a save (how many it takes depends on the machine's load)
+    while mid_save < 8 and kills < 80:
+        kills += 1
         child = subprocess.Popen(
             [sys.executable, "-c", CHILD, str(path)],
             stdout=subprocess.PIPE,
@@ -67,7 +68,7 @@ def test_kill_9_during_save_leaves_old_or_new(tmp_path):
         assert db.next_id == len(db)
         seen[len(db)] += 1
     assert sum(seen.values()) == kills
-    assert mid_save >= kills // 2, f"only {mid_save} of {kills} kills landed during a save"
+    assert mid_save >= 8, f"only {mid_save} of {kills} kills landed during a save"
     # Interrupted saves leave half-written temporaries; the next save removes those of dead processes.
     DescriptorDatabase.load(path).save(path)
     assert [p.name for p in tmp_path.iterdir()] == ["db"]
