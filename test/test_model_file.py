@@ -190,6 +190,8 @@ def _metadata(path: Path) -> dict:
         ("name", "pointnetvlad", "unknown model name"),
         ("format", "other/9", "unsupported model file format"),
         ("descriptor_dim", 256, "returns shape"),
+        ("signal", "height", "signal"),
+        ("height_offset", 1.0, "height_offset"),
     ],
 )
 def test_metadata_mismatch_is_detected(tmp_path, model_path, key, value, message):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import datetime
 import hashlib
 import json
@@ -264,26 +265,26 @@ def _check_metadata(metadata: dict, path: Path) -> None:
         raise ModelFileError(f"{path}: invalid projection metadata: {exc}") from exc
 
 
+_PROJECTION_KEYS = tuple(f.name for f in dataclasses.fields(ProjectionConfig))
+"""Projection settings a model file's metadata and its archive both hold (ProjectionConfig's fields)."""
+_PROJECTION_DEFAULTS = {
+    f.name: f.default
+    for f in dataclasses.fields(ProjectionConfig)
+    if f.name not in ("bandwidth", "radius", "normalisation")
+}
+"""What a file written before a setting existed projects with (the settings every file has are left out)."""
+
+
 def projection_from_metadata(metadata: dict) -> ProjectionConfig:
-    """The projection a model file's metadata describes (files without a voxel entry project points as given)."""
-    voxel = metadata.get("voxel", 0.0)
-    if isinstance(voxel, bool) or not isinstance(voxel, (int, float)):
-        raise ValueError(f"voxel should be a number, got {voxel!r}")
-    subcolumns = metadata.get("subcolumns", 1)
-    if isinstance(subcolumns, bool) or not isinstance(subcolumns, int):
-        raise ValueError(f"subcolumns should be an integer, got {subcolumns!r}")
-    return ProjectionConfig(
-        metadata["bandwidth"],
-        metadata["radius"],
-        metadata["normalisation"],
-        float(voxel),
-        subcolumns,
-        metadata.get("canonical_yaw", False),  # ProjectionConfig refuses anything but a bool
-        metadata.get("canonical_harmonic", 0),
-        metadata.get("signal", "range"),
-        metadata.get("height_offset", 2.0),
-        metadata.get("height_span", 8.0),
-    )
+    """The projection a model file's metadata describes (entries older files lack take `_PROJECTION_DEFAULTS`)."""
+    values = {key: metadata.get(key, _PROJECTION_DEFAULTS.get(key)) for key in _PROJECTION_KEYS}
+    for key in ("voxel", "height_offset", "height_span"):
+        if isinstance(values[key], bool) or not isinstance(values[key], (int, float)):
+            raise ValueError(f"{key} should be a number, got {values[key]!r}")
+        values[key] = float(values[key])
+    if isinstance(values["subcolumns"], bool) or not isinstance(values["subcolumns"], int):
+        raise ValueError(f"subcolumns should be an integer, got {values['subcolumns']!r}")
+    return ProjectionConfig(**values)  # ProjectionConfig refuses a canonical_yaw that is not a bool
 
 
 class LoadedModel:
@@ -391,11 +392,10 @@ def load_model(
     for method in ("project", "encode_panoramas", "soft_assignments"):
         if not hasattr(module, method):
             raise ModelFileError(f"{path}: archive lacks the {method}() method")
-    defaults = {"voxel": 0.0, "subcolumns": 1, "canonical_yaw": False, "canonical_harmonic": 0}
-    for key in ("bandwidth", "radius", "normalisation", "voxel", "subcolumns", "canonical_yaw", "canonical_harmonic"):
-        stored = getattr(module, key, defaults.get(key))
-        wanted = metadata.get(key, defaults.get(key))
-        if key in ("radius", "voxel"):
+    for key in _PROJECTION_KEYS:
+        stored = getattr(module, key, _PROJECTION_DEFAULTS.get(key))
+        wanted = metadata.get(key, _PROJECTION_DEFAULTS.get(key))
+        if key in ("radius", "voxel", "height_offset", "height_span"):
             same = stored is not None and math.isclose(stored, wanted)
         else:
             same = stored == wanted
