@@ -182,9 +182,11 @@ def project_tensor(
     x = xyz[0] + 0.0  # -0.0 -> +0.0, so the quadrant term below treats x = 0 as non-negative
     y = xyz[1]
     z = xyz[2]
-    sq = x * x + y * y + z * z
+    flat = x * x + y * y
+    sq = flat + z * z
     height = signal == "height"
-    flat = x * x + y * y if height else sq
+    if not height:
+        flat = sq
     # 1.0 for 0 < range <= radius, 0.0 beyond (inf too); NaN for NaN ranges (caught below)
     valid = torch.sign(flat) * torch.sign(torch.relu(radius * radius - flat))
     if height:
