@@ -70,6 +70,23 @@ def test_attention_shapes_and_zero_gamma_is_identity():
     torch.testing.assert_close(layer(x), expected)
 
 
+@pytest.mark.parametrize("scale", [1.0, 3.0])
+def test_attention_inference_path_equals_autograd_path(scale):
+    # scale 3: scores up to 79, beyond the bound, so the inference path subtracts the column maxima as softmax does
+    torch.manual_seed(3)
+    layer = SpatialAttention(16)
+    with torch.no_grad():
+        layer.gamma.fill_(0.7)
+    x = scale * torch.randn(3, 16, 8, 64)
+    expected = layer(x)
+    with torch.no_grad():
+        got = layer(x)
+        scripted = torch.jit.script(layer)(x)
+    assert torch.isfinite(got).all()
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5 * scale**2)
+    torch.testing.assert_close(scripted, got)
+
+
 @pytest.mark.parametrize("name", ["spherevlad", "spherevlad2"])
 def test_head_reproduces_official_descriptors_from_conv4_outputs(golden_path, name):
     reference = torch.load(golden_path, weights_only=True)[name]

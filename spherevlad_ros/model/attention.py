@@ -40,21 +40,47 @@ class SpatialAttention(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """[B, C, H, W] -> [B, C, H, W] (the official layer also returns the map; use `attention_map` for it).
 
-        Computed one sample at a time, so each N x N map stays in the CPU's cache between its three passes.
+        Computed one sample at a time, so each N x N map stays in the CPU's cache between its passes.
         """
+        if not torch.is_grad_enabled():
+            return self._infer(x)
         b, c, h, w = x.shape
         query = self.query_conv(x).view(b, -1, h * w).permute(0, 2, 1)
         key = self.key_conv(x).view(b, -1, h * w)
         value = self.value_conv(x).view(b, -1, h * w)
-        if torch.is_grad_enabled():
-            # unbind / stack: the backward of indexing x[i] is a zero tensor of x's full size per sample
-            qs, ks, vs = query.unbind(0), key.unbind(0), value.unbind(0)
-            outs: list[torch.Tensor] = []
-            for i in range(b):
-                outs.append(torch.mm(vs[i], torch.softmax(torch.mm(qs[i], ks[i]), dim=-1).t()))
-            return self.gamma * torch.stack(outs).view(b, c, h, w) + x
-        out = torch.empty_like(value)  # without autograd, writing in place is faster (TorchScript: twice)
+        # unbind / stack: the backward of indexing x[i] is a zero tensor of x's full size per sample
+        qs, ks, vs = query.unbind(0), key.unbind(0), value.unbind(0)
+        outs: list[torch.Tensor] = []
         for i in range(b):
-            attention = torch.softmax(torch.mm(query[i], key[i]), dim=-1)
-            out[i] = torch.mm(value[i], attention.t())
-        return self.gamma * out.view(b, c, h, w) + x
+            outs.append(torch.mm(vs[i], torch.softmax(torch.mm(qs[i], ks[i]), dim=-1).t()))
+        return self.gamma * torch.stack(outs).view(b, c, h, w) + x
+
+    def _infer(self, x: torch.Tensor) -> torch.Tensor:
+        """The forward without autograd, the same softmax in fewer passes over each N x N map.
+
+        The three 1x1 convolutions are one matmul, which also emits a row of ones after V. Per sample the transposed
+        map S^T = K^T Q is exponentiated in place and V's product (its extra row: the column sums) is divided by the
+        sums afterwards, so the map is written once and read once in its own layout. exp is applied without the
+        column maximum when |S| <= max ||q|| max ||k|| stays below 60 (no float32 overflow or underflow to zero):
+        the same weights, one pass fewer.
+        """
+        b, c, h, w = x.shape
+        n = h * w
+        qk = self.query_conv.weight.size(0)
+        weight = self.query_conv.weight.flatten(1)
+        ones_row = torch.zeros_like(weight[:1])
+        weight = torch.cat([weight, self.key_conv.weight.flatten(1), self.value_conv.weight.flatten(1), ones_row], 0)
+        bq, bk, bv = self.query_conv.bias, self.key_conv.bias, self.value_conv.bias
+        assert bq is not None and bk is not None and bv is not None  # the layer's convolutions have biases
+        bias = torch.cat([bq, bk, bv, torch.ones_like(self.gamma)])
+        qkv = torch.matmul(weight, x.reshape(b, c, n)).add_(bias.view(1, -1, 1))  # [B, (q, k, v, 1), N]
+        squares = qkv[:, : 2 * qk].square()
+        bound = (squares[:, :qk].sum(1).amax(1) * squares[:, qk:].sum(1).amax(1)).sqrt()
+        out = x.new_empty(b, c, n)
+        for i in range(b):
+            scores = torch.mm(qkv[i, qk : 2 * qk].t(), qkv[i, :qk])
+            if not bool(bound[i] < 60.0):
+                scores = scores.sub_(scores.amax(0, keepdim=True))
+            product = torch.mm(qkv[i, 2 * qk :], scores.exp_())  # [C + 1, N]: V exp(S^T), then the column sums
+            out[i] = product[:c].div_(product[c])
+        return out.view(b, c, h, w).mul_(self.gamma).add_(x)

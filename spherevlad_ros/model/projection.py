@@ -54,12 +54,17 @@ all -1 too, instead of the NaN the official code would produce.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 
 from spherevlad_ros.errors import PointCloudError
+
+# torch flags index_reduce_ (the per-pixel maximum / minimum below, also inside model files) as a beta API, once per
+# process; the pinned torch is what the tests run
+warnings.filterwarnings("ignore", message=r"index_reduce\(\) is in beta", category=UserWarning)
 
 NORMALISATIONS = ("official", "none")
 SIGNALS = ("range", "height")
@@ -210,9 +215,10 @@ def project_tensor(
         fill, reduce = math.inf, "amin"
     # dropped points (and any NaN) go to the spare cell size * cols
     spare = float(size * cols)
-    index = torch.nan_to_num(valid * (row * cols + col - spare) + spare, nan=spare).to(torch.int64)
+    index = torch.nan_to_num(valid * (row * cols + col - spare) + spare, nan=spare).to(torch.int32)
     grid = torch.full([size * cols + 1], fill, dtype=value.dtype, device=value.device)
-    grid = grid.scatter_reduce(0, index, value, reduce=reduce, include_self=True)[: size * cols]
+    # index_reduce_ is the same maximum / minimum per cell as scatter_reduce, about twice as fast on CPU
+    grid = grid.index_reduce_(0, index, value, reduce, include_self=True)[: size * cols]
     image = _pixels(grid, size, subcolumns)
     if normalisation == "none":
         return image

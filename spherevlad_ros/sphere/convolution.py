@@ -181,10 +181,11 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
         "e_gamma": e_gamma,
         "w_analysis": w,
         "mp_sign": mp_sign,
-        # the alpha DFT of the signal rolled by one sample (torch.roll(x, 1, dims=3)): angles one step later
-        "e_alpha_roll": np.stack(
+        # the alpha DFTs of the signal and of the signal rolled by one sample (torch.roll(x, 1, dims=3), angles one
+        # step later) stacked, so with_roll takes both copies' spectra in one matmul
+        "e_alpha_both": np.concatenate([e_alpha, np.stack(
             [np.cos(np.outer(m, ang + np.pi / b_in)), np.sin(np.outer(m, ang + np.pi / b_in))], 1
-        ).reshape(2 * n_l, b2),
+        ).reshape(2 * n_l, b2)]),  # fmt: skip
         "k_spectrum": _complex(k).reshape(len(grid), -1),
         "d_synthesis": _synthesis_matrix(b_out, n_l),
         "g_synthesis": _inverse_gamma(b_out, n_l),
@@ -412,14 +413,13 @@ class SO3Convolution(_SphericalConvolution):
         n_l = self.b_out
         nb = x.shape[0]
         fi, fo = self.nfeature_in, self.nfeature_out
-        xs = x.reshape(nb * fi * b2, b2, b2)
-        y = torch.matmul(self.e_alpha, xs)  # [(B, I, beta), (m, cos/sin), gamma]
-        if with_roll:
-            y = torch.cat([y, torch.matmul(self.e_alpha_roll, xs)], 0)
-            nb = 2 * nb
-        y = torch.mm(y.reshape(nb * fi * b2 * n_l, 2 * b2), self.e_gamma)  # [(B, I, beta, m), (p, re/im)]
-        xf = torch.view_as_complex(y.reshape(nb * fi, b2, n_l * 2 * n_l, 2)).permute(2, 1, 0).contiguous()
-        xh = torch.bmm(self.w_analysis, torch.view_as_real(xf).reshape(n_l * 2 * n_l, b2, nb * fi * 2))
+        copies = 2 if with_roll else 1
+        y = torch.matmul(self.e_alpha_both if with_roll else self.e_alpha, x.reshape(nb * fi * b2, b2, b2))
+        # [(B, I, beta), (copy, m, cos/sin), gamma] -> [(B, I, beta, copy, m), (p, re/im)]
+        y = torch.mm(y.reshape(nb * fi * b2 * copies * n_l, 2 * b2), self.e_gamma)
+        y = y.reshape(nb, fi, b2, copies, n_l * 2 * n_l, 2).permute(4, 2, 3, 0, 1, 5)  # [(m, p), beta, copy, B, I, ri]
+        nb = copies * nb
+        xh = torch.bmm(self.w_analysis, y.reshape(n_l * 2 * n_l, b2, nb * fi * 2))
         xh = torch.view_as_complex(xh.reshape(n_l, 2 * n_l, n_l, nb, fi, 2))  # [m >= 0, p, l, B, I]
         # m < 0 from the real input's symmetry x^l_{-m,p} = (-1)^(m+p) conj(x^l_{m,-p}); slot L stays zero.
         neg = torch.conj(xh[1:].flip(0).flip(1).roll(1, 1)) * self.mp_sign.reshape(n_l - 1, 2 * n_l, 1, 1, 1)
