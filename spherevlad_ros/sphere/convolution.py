@@ -165,6 +165,10 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
     # X = sum_gamma (Yc - i Ys) e^{-i p gamma} into (re, im) interleaved columns.
     m = np.arange(n_l)
     e_alpha = np.stack([np.cos(np.outer(m, ang)), np.sin(np.outer(m, ang))], 1).reshape(2 * n_l, b2)
+    # the same for the signal rolled by one sample (torch.roll(x, 1, dims=3)): angles one step later; with_roll
+    # stacks both, so the two copies' spectra take one matmul
+    roll = ang + np.pi / b_in
+    e_alpha_roll = np.stack([np.cos(np.outer(m, roll)), np.sin(np.outer(m, roll))], 1).reshape(2 * n_l, b2)
     pg = np.exp(-1j * np.outer(ang, _fft_slots(n_l)))  # [gamma, p]
     pg[:, n_l] = 0.0
     e_gamma = np.stack([_complex(pg), _complex(-1j * pg)], 0).reshape(2 * b2, 4 * n_l)
@@ -181,11 +185,7 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
         "e_gamma": e_gamma,
         "w_analysis": w,
         "mp_sign": mp_sign,
-        # the alpha DFTs of the signal and of the signal rolled by one sample (torch.roll(x, 1, dims=3), angles one
-        # step later) stacked, so with_roll takes both copies' spectra in one matmul
-        "e_alpha_both": np.concatenate([e_alpha, np.stack(
-            [np.cos(np.outer(m, ang + np.pi / b_in)), np.sin(np.outer(m, ang + np.pi / b_in))], 1
-        ).reshape(2 * n_l, b2)]),  # fmt: skip
+        "e_alpha_both": np.concatenate([e_alpha, e_alpha_roll]),
         "k_spectrum": _complex(k).reshape(len(grid), -1),
         "d_synthesis": _synthesis_matrix(b_out, n_l),
         "g_synthesis": _inverse_gamma(b_out, n_l),
