@@ -29,7 +29,7 @@
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <!--
-    pip-only dependencies (no rosdep keys): torch, kiss-icp, rosbags, pointcloud2, small_gicp, trimesh/embreex (simulator),
+    pip-only dependencies (no rosdep keys): torch, kiss-icp, rosbags, pointcloud2, small_gicp, threadpoolctl, trimesh/embreex (simulator),
     faiss-cpu (large-map index), gtsam (pose-graph example); requirements-system-ros.txt installs them.
     They are declared in setup.py (install_requires / extras) and installed, pinned, by the Makefile
     from requirements.lock.

@@ -31,6 +31,7 @@ setup(
         "matplotlib",
         "pyyaml",
         "psutil",
+        "threadpoolctl",  # numpy's BLAS on one thread next to torch (core/threads.py)
     ],
     extras_require={
         "sim": ["trimesh", "embreex"],

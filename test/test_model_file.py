@@ -133,6 +133,9 @@ def test_round_trip_in_fresh_process(model_path, loaded, tmp_path):
         "from spherevlad_ros.model import load_model\n"
         "m = load_model(sys.argv[1], device='cpu', threads=1)\n"
         "assert 'spherevlad_ros.sphere' not in sys.modules, 'loading must not need the layer code'\n"
+        "from threadpoolctl import threadpool_info\n"
+        "blas = [p['num_threads'] for p in threadpool_info() if p['user_api'] == 'blas']\n"
+        "assert blas and set(blas) == {1}, f'numpy BLAS must run on one thread next to torch: {blas}'\n"
         "np.save(sys.argv[3], m.encode_points(np.load(sys.argv[2])))\n"
         "print(m.sha256)\n"
     )

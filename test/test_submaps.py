@@ -70,6 +70,20 @@ def test_voxel_downsample_centroids_and_extra_columns():
     assert len(down) == len(np.unique(np.floor(cloud / 2.0), axis=0))
 
 
+def test_voxel_downsample_is_the_float64_mean_per_voxel_in_key_order():
+    # the submaps, and so the replay's closures, depend on these exact bytes: the mean of each voxel's points
+    # summed in float64 in input order, voxels in ascending (x, y, z) key order
+    rng = np.random.default_rng(4)
+    cloud = np.concatenate([rng.normal(0, 20, (3000, 4)), np.round(rng.uniform(-3, 3, (2000, 4)), 1)])
+    cloud = cloud.astype(np.float32)
+    cell = np.floor(cloud[:, :3].astype(np.float64) / 0.4).astype(np.int64)
+    _, inverse, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
+    expected = np.stack(
+        [np.bincount(inverse.ravel(), weights=cloud[:, c].astype(np.float64)) / counts for c in range(4)], 1
+    ).astype(np.float32)
+    np.testing.assert_array_equal(voxel_downsample(cloud, 0.4), expected)
+
+
 def test_voxel_downsample_rejects_bad_shape():
     with pytest.raises(PointCloudError):
         voxel_downsample(np.zeros((5, 2)), 0.5)

@@ -16,9 +16,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from spherevlad_ros.core.config import BACKENDS
+from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.descriptors.histogram import HistogramDescriptor
 from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
 from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
@@ -217,8 +216,7 @@ def summary_table(report: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    set_torch_threads(args.threads or None)
     try:
         config = _config(args)
         source = _source(args)

@@ -36,26 +36,34 @@ CACHE_FORMAT = 1
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Centroid of the points in each occupied voxel (all columns averaged), float32.
+    """Centroid of the points in each occupied voxel (all columns averaged), float32, in ascending voxel-key order.
 
-    Vectorised numpy (a packed integer key, `np.unique`, `np.bincount`) rather than open3d: it keeps extra
-    columns such as intensity, needs no conversion to an open3d cloud and no heavy import in the node, and
-    is fast enough (about 20 ms for 120k points on this machine).
+    Vectorised numpy (a packed integer key, one argsort, `np.bincount`) rather than open3d: it keeps extra columns
+    such as intensity, needs no conversion to an open3d cloud and no heavy import in the node. Columns are worked on
+    as contiguous rows, and the grouping is `np.unique`'s (same inverse and counts) without its extra passes.
     """
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3:
         raise PointCloudError(f"points must be (N, >=3), got shape {points.shape}")
     if voxel_size <= 0 or len(points) == 0:
         return points.astype(np.float32, copy=True)
-    idx = np.floor(points[:, :3].astype(np.float64) / voxel_size).astype(np.int64)
-    idx -= idx.min(axis=0)
-    span = idx.max(axis=0) + 1
-    key = (idx[:, 0] * span[1] + idx[:, 1]) * span[2] + idx[:, 2]
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
+    rows = np.ascontiguousarray(points.T, dtype=np.float64)  # (C, N)
+    cell = np.floor(rows[:3] / voxel_size)
+    cell -= cell.min(axis=1, keepdims=True)  # exact: whole numbers well below 2^53
+    idx = cell.astype(np.int64)
+    span = idx.max(axis=1) + 1
+    key = (idx[0] * span[1] + idx[1]) * span[2] + idx[2]
+    order = np.argsort(key)
+    ordered = key[order]
+    first = np.empty(len(key), dtype=bool)
+    first[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+    inverse = np.empty(len(key), dtype=np.intp)
+    inverse[order] = np.cumsum(first) - 1
+    counts = np.diff(np.append(np.flatnonzero(first), len(key)))
     out = np.empty((len(counts), points.shape[1]), dtype=np.float32)
     for c in range(points.shape[1]):
-        out[:, c] = np.bincount(inverse, weights=points[:, c].astype(np.float64), minlength=len(counts)) / counts
+        out[:, c] = np.bincount(inverse, weights=rows[c], minlength=len(counts)) / counts
     return out
 
 

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from spherevlad_ros import __version__
+from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.errors import ModelFileError
 from spherevlad_ros.model.network import MODEL_NAMES, SphereVLADNet, build_model
 from spherevlad_ros.model.projection import ProjectionConfig, as_points_array, project_tensor
@@ -367,10 +368,7 @@ def load_model(
     """
     path = Path(path)
     target = resolve_device(device)
-    if threads is not None:
-        if int(threads) < 1:
-            raise ValueError(f"threads must be at least 1, got {threads}")
-        torch.set_num_threads(int(threads))
+    set_torch_threads(threads)
     if not path.is_file():
         raise ModelFileError(f"model file {path} does not exist")
     extra = {METADATA_FILE: ""}

@@ -15,9 +15,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import torch
-
 from spherevlad_ros.core.jsonsafe import json_safe
+from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.model.model_file import export_model, load_model
 from spherevlad_ros.model.network import build_model
 from spherevlad_ros.training.recipe import load_recipe
@@ -55,8 +54,7 @@ def train_default(
     """Run the recipe for each model (train=False: evaluate the files already there); {name: {...}}."""
     recipe = load_recipe(config)
     threads = recipe["train"].get("threads")
-    if threads:
-        torch.set_num_threads(int(threads))
+    set_torch_threads(int(threads) if threads else None)
     out_dir = Path(recipe["output"]["dir"])
     names = models or recipe["models"]
     command = f"spherevlad train-default --config {config}"

@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from spherevlad_ros import __version__
+from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
 from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
 from spherevlad_ros.io.datasets import KittiDataset
@@ -70,8 +70,7 @@ def evaluate_models(
 
     ev = recipe["evaluation"]
     cache = ev.get("cache_dir", "cache/eval")
-    if ev.get("threads"):
-        torch.set_num_threads(int(ev["threads"]))
+    set_torch_threads(int(ev["threads"]) if ev.get("threads") else None)
     descriptors = _descriptors(paths)
     if with_untrained:
         tmp = Path(recipe["output"].get("checkpoint_dir") or "runs") / "untrained_spherevlad++.pt"

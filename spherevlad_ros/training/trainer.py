@@ -26,6 +26,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
+from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.training.augment import Augmenter
 from spherevlad_ros.training.loss import (
     REDUCTIONS,
@@ -213,8 +214,7 @@ class Trainer:
                 torch.cuda.set_device(self.device)
             dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
         self.rank = dist.get_rank() if self.distributed else 0
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+        set_torch_threads(cfg.threads or None)
         torch.manual_seed(cfg.seed)
         self.module = model.to(self.device)
         self.model: nn.Module = self.module
