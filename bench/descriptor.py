@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.model import default_model_path, export_untrained_model, load_model
 
 
@@ -89,7 +90,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--batch", type=int, default=16)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    set_torch_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
         path = args.model or default_model_path()
         if not path.is_file():

@@ -19,8 +19,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
+from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
 from spherevlad_ros.evaluation.protocol import ProtocolConfig, distance_matrix, encode, prepare
 from spherevlad_ros.evaluation.synthetic import synthetic_drive
@@ -62,7 +62,7 @@ def main() -> None:
     p.add_argument("--kitti", type=Path, default=None, help="use the real KITTI scans instead of the synthetic drive")
     p.add_argument("--descriptors", default="spherevlad++,spherevlad,scancontext")
     args = p.parse_args()
-    torch.set_num_threads(args.threads)
+    set_torch_threads(args.threads)
 
     config = ProtocolConfig(max_queries=args.queries, sets=("perturbed",), database_spacing=2.0 if args.kitti else 5.0)
     t = time.perf_counter()

@@ -40,10 +40,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from spherevlad_ros.core.geometry import gravity_aligned, transform_points
 from spherevlad_ros.core.submaps import crop_radius, voxel_downsample
+from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.descriptors.base import Descriptor
 from spherevlad_ros.descriptors.histogram import HistogramDescriptor
 from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
@@ -211,7 +211,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--json", type=Path, default=None, help="write every figure here")
     args = p.parse_args()
-    torch.set_num_threads(args.threads)
+    set_torch_threads(args.threads)
     if not args.root.is_dir():
         raise SystemExit(f"place_recognition: {args.root} is absent (the real KITTI scans live in ../shared)")
     if not args.model:

@@ -29,6 +29,7 @@ import torch
 from torch import nn
 from torch.profiler import ProfilerActivity, profile
 
+from spherevlad_ros.core.threads import limit_blas_threads
 from spherevlad_ros.model import build_model
 from spherevlad_ros.sphere import inference_blocks, official_conv_blocks
 
@@ -170,6 +171,7 @@ def main() -> None:
     if CPU_TIME and args.threads != [1]:
         parser.error("--cpu-time measures one thread: use it with --threads 1")
     results: list[dict] = []
+    limit_blas_threads()  # torch's threads only: numpy's BLAS pool (used to build the constants) spins otherwise
     # Calibration, to compare figures across machines and loads: a 512^3 float32 GEMM and a 64 MiB copy.
     torch.set_num_threads(1)
     a, big = torch.randn(512, 512), torch.randn(16 * 2**20)

@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from descriptor import synthetic_submap
 
+from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.model import build_model
 from spherevlad_ros.model.projection import ProjectionConfig
 from spherevlad_ros.training.augment import AugmentConfig, Augmenter
@@ -82,7 +83,7 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=["invariant", "official"], choices=["invariant", "official"])
     parser.add_argument("--no-full", action="store_true", help="only max + cached mining, bare and with the recipe")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    set_torch_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} threads, bandwidth {args.bandwidth}, batch 2 tuples x 22")
     settings = [("max", "cached"), ("max", "recipe")]
     if not args.no_full:

@@ -384,6 +384,34 @@ def test_recipe_finetune_stage_starts_from_the_main_stage(tmp_path) -> None:
         assert torch.equal(v, net2.state_dict()[k]), k
 
 
+def test_recipe_starts_spherevlad_plus_plus_from_spherevlad(tmp_path) -> None:
+    from spherevlad_ros.training.recipe import DEFAULT_RECIPE, merge
+    from spherevlad_ros.training.run import train_model
+
+    data = _random_training_data()
+    recipe = merge(DEFAULT_RECIPE, {
+        "projection": {"bandwidth": 8},
+        "train": {"lr": 1e-3, "batch_tuples": 2, "max_steps": 2, "mining": "cached", "checkpoint_every": 0},
+        "augment": {"reproject_probability": 0.0},
+        "augment_schedule": [{"step": 1, "reproject_probability": 0.5}],
+        "train_per_model": {"spherevlad++": {"init_from_model": "spherevlad", "max_steps": 0}},
+        "augment_per_model": {"spherevlad++": {"reproject_probability": 1.0, "schedule": []}},
+        "output": {"checkpoint_dir": str(tmp_path)},
+    })  # fmt: skip
+    sv, _ = train_model("spherevlad", recipe, data)
+    pp, record = train_model("spherevlad++", recipe, data)
+    assert record["config"]["init_from"] == str(tmp_path / "spherevlad" / "last.pt")
+    # no step yet: SphereVLAD's weights, and the attention, gamma = 0, is the identity
+    pano = data.panoramas[:3].unsqueeze(1)
+    with torch.no_grad():
+        torch.testing.assert_close(pp.eval()(pano), sv.eval()(pano))
+    bad = merge(recipe, {"train_per_model": {"spherevlad": {"init_from_model": "spherevlad++"}},
+                         "output": {"checkpoint_dir": str(tmp_path / "other")}})  # fmt: skip
+    train_model("spherevlad++", merge(bad, {"train_per_model": {"spherevlad++": {"init_from_model": None}}}), data)
+    with pytest.raises(ValueError, match="does not fit the network"):
+        train_model("spherevlad", bad, data)
+
+
 def test_lazy_tuples_augment_only_the_forwarded_members() -> None:
     ds = _toy_dataset()
     calls = []

@@ -50,6 +50,7 @@ DEFAULT_RECIPE: dict[str, Any] = {
     "augment": {"roll": True, "reproject_probability": 0.2, "max_translation": 1.0},
     "train": {},
     "train_per_model": {},
+    "augment_per_model": {},
     "validation": {"sim": []},
     "output": {"dir": "spherevlad_ros/models", "checkpoint_dir": "runs/default_model", "cache_dir": "cache/submaps"},
 }

@@ -90,16 +90,21 @@ def train_model(
     seed = int(recipe["seed"])
     train_cfg = merge(recipe["train"], recipe.get("train_per_model", {}).get(name, {}))
     ckpt_root = recipe["output"].get("checkpoint_dir")
+    source = train_cfg.pop("init_from_model", None)
+    if source:  # start from another model's trained weights, e.g. SphereVLAD++ from SphereVLAD's
+        if not ckpt_root:
+            raise ValueError("init_from_model needs output.checkpoint_dir (it starts from that model's checkpoint)")
+        train_cfg["init_from"] = str(Path(ckpt_root) / str(source) / "last.pt")
     finetune = recipe.get("finetune", {}).get(name) or []
     stages = [finetune] if isinstance(finetune, dict) else list(finetune)
     if not stages:
         train_cfg = merge(train_cfg, overrides or {})
     train_cfg.setdefault("checkpoint_dir", str(Path(ckpt_root) / name) if ckpt_root else None)
-    schedule = recipe.get("augment_schedule", [])
+    per_model = recipe.get("augment_per_model", {}).get(name, {})
+    schedule = per_model.get("schedule", recipe.get("augment_schedule", []))
+    augment = merge(recipe["augment"], {k: v for k, v in per_model.items() if k != "schedule"})
     variant = variant_of(recipe)
-    net, record = _train_stage(
-        name, recipe, data, val, train_cfg, recipe["augment"], schedule, resume, log, seed, variant
-    )
+    net, record = _train_stage(name, recipe, data, val, train_cfg, augment, schedule, resume, log, seed, variant)
     if not stages:
         return net, record
     if train_cfg["checkpoint_dir"] is None:

@@ -73,7 +73,8 @@ class TrainConfig:
     added to the quadruplet loss. 0 (default): the paper's loss alone."""
     init_from: str | None = None
     """Checkpoint (a `last.pt`) whose model weights start a run that has no checkpoint of its own to resume;
-    optimiser, scheduler and step count start fresh (fine-tuning)."""
+    optimiser, scheduler and step count start fresh (fine-tuning). A SphereVLAD checkpoint can start SphereVLAD++:
+    its attention then keeps its initialisation, gamma = 0, which is the identity."""
     seed: int = 0
     device: str = "auto"
     threads: int | None = None
@@ -299,8 +300,13 @@ class Trainer:
         if not path.exists():
             raise FileNotFoundError(f"init_from checkpoint {path} does not exist")
         state = torch.load(path, map_location=self.device, weights_only=True)
-        self.module.load_state_dict(state["model"])
-        LOG.info("initialised from the weights of %s (step %s of that run)", path, state.get("step"))
+        missing, unexpected = self.module.load_state_dict(state["model"], strict=False)
+        if unexpected or any(not k.startswith("attention.") for k in missing):
+            raise ValueError(f"init_from checkpoint {path} does not fit the network: missing {missing}, "
+                             f"unexpected {unexpected}")  # fmt: skip
+        # a SphereVLAD checkpoint in SphereVLAD++: the attention keeps its initialisation, gamma = 0, the identity
+        LOG.info("initialised from the weights of %s (step %s of that run)%s", path, state.get("step"),
+                 " without attention (it starts as the identity)" if missing else "")  # fmt: skip
         return False
 
     # -- optimisation --------------------------------------------------------------------------------------------
