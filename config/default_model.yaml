@@ -3,7 +3,7 @@
 # spherevlad_ros/models/<name>.pt (+ <name>.json). Relative paths are resolved from the repository root.
 # Interrupted runs resume from runs/default_model/<name>/last.pt (delete it, or pass --restart, to start over).
 seed: 0
-models: [spherevlad++, spherevlad]
+models: [spherevlad, spherevlad++]   # SphereVLAD first: SphereVLAD++ starts from its trained weights
 
 # The height signal (model/projection.py): each pixel of the 64 x 64 grid is the highest point of a polar cell
 # (row: horizontal range over 50 m, column: azimuth), Scan Context's bins on the sphere. A maximum does not depend
@@ -92,11 +92,16 @@ train:
   checkpoint_every: 100
   log_every: 50
 
-# SphereVLAD++ ships the checkpoint of step 1000 of this run: of its checkpoints at steps 800, 1000, 1700, 2200,
-# 2900 and the last (4385, 5100 s), step 1000 scored best on the selection sets (validation drives 301-306 and
-# KITTI 00-02, docs/model_card.md "Round 6"), by a rule fixed before any result was seen.
+# SphereVLAD++ starts from the trained SphereVLAD: the same encoder and NetVLAD weights, and an attention block at
+# gamma = 0, which is the identity, so step 0 is SphereVLAD exactly. It is then fine-tuned for 4100 steps at
+# 2e-4, halved every 1000, with every member re-projected from the start. Of its checkpoints at steps 1000, 1900,
+# 2800 and 4100 and the previous file (round 6: SphereVLAD++ trained from scratch, its step 1000), step 4100 scored
+# best on the selection sets (validation drives 301-306 and KITTI 00-02, docs/model_card.md "Round 7"), by a
+# rule fixed before any result was seen.
 train_per_model:
-  spherevlad++: {max_steps: 1000}
+  spherevlad++: {init_from_model: spherevlad, lr: 2.0e-4, lr_step: 1000, max_steps: 4100}
+augment_per_model:
+  spherevlad++: {reproject_probability: 1.0, schedule: []}
 
 # Monitor only (not used for model selection): a held-out drive checked during training.
 validation:

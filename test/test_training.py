@@ -317,7 +317,8 @@ def test_recipe_runs_without_kitti(tmp_path) -> None:
     from spherevlad_ros.training.recipe import kitti_sources, load_recipe
 
     recipe = load_recipe(Path(__file__).resolve().parent.parent / "config" / "default_model.yaml")
-    assert recipe["models"] == ["spherevlad++", "spherevlad"] and recipe["data"]["sim"]
+    assert recipe["models"] == ["spherevlad", "spherevlad++"] and recipe["data"]["sim"]
+    assert recipe["train_per_model"]["spherevlad++"]["init_from_model"] == "spherevlad"  # trained first
     spec = {**recipe["data"]["kitti"], "root": str(tmp_path / "absent")}
     assert kitti_sources(spec, SubmapConfig()) == []
 

@@ -189,4 +189,10 @@ if __name__ == "__main__":  # print the tables of a shipped model's metrics JSON
     import json
     import sys
 
-    print(markdown_tables(json.loads(Path(sys.argv[1]).read_text())["metrics"]))
+    if len(sys.argv) != 2:
+        sys.exit("usage: python -m spherevlad_ros.training.report spherevlad_ros/models/<name>.json")
+    try:
+        metrics = json.loads(Path(sys.argv[1]).read_text())["metrics"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        sys.exit(f"error: {sys.argv[1]} is not a model metrics JSON with a 'metrics' section: {exc}")
+    print(markdown_tables(metrics))
