@@ -153,6 +153,19 @@ def test_augmenter_rolls_and_reprojects() -> None:
         AugmentConfig(revoxel=-1.0)
 
 
+def test_transform_points_is_the_float64_turn_rounded_once() -> None:
+    from spherevlad_ros.core.geometry import yaw_matrix
+
+    rng = np.random.default_rng(5)
+    pts = rng.normal(0.0, 30.0, (20000, 4)).astype(np.float32)
+    for yaw, shift in ((0.0, None), (1.3, np.array([2.0, -1.0])), (4.0, np.array([0.5, 1.0, -2.0]))):
+        xyz = pts[:, :3].astype(np.float64)
+        if shift is not None:
+            xyz = xyz - np.pad(shift, (0, 3 - len(shift)))
+        expected = (xyz @ yaw_matrix(yaw)[:3, :3].T).astype(np.float32)
+        np.testing.assert_array_equal(transform_points(pts, yaw, shift), expected)
+
+
 def test_augmenter_revoxels_in_the_turned_frame() -> None:
     from spherevlad_ros.core.submaps import voxel_downsample
 
@@ -275,6 +288,21 @@ def test_init_from_starts_from_weights_with_a_fresh_optimiser(tmp_path) -> None:
     assert second.step == 3 and second.resume() is True  # its own checkpoint from now on
     with pytest.raises(FileNotFoundError):
         Trainer(TinyNet(), _toy_dataset(), TrainConfig(init_from=str(tmp_path / "absent.pt"))).resume()
+
+
+def test_init_from_a_model_file_starts_from_its_network(tmp_path) -> None:
+    from spherevlad_ros.model import build_model, export_model
+
+    torch.manual_seed(1)
+    shipped = build_model("spherevlad++", 8, variant="invariant")
+    with torch.no_grad():
+        shipped.attention.gamma.fill_(0.5)  # not the fresh network's 0
+    export_model(shipped.eval(), tmp_path / "m.pt", name="spherevlad++", projection=ProjectionConfig(bandwidth=8))
+    trainer = Trainer(build_model("spherevlad++", 8), _toy_dataset(),
+                      TrainConfig(init_from=str(tmp_path / "m.pt")))  # fmt: skip
+    assert trainer.resume() is False
+    for k, v in shipped.state_dict().items():
+        assert torch.equal(v, trainer.module.state_dict()[k]), k
 
 
 def test_train_config_rejects_bad_combinations() -> None:

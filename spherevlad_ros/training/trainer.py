@@ -16,6 +16,7 @@ import logging
 import math
 import os
 import time
+import zipfile
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,6 +28,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from spherevlad_ros.core.threads import set_torch_threads
+from spherevlad_ros.model.model_file import load_model
 from spherevlad_ros.training.augment import Augmenter
 from spherevlad_ros.training.loss import (
     REDUCTIONS,
@@ -72,8 +74,9 @@ class TrainConfig:
     second, independently augmented view of the anchor (the dataset's "view", see `TupleDataset(views=True)`),
     added to the quadruplet loss. 0 (default): the paper's loss alone."""
     init_from: str | None = None
-    """Checkpoint (a `last.pt`) whose model weights start a run that has no checkpoint of its own to resume;
-    optimiser, scheduler and step count start fresh (fine-tuning). A SphereVLAD checkpoint can start SphereVLAD++:
+    """Checkpoint (a `last.pt`) or model file (a shipped `spherevlad_ros/models/<name>.pt`) whose network weights
+    start a run that has no checkpoint of its own to resume; optimiser, scheduler and step count start fresh
+    (fine-tuning). A SphereVLAD checkpoint can start SphereVLAD++:
     its attention then keeps its initialisation, gamma = 0, which is the identity."""
     seed: int = 0
     device: str = "auto"
@@ -196,6 +199,23 @@ def frozen_bn_stats(model: nn.Module) -> Iterator[None]:
             m.momentum = momentum
 
 
+def _starting_weights(path: Path, device: torch.device) -> dict:
+    """{"model": state_dict, "step": ...} of a training checkpoint, or of a model file (TorchScript, e.g. a shipped
+    spherevlad_ros/models/*.pt, loaded and verified: its network's weights, the step its metadata records)."""
+    scripted = False
+    if zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as archive:
+            scripted = any(name.split("/", 1)[-1].startswith("code/") for name in archive.namelist())
+    if not scripted:
+        return torch.load(path, map_location=device, weights_only=True)
+    loaded = load_model(path, device=device)
+    tensors = {k.removeprefix("net."): v for k, v in loaded.module.state_dict().items()}
+    training = loaded.metadata.get("training") or {}
+    record = training.get("record") or training  # `spherevlad train`'s record, or `spherevlad export`'s
+    step = record.get("steps", "?") if isinstance(record, dict) else "?"
+    return {"model": {k: tensors[k] for k in loaded.metadata["state_keys"]}, "step": step}
+
+
 def _atomic_save(obj: object, path: Path) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(obj, tmp)
@@ -299,7 +319,7 @@ class Trainer:
         path = Path(self.config.init_from)
         if not path.exists():
             raise FileNotFoundError(f"init_from checkpoint {path} does not exist")
-        state = torch.load(path, map_location=self.device, weights_only=True)
+        state = _starting_weights(path, self.device)
         missing, unexpected = self.module.load_state_dict(state["model"], strict=False)
         if unexpected or any(not k.startswith("attention.") for k in missing):
             raise ValueError(f"init_from checkpoint {path} does not fit the network: missing {missing}, "
