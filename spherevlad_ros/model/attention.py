@@ -77,10 +77,13 @@ class SpatialAttention(nn.Module):
         squares = qkv[:, : 2 * qk].square()
         bound = (squares[:, :qk].sum(1).amax(1) * squares[:, qk:].sum(1).amax(1)).sqrt()
         out = x.new_empty(b, c, n)
+        # one map and one product buffer for all samples: a fresh N x N tensor per sample costs its page faults
+        scores = x.new_empty(n, n)
+        product = x.new_empty(c + 1, n)
         for i in range(b):
-            scores = torch.mm(qkv[i, qk : 2 * qk].t(), qkv[i, :qk])
+            torch.mm(qkv[i, qk : 2 * qk].t(), qkv[i, :qk], out=scores)
             if not bool(bound[i] < 60.0):
-                scores = scores.sub_(scores.amax(0, keepdim=True))
-            product = torch.mm(qkv[i, 2 * qk :], scores.exp_())  # [C + 1, N]: V exp(S^T), then the column sums
-            out[i] = product[:c].div_(product[c])
+                scores.sub_(scores.amax(0, keepdim=True))
+            torch.mm(qkv[i, 2 * qk :], scores.exp_(), out=product)  # [C + 1, N]: V exp(S^T), then the column sums
+            torch.div(product[:c], product[c], out=out[i])
         return out.view(b, c, h, w).mul_(self.gamma).add_(x)

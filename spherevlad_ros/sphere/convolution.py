@@ -82,9 +82,9 @@ def _inverse_gamma(b_out: int, n_l: int) -> np.ndarray:
     return out.reshape(2 * (n_l + 1), 4 * b_out)
 
 
-def _inverse_alpha_real(b_out: int, n_l: int) -> np.ndarray:
-    """Re sum_m h_m e^{i m alpha} as a real matrix [alpha, (m slot, re/im)]."""
-    ang = np.arange(2 * b_out) * (np.pi / b_out)
+def _inverse_alpha_real(b_out: int, n_l: int, shift: float = 0.0) -> np.ndarray:
+    """Re sum_m h_m e^{i m (alpha - shift)} as a real matrix [alpha, (m slot, re/im)]."""
+    ang = np.arange(2 * b_out) * (np.pi / b_out) - shift
     m = _fft_slots(n_l)
     out = np.stack([np.cos(np.outer(ang, m)), -np.sin(np.outer(ang, m))], -1)
     out[:, n_l] = 0.0  # the Nyquist slot holds no coefficient
@@ -165,10 +165,6 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
     # X = sum_gamma (Yc - i Ys) e^{-i p gamma} into (re, im) interleaved columns.
     m = np.arange(n_l)
     e_alpha = np.stack([np.cos(np.outer(m, ang)), np.sin(np.outer(m, ang))], 1).reshape(2 * n_l, b2)
-    # the same for the signal rolled by one sample (torch.roll(x, 1, dims=3)): angles one step later; with_roll
-    # stacks both, so the two copies' spectra take one matmul
-    roll = ang + np.pi / b_in
-    e_alpha_roll = np.stack([np.cos(np.outer(m, roll)), np.sin(np.outer(m, roll))], 1).reshape(2 * n_l, b2)
     pg = np.exp(-1j * np.outer(ang, _fft_slots(n_l)))  # [gamma, p]
     pg[:, n_l] = 0.0
     e_gamma = np.stack([_complex(pg), _complex(-1j * pg)], 0).reshape(2 * b2, 4 * n_l)
@@ -185,11 +181,13 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
         "e_gamma": e_gamma,
         "w_analysis": w,
         "mp_sign": mp_sign,
-        "e_alpha_both": np.concatenate([e_alpha, e_alpha_roll]),
         "k_spectrum": _complex(k).reshape(len(grid), -1),
         "d_synthesis": _synthesis_matrix(b_out, n_l),
         "g_synthesis": _inverse_gamma(b_out, n_l),
         "a_synthesis": _inverse_alpha_real(b_out, n_l),
+        # the input rolled by one alpha sample (torch.roll(x, 1, dims=3)) has the spectrum times e^{-i m pi / b_in},
+        # and the output is the same signal read one input sample earlier: only the alpha synthesis differs
+        "a_synthesis_roll": _inverse_alpha_real(b_out, n_l, np.pi / b_in),
     }
 
 
@@ -208,16 +206,26 @@ def _as_buffer(value: np.ndarray, dtype: torch.dtype, device: torch.device | Non
 
 
 def _so3_synthesis(
-    z: torch.Tensor, d_syn: torch.Tensor, g_syn: torch.Tensor, a_syn: torch.Tensor, n_l: int, batch: int, nf: int
+    z: torch.Tensor,
+    d_syn: torch.Tensor,
+    g_syn: torch.Tensor,
+    a_syn: torch.Tensor,
+    n_l: int,
+    batch: int,
+    nf: int,
+    a_roll: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Real signal [B, F, 2L, 2L, 2L] from the packed spectrum z [l, m*B, n*F] (m in 2L slots, n = 0..L)."""
+    """Real signal [B, F, 2L, 2L, 2L] from the packed spectrum z [l, m*B, n*F] (m in 2L slots, n = 0..L); with the
+    alpha synthesis of a rolled copy `a_roll`, [2B, ...]: the signal, then the rolled one."""
     b2 = d_syn.shape[1]
     zc = z.reshape(n_l, 2 * n_l, batch, n_l + 1, nf).permute(1, 3, 0, 2, 4).contiguous()  # [m, n, l, B, F]
     # Real batched matmul over (m, n) with (re, im) as columns: torch's complex bmm loops over the batch on CPU.
     f = torch.bmm(d_syn, torch.view_as_real(zc).reshape(-1, n_l, batch * nf * 2))  # [(m, n), beta, (B, F, re/im)]
     f = f.reshape(2 * n_l, n_l + 1, b2, batch, nf, 2).permute(3, 4, 2, 0, 1, 5).reshape(-1, 2 * (n_l + 1))
     h = torch.mm(f, g_syn).reshape(batch * nf * b2, 4 * n_l, b2)  # [(B, F, beta), (m, re/im), gamma]
-    return torch.matmul(a_syn, h).reshape(batch, nf, b2, b2, b2)
+    if a_roll is None:
+        return torch.matmul(a_syn, h).reshape(batch, nf, b2, b2, b2)
+    return torch.cat([torch.matmul(a_syn, h), torch.matmul(a_roll, h)]).reshape(2 * batch, nf, b2, b2, b2)
 
 
 def _add_bias(z: torch.Tensor, bias: torch.Tensor, batch: int, nf: int) -> torch.Tensor:
@@ -413,12 +421,9 @@ class SO3Convolution(_SphericalConvolution):
         n_l = self.b_out
         nb = x.shape[0]
         fi, fo = self.nfeature_in, self.nfeature_out
-        copies = 2 if with_roll else 1
-        y = torch.matmul(self.e_alpha_both if with_roll else self.e_alpha, x.reshape(nb * fi * b2, b2, b2))
-        # [(B, I, beta), (copy, m, cos/sin), gamma] -> [(B, I, beta, copy, m), (p, re/im)]
-        y = torch.mm(y.reshape(nb * fi * b2 * copies * n_l, 2 * b2), self.e_gamma)
-        y = y.reshape(nb, fi, b2, copies, n_l * 2 * n_l, 2).permute(4, 2, 3, 0, 1, 5)  # [(m, p), beta, copy, B, I, ri]
-        nb = copies * nb
+        y = torch.matmul(self.e_alpha, x.reshape(nb * fi * b2, b2, b2))  # [(B, I, beta), (m, cos/sin), gamma]
+        y = torch.mm(y.reshape(nb * fi * b2 * n_l, 2 * b2), self.e_gamma)  # [(B, I, beta, m), (p, re/im)]
+        y = y.reshape(nb, fi, b2, n_l * 2 * n_l, 2).permute(3, 2, 0, 1, 4)  # [(m, p), beta, B, I, re/im]
         xh = torch.bmm(self.w_analysis, y.reshape(n_l * 2 * n_l, b2, nb * fi * 2))
         xh = torch.view_as_complex(xh.reshape(n_l, 2 * n_l, n_l, nb, fi, 2))  # [m >= 0, p, l, B, I]
         # m < 0 from the real input's symmetry x^l_{-m,p} = (-1)^(m+p) conj(x^l_{m,-p}); slot L stays zero.
@@ -428,7 +433,8 @@ class SO3Convolution(_SphericalConvolution):
         ys = torch.view_as_complex(self.frozen_spectrum) if self.frozen else self.kernel_spectrum()
         z = torch.bmm(xh, ys)  # [l, m*B, n*O], complex
         z = _add_bias(z, self.frozen_bias if self.frozen else self.bias, nb, fo)
-        return _so3_synthesis(z, self.d_synthesis, self.g_synthesis, self.a_synthesis, n_l, nb, fo)
+        a_roll = self.a_synthesis_roll if with_roll else None
+        return _so3_synthesis(z, self.d_synthesis, self.g_synthesis, self.a_synthesis, n_l, nb, fo, a_roll)
 
 
 def so3_integrate(x: torch.Tensor) -> torch.Tensor:
