@@ -115,7 +115,7 @@ class SphereVLADNet(nn.Module):
         if not self.invariant:
             return self.conv4(self.conv3(self.conv2(self.conv1(x))))
         # copy s is the network applied to the panorama rolled by s columns; alpha is dim 3 of every SO(3) grid;
-        # conv2 and conv3 take their rolled copies in the spectral domain (with_roll)
+        # conv2 and conv3 make their rolled copies in the alpha synthesis (with_roll): one analysis for both
         y = self.conv1(torch.cat([x, torch.roll(x, 1, dims=3)], 0))  # copies 0, 1
         y = self.conv2[2](self.conv2[1](self.conv2[0](y, True)))  # copies 0..3 (2 = roll of 0, 3 = roll of 1)
         y = self.conv3[2](self.conv3[1](self.conv3[0](y, True)))  # copies 0..7
