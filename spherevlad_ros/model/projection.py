@@ -128,23 +128,25 @@ class ProjectionConfig:
 
 
 def _columns(points: torch.Tensor) -> torch.Tensor:
-    """x, y, z as one contiguous [3, N] tensor (strided column kernels are several times slower on CPU)."""
+    """x, y, z as one fresh contiguous [3, N] tensor (strided column kernels are several times slower on CPU)."""
     if points.device.type == "cpu":
         # I @ P^T is exact on CPU (1*x + 0*y + 0*z); on CUDA TF32 matmul could round, so copy there instead.
         eye = torch.eye(3, dtype=points.dtype, device=points.device)
         return torch.mm(eye, points[:, :3].t())
-    return points[:, :3].t().contiguous()
+    return points[:, :3].t().clone(memory_format=torch.contiguous_format)
 
 
 def _canonical_azimuth(azimuth: torch.Tensor, weight: torch.Tensor, harmonic: float) -> torch.Tensor:
-    """Azimuths turned by the phase of the weighted `harmonic`-th azimuthal harmonic, back in (-pi, pi]."""
+    """`azimuth` turned in place by the phase of the weighted `harmonic`-th azimuthal harmonic, back in (-pi, pi];
+    `weight` is overwritten."""
     # dropped points (0 * inf, NaN) weigh 0; a NaN azimuth only comes with a NaN weight
-    weight = torch.nan_to_num(weight, nan=0.0, posinf=0.0, neginf=0.0)
-    phase = torch.nan_to_num(harmonic * azimuth, nan=0.0)
-    c = (weight * torch.cos(phase)).sum()
-    s = (weight * torch.sin(phase)).sum()
-    azimuth = azimuth - torch.atan2(s, c) / harmonic
-    return azimuth - (2.0 * math.pi) * torch.ceil((azimuth - math.pi) / (2.0 * math.pi))
+    weight = weight.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+    phase = torch.mul(azimuth, harmonic).nan_to_num_(nan=0.0)
+    c = torch.cos(phase).mul_(weight).sum()
+    s = phase.sin_().mul_(weight).sum()
+    azimuth = azimuth.sub_(torch.atan2(s, c) / harmonic)
+    wrap = torch.sub(azimuth, math.pi).div_(2.0 * math.pi).ceil_().mul_(2.0 * math.pi)
+    return azimuth.sub_(wrap)
 
 
 def _pixels(grid: torch.Tensor, size: int, subcolumns: int) -> torch.Tensor:
@@ -174,7 +176,8 @@ def project_tensor(
     """TorchScript-friendly core of `project_points`: (N, >=3) float tensor -> (2b, 2b) tensor, same device.
 
     Written with float arithmetic only (no boolean masks, `where` or compaction), because those kernels are
-    10-30x slower than float ones on CPU; points to drop are routed to a spare pixel that is discarded.
+    10-30x slower than float ones on CPU; points to drop are routed to a spare pixel that is discarded. Each
+    step works in place on a temporary where it can: every fresh N-point tensor costs a pass of page faults.
     """
     size = 2 * bandwidth
     if points.dim() != 2 or points.size(1) < 3:
@@ -183,39 +186,40 @@ def project_tensor(
         points = points.to(torch.float32)
     xyz = _columns(points)
     if voxel > 0.0:
-        xyz = (torch.floor(xyz * (1.0 / voxel)) + 0.5) * voxel
-    x = xyz[0] + 0.0  # -0.0 -> +0.0, so the quadrant term below treats x = 0 as non-negative
+        xyz = xyz.mul_(1.0 / voxel).floor_().add_(0.5).mul_(voxel)
+    x = xyz[0].add_(0.0)  # -0.0 -> +0.0, so the quadrant term below treats x = 0 as non-negative
     y = xyz[1]
     z = xyz[2]
-    flat = x * x + y * y
-    sq = flat + z * z
+    flat = torch.mul(x, x).add_(torch.mul(y, y))
+    sq = torch.mul(z, z).add_(flat)
     height = signal == "height"
     if not height:
         flat = sq
     # 1.0 for 0 < range <= radius, 0.0 beyond (inf too); NaN for NaN ranges (caught below)
-    valid = torch.sign(flat) * torch.sign(torch.relu(radius * radius - flat))
+    valid = torch.rsub(flat, radius * radius).relu_().sign_().mul_(torch.sign(flat))
     if height:
-        valid = valid + 0.0 * z  # NaN (dropped below) for a non-finite z as well
+        valid = valid.add_(torch.mul(z, 0.0))  # NaN (dropped below) for a non-finite z as well
     # atan2(y, x) = atan(y / x) + pi * [x < 0] * sign(y); atan(0 / 0) -> 0 as atan2(0, 0) = 0
     signed_pi = torch.copysign(torch.full([1], math.pi, dtype=y.dtype, device=y.device), y)
-    azimuth = torch.nan_to_num(torch.atan(y / x), nan=0.0) + torch.relu(-torch.sign(x)) * signed_pi
+    azimuth = torch.div(y, x).atan_().nan_to_num_(nan=0.0)
+    azimuth = azimuth.add_(torch.sign(x).neg_().relu_().mul_(signed_pi))
     if canonical_yaw:
         azimuth = _canonical_azimuth(azimuth, valid * sq, float(canonical_harmonic if canonical_harmonic > 0 else size))
     # official: col = floor(0.5 * (-atan2(y, x) / pi + 1) * 2b), row = floor((1 - (asin(z / r) + pi/2) / pi) * 2b)
     cols = size * subcolumns
-    col = torch.clamp(torch.floor(azimuth * (-0.5 * cols / math.pi) + 0.5 * cols), 0.0, float(cols - 1))
+    col = azimuth.mul_(-0.5 * cols / math.pi).add_(0.5 * cols).floor_().clamp_(0.0, float(cols - 1))
     if height:
-        row = torch.clamp(torch.floor(torch.sqrt(flat) * (size / radius)), 0.0, float(size - 1))
-        value = torch.clamp(z + height_offset, 0.0, height_span)
+        row = torch.sqrt(flat).mul_(size / radius).floor_().clamp_(0.0, float(size - 1))
+        value = z.add_(height_offset).clamp_(0.0, height_span)
         fill, reduce = -math.inf, "amax"
     else:
         value = torch.sqrt(sq)
-        colatitude = torch.acos(torch.clamp(z / value, -1.0, 1.0))
-        row = torch.clamp(torch.floor(colatitude * (size / math.pi)), 0.0, float(size - 1))
+        colatitude = torch.div(z, value).clamp_(-1.0, 1.0).acos_()
+        row = colatitude.mul_(size / math.pi).floor_().clamp_(0.0, float(size - 1))
         fill, reduce = math.inf, "amin"
     # dropped points (and any NaN) go to the spare cell size * cols
     spare = float(size * cols)
-    index = torch.nan_to_num(valid * (row * cols + col - spare) + spare, nan=spare).to(torch.int32)
+    index = row.mul_(cols).add_(col).sub_(spare).mul_(valid).add_(spare).nan_to_num_(nan=spare).to(torch.int32)
     grid = torch.full([size * cols + 1], fill, dtype=value.dtype, device=value.device)
     # index_reduce_ is the same maximum / minimum per cell as scatter_reduce, about twice as fast on CPU
     grid = grid.index_reduce_(0, index, value, reduce, include_self=True)[: size * cols]
