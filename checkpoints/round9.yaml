@@ -1,6 +1,6 @@
 # Round 9 (a long run across sessions, not what ships): round 8's last SphereVLAD++ checkpoint fine-tuned on twice
 # the simulated data (the 40 drives of config/default_model.yaml plus 40 new ones, seeds 401-440, never used
-# for evaluation or selection) and KITTI 00-02, Adam 1e-4 halved every 4000 steps, up to 20,000 steps, one thread.
+# for evaluation or selection) and KITTI 00-02, Adam 1e-4 halved every 4000 steps, up to 20,000 steps, two threads.
 # Run from the repository root: spherevlad train --config checkpoints/round9.yaml --model spherevlad++
 # --output runs/round9/out/spherevlad++.pt (resumes from runs/round9/spherevlad++/last.pt; checkpoints/README.md).
 seed: 0
@@ -542,7 +542,7 @@ train:
   mining: cached
   cache_refresh: 200
   consistency_weight: 1.0
-  threads: 1
+  threads: 2
   checkpoint_every: 100
   log_every: 50
 train_per_model:
