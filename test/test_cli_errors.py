@@ -82,3 +82,32 @@ def test_replay_summary_hints_ground_truth_and_names_counts(tmp_path, good_bag, 
     out = capsys.readouterr().out
     assert "--poses /gt reports precision, recall and ATE" in out
     assert "warnings:" not in out
+
+
+def _cli_error(capsys, *args: str) -> str:
+    code = cli_main(list(args))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert "Traceback" not in err[0]
+    return err[0]
+
+
+def test_training_commands_name_a_bad_checkpoint_or_recipe_in_one_line(tmp_path, capsys):
+    import torch
+
+    from spherevlad_ros.model import build_model
+
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint\n" * 10)
+    out = str(tmp_path / "m.pt")
+    line = _cli_error(capsys, "export", "--checkpoint", str(garbage), "--output", out)
+    assert f"{garbage} is not a readable training checkpoint" in line
+    other = tmp_path / "pp.pt"
+    torch.save({"model": build_model("spherevlad++", 8).state_dict()}, other)
+    line = _cli_error(capsys, "export", "--checkpoint", str(other), "--model", "spherevlad", "--output", out)
+    assert "does not hold spherevlad weights" in line and "attention." in line
+    line = _cli_error(capsys, "train", "--config", str(tmp_path / "absent.yaml"))
+    assert line.startswith("spherevlad train:") and "absent.yaml" in line
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("train: [1, 2\n")
+    assert _cli_error(capsys, "train-default", "--config", str(bad)).startswith("spherevlad train-default:")

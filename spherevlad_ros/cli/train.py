@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import os
+import pickle
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
+import yaml
 
+from spherevlad_ros.errors import SphereVladError
 from spherevlad_ros.model import ProjectionConfig, build_model, export_model
 from spherevlad_ros.training.default_model import train_default
 from spherevlad_ros.training.recipe import load_recipe
@@ -68,7 +73,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a training checkpoint (last.pt) as a TorchScript model file with metadata."""
 
-    state = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError) as exc:
+        raise ValueError(f"{args.checkpoint} is not a readable training checkpoint ({type(exc).__name__})") from exc
+    if not isinstance(state, dict):
+        raise ValueError(f"{args.checkpoint} is not a training checkpoint or state_dict")
     projection = ProjectionConfig(
         bandwidth=args.bandwidth,
         radius=args.radius,
@@ -79,7 +89,14 @@ def cmd_export(args: argparse.Namespace) -> int:
         height_offset=args.height_offset,
     )
     net = build_model(args.model, projection.bandwidth, variant=args.variant)
-    net.load_state_dict(state["model"] if "model" in state else state)
+    try:
+        missing, unexpected = net.load_state_dict(state["model"] if "model" in state else state, strict=False)
+    except RuntimeError as exc:  # a tensor of another shape
+        raise ValueError(f"{args.checkpoint} does not hold {args.model} weights (other tensor shapes)") from exc
+    if missing or unexpected:
+        raise ValueError(
+            f"{args.checkpoint} does not hold {args.model} weights: missing {missing[:3]}, unexpected {unexpected[:3]}"
+        )
     training = {
         "command": f"spherevlad export --checkpoint {args.checkpoint} --model {args.model} --variant {args.variant}",
         "checkpoint": str(args.checkpoint),
@@ -107,6 +124,20 @@ def cmd_train_default(args: argparse.Namespace) -> int:
     return 0
 
 
+def _one_line_errors(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """Bad recipes, data and checkpoints end the command with one line on stderr and exit code 2."""
+
+    @functools.wraps(command)
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return command(args)
+        except (SphereVladError, ValueError, OSError, yaml.YAMLError) as exc:
+            print(f"spherevlad {args.command}: {exc}".splitlines()[0], file=sys.stderr)
+            return 2
+
+    return run
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the train, export and train-default subcommands."""
     p = subparsers.add_parser("train", help="train SphereVLAD(++) on the data of a config file")
@@ -117,7 +148,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=int, help="stop after this many optimiser steps")
     p.add_argument("--device", help="auto (default), cpu, cuda, cuda:N")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint instead of resuming")
-    p.set_defaults(func=cmd_train)
+    p.set_defaults(func=_one_line_errors(cmd_train))
 
     e = subparsers.add_parser("export", help="export a training checkpoint as a TorchScript model file")
     e.add_argument("--checkpoint", required=True, help="checkpoint written by training (last.pt)")
@@ -145,7 +176,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument(
         "--variant", default="invariant", choices=["invariant", "official"], help="network variant (default invariant)"
     )
-    e.set_defaults(func=cmd_export)
+    e.set_defaults(func=_one_line_errors(cmd_export))
 
     d = subparsers.add_parser("train-default", help="train, evaluate and ship the default models (make model)")
     d.add_argument("--config", default="config/default_model.yaml")
@@ -156,4 +187,4 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--restart", action="store_true", help="ignore existing checkpoints")
     d.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
     d.add_argument("--eval-only", action="store_true", help="evaluate the model files already written")
-    d.set_defaults(func=cmd_train_default)
+    d.set_defaults(func=_one_line_errors(cmd_train_default))

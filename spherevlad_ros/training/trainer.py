@@ -15,6 +15,7 @@ import contextlib
 import logging
 import math
 import os
+import pickle
 import time
 import zipfile
 from collections.abc import Callable, Iterator
@@ -207,13 +208,24 @@ def _starting_weights(path: Path, device: torch.device) -> dict:
         with zipfile.ZipFile(path) as archive:
             scripted = any(name.split("/", 1)[-1].startswith("code/") for name in archive.namelist())
     if not scripted:
-        return torch.load(path, map_location=device, weights_only=True)
+        return _load_checkpoint(path, device)
     loaded = load_model(path, device=device)
     tensors = {k.removeprefix("net."): v for k, v in loaded.module.state_dict().items()}
     training = loaded.metadata.get("training") or {}
     record = training.get("record") or training  # `spherevlad train`'s record, or `spherevlad export`'s
     step = record.get("steps", "?") if isinstance(record, dict) else "?"
     return {"model": {k: tensors[k] for k in loaded.metadata["state_keys"]}, "step": step}
+
+
+def _load_checkpoint(path: Path, device: torch.device) -> dict:
+    """A training checkpoint; ValueError naming the file when it is not one (garbage, truncated, another pickle)."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError) as exc:
+        raise ValueError(f"{path} is not a readable training checkpoint ({type(exc).__name__})") from exc
+    if not isinstance(state, dict) or not isinstance(state.get("model"), dict):
+        raise ValueError(f"{path} is not a training checkpoint (no 'model' weights)")
+    return state
 
 
 def _atomic_save(obj: object, path: Path) -> None:
@@ -295,7 +307,7 @@ class Trainer:
         path = Path(path) if path is not None else self.checkpoint_path()
         if path is None or not path.exists():
             return self._init_weights()
-        state = torch.load(path, map_location=self.device, weights_only=True)
+        state = _load_checkpoint(path, self.device)
         self.module.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
