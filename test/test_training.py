@@ -385,18 +385,26 @@ def _random_training_data(seed: int = 0):
                         [p.astype(np.float16) for p in points])  # fmt: skip
 
 
-def test_recipe_finetune_stage_starts_from_the_main_stage(tmp_path) -> None:
+def _two_step_recipe(tmp_path: Path, extra: dict) -> dict:
+    """A bandwidth-8 recipe of 2 cached-mining steps without augmentation, checkpoints in tmp_path, plus `extra`."""
     from spherevlad_ros.training.recipe import DEFAULT_RECIPE, merge
-    from spherevlad_ros.training.run import train_model
 
-    data = _random_training_data()
-    recipe = merge(DEFAULT_RECIPE, {
+    return merge(DEFAULT_RECIPE, {
         "projection": {"bandwidth": 8},
         "train": {"lr": 1e-3, "batch_tuples": 2, "max_steps": 2, "mining": "cached", "checkpoint_every": 0},
         "augment": {"reproject_probability": 0.0},
+        "output": {"checkpoint_dir": str(tmp_path)},
+        **extra,
+    })  # fmt: skip
+
+
+def test_recipe_finetune_stage_starts_from_the_main_stage(tmp_path) -> None:
+    from spherevlad_ros.training.run import train_model
+
+    data = _random_training_data()
+    recipe = _two_step_recipe(tmp_path, {
         "finetune": {"spherevlad++": {"train": {"lr": 1e-4, "max_steps": 3, "consistency_weight": 1.0},
                                       "augment": {"reproject_probability": 1.0, "revoxel": 1.0}}},
-        "output": {"checkpoint_dir": str(tmp_path)},
     })  # fmt: skip
     net, record = train_model("spherevlad++", recipe, data)
     main_state = torch.load(tmp_path / "spherevlad++" / "last.pt", weights_only=True)
@@ -414,18 +422,14 @@ def test_recipe_finetune_stage_starts_from_the_main_stage(tmp_path) -> None:
 
 
 def test_recipe_starts_spherevlad_plus_plus_from_spherevlad(tmp_path) -> None:
-    from spherevlad_ros.training.recipe import DEFAULT_RECIPE, merge
+    from spherevlad_ros.training.recipe import merge
     from spherevlad_ros.training.run import train_model
 
     data = _random_training_data()
-    recipe = merge(DEFAULT_RECIPE, {
-        "projection": {"bandwidth": 8},
-        "train": {"lr": 1e-3, "batch_tuples": 2, "max_steps": 2, "mining": "cached", "checkpoint_every": 0},
-        "augment": {"reproject_probability": 0.0},
+    recipe = _two_step_recipe(tmp_path, {
         "augment_schedule": [{"step": 1, "reproject_probability": 0.5}],
         "train_per_model": {"spherevlad++": {"init_from_model": "spherevlad", "max_steps": 0}},
         "augment_per_model": {"spherevlad++": {"reproject_probability": 1.0, "schedule": []}},
-        "output": {"checkpoint_dir": str(tmp_path)},
     })  # fmt: skip
     sv, _ = train_model("spherevlad", recipe, data)
     pp, record = train_model("spherevlad++", recipe, data)

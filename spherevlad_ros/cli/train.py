@@ -7,12 +7,10 @@ import functools
 import json
 import logging
 import os
-import pickle
 import sys
 from collections.abc import Callable
 from pathlib import Path
 
-import torch
 import yaml
 
 from spherevlad_ros.errors import SphereVladError
@@ -20,6 +18,7 @@ from spherevlad_ros.model import ProjectionConfig, build_model, export_model
 from spherevlad_ros.training.default_model import train_default
 from spherevlad_ros.training.recipe import load_recipe
 from spherevlad_ros.training.run import load_data, projection_of, train_model, training_metadata
+from spherevlad_ros.training.trainer import load_checkpoint
 
 LOG = logging.getLogger("spherevlad.train")
 
@@ -73,12 +72,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a training checkpoint (last.pt) as a TorchScript model file with metadata."""
 
-    try:
-        state = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError) as exc:
-        raise ValueError(f"{args.checkpoint} is not a readable training checkpoint ({type(exc).__name__})") from exc
-    if not isinstance(state, dict):
-        raise ValueError(f"{args.checkpoint} is not a training checkpoint or state_dict")
+    state = load_checkpoint(args.checkpoint, bare_state_dict=True)
     projection = ProjectionConfig(
         bandwidth=args.bandwidth,
         radius=args.radius,
@@ -90,7 +84,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     )
     net = build_model(args.model, projection.bandwidth, variant=args.variant)
     try:
-        missing, unexpected = net.load_state_dict(state["model"] if "model" in state else state, strict=False)
+        missing, unexpected = net.load_state_dict(state["model"], strict=False)
     except RuntimeError as exc:  # a tensor of another shape
         raise ValueError(f"{args.checkpoint} does not hold {args.model} weights (other tensor shapes)") from exc
     if missing or unexpected:
@@ -100,8 +94,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     training = {
         "command": f"spherevlad export --checkpoint {args.checkpoint} --model {args.model} --variant {args.variant}",
         "checkpoint": str(args.checkpoint),
-        "steps": int(state.get("step", 0)) if isinstance(state, dict) else 0,
-        "config": state.get("config", {}) if isinstance(state, dict) else {},
+        "steps": int(state.get("step", 0)),
+        "config": state.get("config", {}),
     }
     meta = export_model(net.eval(), args.output, name=args.model, projection=projection, training=training)
     _log(f"wrote {args.output} (weights {meta['weights_sha256'][:12]})")

@@ -208,7 +208,7 @@ def _starting_weights(path: Path, device: torch.device) -> dict:
         with zipfile.ZipFile(path) as archive:
             scripted = any(name.split("/", 1)[-1].startswith("code/") for name in archive.namelist())
     if not scripted:
-        return _load_checkpoint(path, device)
+        return load_checkpoint(path, device)
     loaded = load_model(path, device=device)
     tensors = {k.removeprefix("net."): v for k, v in loaded.module.state_dict().items()}
     training = loaded.metadata.get("training") or {}
@@ -217,12 +217,15 @@ def _starting_weights(path: Path, device: torch.device) -> dict:
     return {"model": {k: tensors[k] for k in loaded.metadata["state_keys"]}, "step": step}
 
 
-def _load_checkpoint(path: Path, device: torch.device) -> dict:
-    """A training checkpoint; ValueError naming the file when it is not one (garbage, truncated, another pickle)."""
+def load_checkpoint(path: str | Path, device: torch.device | str = "cpu", *, bare_state_dict: bool = False) -> dict:
+    """A training checkpoint (its weights under "model"); with `bare_state_dict`, a plain state_dict is accepted
+    as {"model": it}. ValueError naming the file when it is neither (garbage, truncated, another pickle)."""
     try:
         state = torch.load(path, map_location=device, weights_only=True)
     except (RuntimeError, EOFError, pickle.UnpicklingError) as exc:
         raise ValueError(f"{path} is not a readable training checkpoint ({type(exc).__name__})") from exc
+    if bare_state_dict and isinstance(state, dict) and "model" not in state:
+        state = {"model": state}
     if not isinstance(state, dict) or not isinstance(state.get("model"), dict):
         raise ValueError(f"{path} is not a training checkpoint (no 'model' weights)")
     return state
@@ -307,7 +310,7 @@ class Trainer:
         path = Path(path) if path is not None else self.checkpoint_path()
         if path is None or not path.exists():
             return self._init_weights()
-        state = _load_checkpoint(path, self.device)
+        state = load_checkpoint(path, self.device)
         self.module.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
