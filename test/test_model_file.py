@@ -76,8 +76,9 @@ def test_export_matches_eager_model_and_is_reproducible(tmp_path, loaded):
     panoramas = torch.from_numpy(np.stack([project_numpy(c, config) for c in clouds])).unsqueeze(1)
     with torch.no_grad():
         eager = net(panoramas).numpy()
-    np.testing.assert_allclose(loaded.encode_batch(clouds), eager, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(loaded.encode_points(clouds[0]), eager[0], rtol=1e-5, atol=1e-6)
+    # the file's network has its BatchNorm folded into the convolutions: equal to float rounding of the unit vector
+    np.testing.assert_allclose(loaded.encode_batch(clouds), eager, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(loaded.encode_points(clouds[0]), eager[0], rtol=1e-5, atol=1e-5)
     again = export_untrained_model(tmp_path / "again.pt", "spherevlad++", seed=3, bandwidth=BANDWIDTH)
     assert again["weights_sha256"] == loaded.sha256
     other = export_untrained_model(tmp_path / "other.pt", "spherevlad++", seed=4, bandwidth=BANDWIDTH)

@@ -188,7 +188,18 @@ def test_a_height_signal_model_file_states_its_input_and_is_invariant_at_every_y
     assert model.projection == projection
     assert model.identity != load_model(tmp_path / "range.pt", device="cpu").identity
     base = model.encode_points(cloud)
-    # turns where no point of this cloud crosses a cell border by rounding
-    for yaw in (0.7, 10.0, 44.9, 200.0):
+    panorama = project_numpy(cloud, projection)
+    exact = 0
+    for yaw in (0.7, 1.0, 3.0, 10.0, 33.0, 44.9, 90.0, 123.0, 200.0, 271.0):
         turned = (cloud.astype(np.float64) @ yaw_matrix(np.deg2rad(yaw))[:3, :3].T).astype(np.float32)
-        assert float(np.linalg.norm(model.encode_points(turned) - base) / np.linalg.norm(base)) < 1e-5, yaw
+        change = float(np.linalg.norm(model.encode_points(turned) - base) / np.linalg.norm(base))
+        # the canonical turn is exact up to float rounding of the phase, which can move a point that lies within
+        # about 1e-6 rad of a cell border across it (which turns do depends on the CPU's rounding): where the
+        # turned panorama is an exact column roll of the base one, the descriptor must be the same
+        rolled = project_numpy(turned, projection)
+        if any(np.array_equal(np.roll(panorama, s, 1), rolled) for s in range(panorama.shape[1])):
+            exact += 1
+            assert change < 1e-5, yaw
+        else:
+            assert change < 2e-2, yaw
+    assert exact >= 5

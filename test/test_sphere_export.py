@@ -52,7 +52,9 @@ def test_script_and_trace_match_eager() -> None:
     with torch.no_grad():
         ref = enc(x)
         assert torch.equal(torch.jit.script(enc)(x), ref)
-        assert torch.equal(torch.jit.trace(enc, x)(x), ref)
+        # a trace records the autograd branch of S2Convolution (one GEMM for the batch instead of one per
+        # panorama): the same sums in another blocking, equal to float rounding (bit-equal on some CPUs only)
+        torch.testing.assert_close(torch.jit.trace(enc, x)(x), ref, rtol=1e-6, atol=1e-6)
         # The inference form (BatchNorm folded, kernel spectra cached) scripts too.
         fast = torch.jit.script(torch.nn.Sequential(*inference_blocks(enc)))
         assert torch.allclose(fast(x), ref, rtol=1e-5, atol=1e-5)

@@ -60,19 +60,21 @@ class SpatialAttention(nn.Module):
 
         The three 1x1 convolutions are one matmul, which also emits a row of ones after V. Per sample the transposed
         map S^T = K^T Q is exponentiated in place and V's product (its extra row: the column sums) is divided by the
-        sums afterwards, so the map is written once and read once in its own layout. exp is applied without the
-        column maximum when |S| <= max ||q|| max ||k|| stays below 60 (no float32 overflow or underflow to zero):
-        the same weights, one pass fewer.
+        sums afterwards, so the map is written once and read once in its own layout. The query is scaled by
+        log2(e) so the map is raised with exp2, which is cheaper than exp on CPU (2^(S log2 e) = e^S). exp2 is
+        applied without the column maximum when |S| log2(e) <= max ||q|| max ||k|| stays below 86 (no float32
+        overflow or underflow to zero): the same weights, one pass fewer.
         """
         b, c, h, w = x.shape
         n = h * w
         qk = self.query_conv.weight.size(0)
-        weight = self.query_conv.weight.flatten(1)
+        log2_e = 1.4426950408889634
+        weight = self.query_conv.weight.flatten(1) * log2_e
         ones_row = torch.zeros_like(weight[:1])
         weight = torch.cat([weight, self.key_conv.weight.flatten(1), self.value_conv.weight.flatten(1), ones_row], 0)
         bq, bk, bv = self.query_conv.bias, self.key_conv.bias, self.value_conv.bias
         assert bq is not None and bk is not None and bv is not None  # the layer's convolutions have biases
-        bias = torch.cat([bq, bk, bv, torch.ones_like(self.gamma)])
+        bias = torch.cat([bq * log2_e, bk, bv, torch.ones_like(self.gamma)])
         qkv = torch.matmul(weight, x.reshape(b, c, n)).add_(bias.view(1, -1, 1))  # [B, (q, k, v, 1), N]
         squares = qkv[:, : 2 * qk].square()
         bound = (squares[:, :qk].sum(1).amax(1) * squares[:, qk:].sum(1).amax(1)).sqrt()
@@ -82,8 +84,8 @@ class SpatialAttention(nn.Module):
         product = x.new_empty(c + 1, n)
         for i in range(b):
             torch.mm(qkv[i, qk : 2 * qk].t(), qkv[i, :qk], out=scores)
-            if not bool(bound[i] < 60.0):
+            if not bool(bound[i] < 86.0):
                 scores.sub_(scores.amax(0, keepdim=True))
-            torch.mm(qkv[i, 2 * qk :], scores.exp_(), out=product)  # [C + 1, N]: V exp(S^T), then the column sums
+            torch.mm(qkv[i, 2 * qk :], scores.exp2_(), out=product)  # [C + 1, N]: V exp(S^T), then the column sums
             torch.div(product[:c], product[c], out=out[i])
         return out.view(b, c, h, w).mul_(self.gamma).add_(x)
