@@ -541,3 +541,24 @@ def test_report_tables_read_a_held_out_section() -> None:
     cell = {"spherevlad++": {"queries": 9, "recall_at_1": 0.5}, "histogram": {"queries": 9, "recall_at_1": 1.0}}
     text = markdown_tables({"sim_heldout": {"urban/vlp16/seed101": {"revisits_same": cell}}})
     assert "| urban/vlp16/seed101 | revisits_same | 50.0 | n/a | n/a | 100.0 | 9 |" in text
+
+
+def test_extra_windows_cut_the_same_drive_again_from_fewer_scans(tmp_path) -> None:
+    from spherevlad_ros.core.submaps import SubmapCache, SubmapConfig
+    from spherevlad_ros.training.recipe import sim_source, window_config
+
+    spec = {"preset": "village", "sensor": "vlp16", "seed": 5, "length": 40.0, "revisit": "none", "scan_spacing": 2.0}
+    cfg = SubmapConfig(spacing=5.0, window=20.0, radius=40.0, voxel_size=0.4, max_scans=20)
+    assert window_config(cfg, 10.0).max_scans == 10 and window_config(cfg, 10.0).min_step == cfg.min_step
+    with pytest.raises(ValueError, match="extra_windows"):
+        window_config(cfg, 0.0)
+    cache = SubmapCache(tmp_path)
+    src = sim_source(spec, cfg, cache, [10.0])
+    n = len(src.submaps) // 2
+    full, short = src.submaps[:n], src.submaps[n:]
+    assert n > 2 and len(short) == n
+    # the same key poses, each seen from about half the scans
+    np.testing.assert_allclose([s.position for s in short], [s.position for s in full])
+    assert all(len(a.scan_stamps) < len(b.scan_stamps) for a, b in zip(short[1:-1], full[1:-1], strict=True))
+    again = sim_source(spec, cfg, cache, [10.0])  # both windows come from the cache
+    assert [len(s.points) for s in again.submaps] == [len(s.points) for s in src.submaps]

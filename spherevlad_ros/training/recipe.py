@@ -5,6 +5,9 @@
 submap; yaw augmentation then rolls columns) and keeps a bounded subset of every submap's points for the
 occasional continuous-yaw / translation re-projection.
 
+`data.extra_windows` (metres) cuts every simulated drive again with those windows at the same key poses, so
+training sees places from fewer scans too, as a drive's first and last submaps are.
+
 Place groups: every simulated drive is its own world (a seed makes a town), and every KITTI sequence is its
 own place, so submaps of different sources are negatives of each other and never positives.
 
@@ -20,7 +23,7 @@ import hashlib
 import json
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +48,7 @@ DEFAULT_RECIPE: dict[str, Any] = {
         "sim": [],
         "kitti": {"root": "../shared/data/kitti_mini/sequences", "sequences": [], "scans": True},
         "reproject_max_points": 20000,
+        "extra_windows": [],
     },
     "tuples": {"positive_radius": 8.0, "negative_radius": 16.0, "num_positives": 2, "num_negatives": 18},
     "augment": {"roll": True, "reproject_probability": 0.2, "max_translation": 1.0},
@@ -92,15 +96,39 @@ def sim_frames(spec: dict) -> Any:
     return simulate_drive(**spec).frames
 
 
-def sim_source(spec: dict, submap_cfg: SubmapConfig, cache: SubmapCache | None) -> Source:
-    """Submaps of one simulated drive (cached by its arguments and the simulator's code)."""
+def window_config(submap_cfg: SubmapConfig, window: float) -> SubmapConfig:
+    """`submap_cfg` with another window, thinned at the same step (max_scans scaled with the window)."""
+    if not window > 0.0:
+        raise ValueError(f"extra_windows must be positive lengths in metres, got {window!r}")
+    scans = max(1, round(submap_cfg.max_scans * window / submap_cfg.window)) if submap_cfg.window > 0 else 1
+    return replace(submap_cfg, window=float(window), max_scans=scans)
+
+
+def sim_source(
+    spec: dict, submap_cfg: SubmapConfig, cache: SubmapCache | None, extra_windows: Sequence[float] = ()
+) -> Source:
+    """Submaps of one simulated drive (cached by its arguments and the simulator's code).
+
+    With `extra_windows` the drive is also cut with those (shorter) windows at the same key poses: the same places
+    seen from fewer scans, as the first and last submaps of any drive are (half a window), added to the same
+    place group so they are each other's positives.
+    """
     from spherevlad_ros.sim.simulation import code_fingerprint  # the simulator: seconds to import
 
     fingerprint = "sim:" + json.dumps({**spec, "code": code_fingerprint()}, sort_keys=True)
-    if cache is None:
-        submaps = build_submaps(sim_frames(spec), submap_cfg)
-    else:
-        submaps = cache.get_or_build(lambda: sim_frames(spec), submap_cfg, fingerprint=fingerprint, progress=False)
+    frames: list[Any] = []
+
+    def drive() -> list[Any]:  # simulated once for all windows, only on a cache miss
+        if not frames:
+            frames.extend(sim_frames(spec))
+        return frames
+
+    submaps: list[Submap] = []
+    for cfg in [submap_cfg, *(window_config(submap_cfg, w) for w in extra_windows)]:
+        if cache is None:
+            submaps.extend(build_submaps(drive(), cfg))
+        else:
+            submaps.extend(cache.get_or_build(drive, cfg, fingerprint=fingerprint, progress=False))
     return Source("sim", dict(spec), submaps)
 
 
@@ -146,8 +174,9 @@ def collect_sources(recipe: dict, key: str = "data", *, log: Callable[[str], Non
     cache = SubmapCache(Path(cache_dir)) if cache_dir else None
     section = recipe[key]
     sources = []
+    extra_windows = [float(w) for w in section.get("extra_windows", [])]
     for spec in section.get("sim", []):
-        src = sim_source(spec, submap_cfg, cache)
+        src = sim_source(spec, submap_cfg, cache, extra_windows)
         log(f"{key}: sim {spec} -> {len(src.submaps)} submaps")
         sources.append(src)
     for spec in section.get("datasets", []):
