@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from spherevlad_ros.errors import PointCloudError
-from spherevlad_ros.model.projection import ProjectionConfig, project_numpy, project_points, project_tensor
+from spherevlad_ros.model.projection import ProjectionConfig, _columns, project_numpy, project_points, project_tensor
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 RAW = ProjectionConfig(normalisation="none")
@@ -103,6 +103,20 @@ def test_nonfinite_points_are_dropped_not_propagated():
     image = project_numpy(points)
     assert np.isfinite(image).all()
     assert nonzero_pixels(image + 1.0) == [(32, 32)]
+
+
+@pytest.mark.parametrize("signal", ["range", "height"])
+@pytest.mark.parametrize("subcolumns", [1, 4])
+def test_a_point_with_one_infinite_coordinate_is_dropped(signal, subcolumns):
+    rng = np.random.default_rng(2)
+    cloud = rng.normal(0, 25, (3000, 4)).astype(np.float32)  # x, y, z, intensity
+    bad = np.array([[49.9, -np.inf, -28.1, 29.3], [0.6, -14.4, np.inf, 26.7], [np.inf, 3.0, 1.0, 0.0]])
+    config = ProjectionConfig(32, 50.0, subcolumns=subcolumns, signal=signal)
+    mixed = np.concatenate([cloud[:1500], bad, cloud[1500:]]).astype(np.float32)
+    np.testing.assert_array_equal(project_numpy(mixed, config), project_numpy(cloud, config))
+    # the projection's x, y, z rows are the exact coordinates: an infinity spreads to no other coordinate
+    rows = _columns(torch.from_numpy(mixed))
+    np.testing.assert_array_equal(rows.numpy(), mixed[:, :3].T)
 
 
 def test_extra_columns_ignored_and_dtypes_accepted():

@@ -130,9 +130,8 @@ class ProjectionConfig:
 def _columns(points: torch.Tensor) -> torch.Tensor:
     """x, y, z as one fresh contiguous [3, N] tensor (strided column kernels are several times slower on CPU)."""
     if points.device.type == "cpu":
-        # I @ P^T is exact on CPU (1*x + 0*y + 0*z); on CUDA TF32 matmul could round, so copy there instead.
-        eye = torch.eye(3, dtype=points.dtype, device=points.device)
-        return torch.mm(eye, points[:, :3].t())
+        # three column copies stacked: on CPU twice as fast as a transposing copy or an identity matmul
+        return torch.stack(points[:, :3].unbind(1))
     return points[:, :3].t().clone(memory_format=torch.contiguous_format)
 
 
