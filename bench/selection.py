@@ -1,0 +1,95 @@
+"""The selection score of the training rounds (docs/model_card.md, rounds 6-10), for candidate model files.
+
+score = mean of three R@1 figures (%), all on selection data, none held out:
+
+- validation same and validation reverse: the natural revisits of six simulated drives that no training recipe
+  uses (urban VLP-16 301, suburban HDL-64E 302, campus OS1-64 303, urban OS1-128 304, village HDL-64E 305, highway
+  OS1-64 306; 400 m, a sweep every 2 m), pooled per direction, as `spherevlad evaluate --sets revisits`;
+- KITTI 00-02 density: the mean of the five density cells of `bench/place_recognition.py --query-sequences 00 01
+  02` (the training sequences).
+
+The rule that uses it: a candidate replaces the shipped file only with a lead of at least 0.5 points; held-out
+figures are computed after the choice. Prints a table (and with --json writes the figures).
+
+    .venv/bin/python bench/selection.py --model spherevlad_ros/models/spherevlad++.pt --model runs/x.pt [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from spherevlad_ros.cli.evaluate import _default_cache
+from spherevlad_ros.core.threads import set_torch_threads
+from spherevlad_ros.descriptors.spherevlad import SphereVladDescriptor
+from spherevlad_ros.evaluation import sources
+from spherevlad_ros.evaluation.protocol import ProtocolConfig, evaluate_descriptor, prepare
+
+VALIDATION_DRIVES = (
+    ("urban", "vlp16", 301),
+    ("suburban", "hdl64", 302),
+    ("campus", "os1_64", 303),
+    ("urban", "os1_128", 304),
+    ("village", "hdl64", 305),
+    ("highway", "os1_64", 306),
+)
+
+
+def validation_revisits(models: list[Path]) -> dict[str, dict[str, list[int]]]:
+    """Per model: [found, queries] of the pooled same- and reverse-direction revisits of the validation drives."""
+    config = ProtocolConfig(sets=("revisits",))
+    descriptors = {str(m): SphereVladDescriptor(m, device="cpu") for m in models}
+    out = {str(m): {"same": [0, 0], "reverse": [0, 0]} for m in models}
+    for preset, sensor, seed in VALIDATION_DRIVES:
+        src = sources.sim_source(preset, sensor, seed, 400.0, "both", 2.0)
+        data = prepare(src.frames, config, cache_dir=_default_cache(), fingerprint=src.fingerprint, progress=False)
+        for key, descriptor in descriptors.items():
+            for name, figures in evaluate_descriptor(descriptor, data, config)["sets"].items():
+                direction = name.removeprefix("revisits_")
+                if direction in out[key]:
+                    out[key][direction][0] += round(figures["recall_at_1"] * figures["queries"])
+                    out[key][direction][1] += figures["queries"]
+    return out
+
+
+def kitti_density(model: Path) -> dict[str, float]:
+    """R@1 (%) per density cell of the model on KITTI 00-02 queries (bench/place_recognition.py)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        report = Path(tmp) / "kitti.json"
+        bench = Path(__file__).resolve().parent / "place_recognition.py"
+        cmd = [sys.executable, str(bench), "--model", str(model), "--query-sequences", "00", "01", "02"]
+        subprocess.run([*cmd, "--json", str(report)], check=True, stdout=subprocess.DEVNULL)
+        figures = json.loads(report.read_text())
+    label = next(iter(figures["descriptors"]))
+    return {cell: 100.0 * f["recall_at_1"] for cell, f in figures["density"][label].items()}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", type=Path, action="append", required=True, help="candidate model file (repeatable)")
+    p.add_argument("--json", type=Path, default=None, help="write the figures here")
+    args = p.parse_args()
+    set_torch_threads(1)
+    revisits = validation_revisits(args.model)
+    rows = {}
+    print(f"{'candidate':<60} {'same':>10} {'reverse':>10} {'00-02 density':>14} {'score':>7}")
+    for model in args.model:
+        (same, n_same), (rev, n_rev) = revisits[str(model)]["same"], revisits[str(model)]["reverse"]
+        density = kitti_density(model)
+        figures = [100.0 * same / max(n_same, 1), 100.0 * rev / max(n_rev, 1), sum(density.values()) / len(density)]
+        score = sum(figures) / 3.0
+        rows[str(model)] = {"same": [same, n_same], "reverse": [rev, n_rev], "density": density, "score": score}
+        print(f"{model!s:<60} {figures[0]:10.1f} {figures[1]:10.1f} {figures[2]:14.1f} {score:7.2f}", flush=True)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
