@@ -379,8 +379,13 @@ class S2Convolution(_SphericalConvolution):
         bias = self.frozen_bias if self.frozen else self.bias
         k = w.shape[0]
         if torch.is_grad_enabled() or torch.jit.is_tracing() or torch.compiler.is_compiling():
-            out = torch.mm(a.reshape(nb * bo2 * bo2, k), w).reshape(nb, bo2, bo2, fo, bo2).permute(0, 3, 1, 2, 4)
-            return out.contiguous().add_(bias)
+            # the bias rides in the GEMM as a row of w against a column of ones: no pass over the large output
+            # to add it, nor one to sum its gradient
+            ones = a.new_ones(nb * bo2 * bo2, 1)
+            rows = torch.cat([a.reshape(nb * bo2 * bo2, k), ones], 1)
+            w = torch.cat([w, bias.reshape(1, fo, 1).expand(1, fo, bo2).reshape(1, fo * bo2)], 0)
+            out = torch.mm(rows, w).reshape(nb, bo2, bo2, fo, bo2).permute(0, 3, 1, 2, 4)
+            return out.contiguous()
         # Eager without autograd: each panorama's GEMM writes its output in place, one output channel per batch entry
         # (a trace or export would fix the loop's length, so they take the branch above).
         w3 = w.reshape(k, fo, bo2).permute(1, 0, 2).contiguous()
