@@ -95,7 +95,7 @@ def test_float32_matches_float64_and_dtype_moves_buffers() -> None:
         y32 = conv(x)
         y64 = conv.double()(x.double())
     assert y32.dtype == torch.float32 and y64.dtype == torch.float64
-    assert all(b.dtype == torch.float64 for b in conv.buffers())
+    assert all(b.dtype == (torch.float64 if b.is_floating_point() else torch.long) for b in conv.buffers())
     assert _rel(y32.double(), y64) < 1e-5
 
 

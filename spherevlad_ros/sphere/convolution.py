@@ -13,6 +13,10 @@ S2 layers never form the kernel's spectrum: the kernel lives on rings of constan
 alpha_g is a shift of the output's gamma. So the signal is synthesised once per (input channel, ring) and the kernel
 weights, with their gamma shifts, are folded into the last GEMM (exactly the same sum, in another order).
 
+Small SO(3) layers (bandwidth <= 4 on a side, `DENSE_MAX_BANDWIDTH`) replace that side's chain of transforms by
+one GEMM with a matrix read off the chain itself (applied to every basis signal in float64), restricted to the
+coefficients a degree can hold (|m|, |p| <= l): the same sums, in one larger GEMM without transposes.
+
 Packing: only degrees l < L = b_out are used. The alpha frequency m (and the contracted p of SO(3) inputs) runs over
 2L slots in FFT order 0..L-1, -L..-1 whose Nyquist slot -L has zero coefficients; the output's gamma frequency n is
 kept for n = 0..L only (the output is real, so n < 0 are the conjugates). Inputs are real, so their spectra are
@@ -176,7 +180,7 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
     # conj(kernel spectrum) = scaling * D^l_{np}(g) as [g, (l, p slot, n = 0..L, re/im)].
     k = so3_kernel_matrix(n_l, grid, scaling).transpose(0, 1, 3, 2)  # [g, l, p, n]
     k = _to_slots(_to_slots(k, n_l, 2, half=False), n_l, 3, half=True)
-    return {
+    constants = {
         "e_alpha": e_alpha,
         "e_gamma": e_gamma,
         "w_analysis": w,
@@ -189,6 +193,18 @@ def _so3_constants(b_in: int, b_out: int, grid: tuple, scaling: float) -> Consta
         # and the output is the same signal read one input sample earlier: only the alpha synthesis differs
         "a_synthesis_roll": _inverse_alpha_real(b_out, n_l, np.pi / b_in),
     }
+    constants.update(_so3_dense(b_in, b_out, constants, *_dense_sides(b_in, b_out)))
+    return constants
+
+
+DENSE_MAX_BANDWIDTH = 4
+"""Layers whose input (output) grid has bandwidth up to this compute their analysis (synthesis) as one GEMM with
+a matrix read off the separable transforms: fewer, larger GEMMs and no transposes between them. At b = 4 the
+matrices hold (2b)^3 = 512 samples by at most 168 real coefficients; beyond it they grow as b^6."""
+
+
+def _dense_sides(b_in: int, b_out: int) -> tuple[bool, bool]:
+    return b_in <= DENSE_MAX_BANDWIDTH, b_out <= DENSE_MAX_BANDWIDTH
 
 
 def _flush_tiny(value: np.ndarray) -> np.ndarray:
@@ -226,6 +242,64 @@ def _so3_synthesis(
     if a_roll is None:
         return torch.matmul(a_syn, h).reshape(batch, nf, b2, b2, b2)
     return torch.cat([torch.matmul(a_syn, h), torch.matmul(a_roll, h)]).reshape(2 * batch, nf, b2, b2, b2)
+
+
+def _so3_analysis(
+    x: torch.Tensor,
+    e_alpha: torch.Tensor,
+    e_gamma: torch.Tensor,
+    w_analysis: torch.Tensor,
+    mp_sign: torch.Tensor,
+    n_l: int,
+) -> torch.Tensor:
+    """Spectrum [m slot, p slot, l, B, I] (complex, degrees l < n_l) of real signals x [B, I, 2b, 2b, 2b]."""
+    nb, fi, b2 = x.shape[0], x.shape[1], x.shape[2]
+    y = torch.matmul(e_alpha, x.reshape(nb * fi * b2, b2, b2))  # [(B, I, beta), (m, cos/sin), gamma]
+    y = torch.mm(y.reshape(nb * fi * b2 * n_l, 2 * b2), e_gamma)  # [(B, I, beta, m), (p, re/im)]
+    y = y.reshape(nb, fi, b2, n_l * 2 * n_l, 2).permute(3, 2, 0, 1, 4)  # [(m, p), beta, B, I, re/im]
+    xh = torch.bmm(w_analysis, y.reshape(n_l * 2 * n_l, b2, nb * fi * 2))
+    xh = torch.view_as_complex(xh.reshape(n_l, 2 * n_l, n_l, nb, fi, 2))  # [m >= 0, p, l, B, I]
+    # m < 0 from the real input's symmetry x^l_{-m,p} = (-1)^(m+p) conj(x^l_{m,-p}); slot L stays zero.
+    neg = torch.conj(xh[1:].flip(0).flip(1).roll(1, 1)) * mp_sign.reshape(n_l - 1, 2 * n_l, 1, 1, 1)
+    return torch.cat([xh, torch.zeros_like(xh[:1]), neg], 0)
+
+
+def _valid_slots(n_l: int, half_n: bool) -> np.ndarray:
+    """Flat indices of the coefficients a degree can hold: (l, m slot, p slot) with |m|, |p| <= l, or with
+    half_n (l, m slot, n = 0..L) with |m|, n <= l; Nyquist slots excluded."""
+    freqs = _fft_slots(n_l)
+    last = np.arange(n_l + 1) if half_n else freqs
+    l, m, p = np.meshgrid(np.arange(n_l), freqs, last, indexing="ij")
+    keep = (np.abs(m) <= l) & (np.abs(p) <= l)
+    return np.flatnonzero(keep.ravel())
+
+
+def _so3_dense(b_in: int, b_out: int, constants: Constants, dense_in: bool, dense_out: bool) -> Constants:
+    """The analysis and the synthesis of a small layer as one matrix each, read off the separable transforms
+    applied to every basis signal / coefficient in float64 (so both paths compute the same sums)."""
+    n_l = b_out
+    t = {k: torch.from_numpy(v) for k, v in constants.items()}
+    # empty where unused: TorchScript compiles both branches of the forward, so every buffer must exist
+    empty = np.zeros((0, 0))
+    out: Constants = {"dense_analysis": empty, "dense_synthesis": empty, "dense_synthesis_roll": empty}
+    if dense_in:
+        b2 = 2 * b_in
+        basis = torch.eye(b2**3, dtype=torch.float64).reshape(-1, 1, b2, b2, b2)
+        xh = _so3_analysis(basis, t["e_alpha"], t["e_gamma"], t["w_analysis"], t["mp_sign"], n_l)
+        full = xh.permute(3, 4, 2, 0, 1).reshape(b2**3, -1)  # [sample, (l, m, p)]
+        out["dense_analysis"] = torch.view_as_real(full[:, _valid_slots(n_l, False)]).reshape(b2**3, -1).numpy()
+    if dense_out:
+        valid = _valid_slots(n_l, True)
+        z = torch.zeros(2 * len(valid), n_l * 2 * n_l * (n_l + 1), dtype=torch.complex128)
+        z[2 * np.arange(len(valid)), valid] = 1.0
+        z[2 * np.arange(len(valid)) + 1, valid] = 1j
+        # as the product's layout [l, m*B, n*F] with the basis as B and F = 1
+        z = z.reshape(-1, n_l, 2 * n_l, n_l + 1).permute(1, 2, 0, 3).reshape(n_l, -1, n_l + 1)
+        syn = _so3_synthesis(z, t["d_synthesis"], t["g_synthesis"], t["a_synthesis"], n_l, 2 * len(valid), 1,
+                             t["a_synthesis_roll"])  # fmt: skip
+        out["dense_synthesis"] = syn[: 2 * len(valid)].reshape(2 * len(valid), -1).numpy()
+        out["dense_synthesis_roll"] = syn[2 * len(valid) :].reshape(2 * len(valid), -1).numpy()
+    return out
 
 
 def _add_bias(z: torch.Tensor, bias: torch.Tensor, batch: int, nf: int) -> torch.Tensor:
@@ -405,6 +479,17 @@ class SO3Convolution(_SphericalConvolution):
     _grid_arity = 3
     _scaling_powers = (3.0, 3.0)
 
+    def __init__(
+        self, nfeature_in: int, nfeature_out: int, b_in: int, b_out: int, grid: Sequence[Sequence[float]]
+    ) -> None:
+        super().__init__(nfeature_in, nfeature_out, b_in, b_out, grid)
+        self.dense_in, self.dense_out = _dense_sides(self.b_in, self.b_out)
+        # where the dense matrices' coefficients sit in the packed spectra (integer buffers: dtype moves skip them)
+        index = torch.from_numpy(_valid_slots(self.b_out, False)) if self.dense_in else torch.zeros(0, dtype=torch.long)
+        self.register_buffer("dense_analysis_index", index, persistent=False)
+        index = torch.from_numpy(_valid_slots(self.b_out, True)) if self.dense_out else torch.zeros(0, dtype=torch.long)
+        self.register_buffer("dense_synthesis_index", index, persistent=False)
+
     def _constants(self) -> Constants:
         return _so3_constants(self.b_in, self.b_out, self.grid, self.scaling)
 
@@ -426,20 +511,28 @@ class SO3Convolution(_SphericalConvolution):
         n_l = self.b_out
         nb = x.shape[0]
         fi, fo = self.nfeature_in, self.nfeature_out
-        y = torch.matmul(self.e_alpha, x.reshape(nb * fi * b2, b2, b2))  # [(B, I, beta), (m, cos/sin), gamma]
-        y = torch.mm(y.reshape(nb * fi * b2 * n_l, 2 * b2), self.e_gamma)  # [(B, I, beta, m), (p, re/im)]
-        y = y.reshape(nb, fi, b2, n_l * 2 * n_l, 2).permute(3, 2, 0, 1, 4)  # [(m, p), beta, B, I, re/im]
-        xh = torch.bmm(self.w_analysis, y.reshape(n_l * 2 * n_l, b2, nb * fi * 2))
-        xh = torch.view_as_complex(xh.reshape(n_l, 2 * n_l, n_l, nb, fi, 2))  # [m >= 0, p, l, B, I]
-        # m < 0 from the real input's symmetry x^l_{-m,p} = (-1)^(m+p) conj(x^l_{m,-p}); slot L stays zero.
-        neg = torch.conj(xh[1:].flip(0).flip(1).roll(1, 1)) * self.mp_sign.reshape(n_l - 1, 2 * n_l, 1, 1, 1)
-        xh = torch.cat([xh, torch.zeros_like(xh[:1]), neg], 0).permute(2, 0, 3, 1, 4)
+        if self.dense_in:
+            slots = n_l * 2 * n_l * 2 * n_l
+            coeff = torch.mm(x.reshape(nb * fi, b2 * b2 * b2), self.dense_analysis)  # [(B, I), (valid l, m, p, re/im)]
+            full = x.new_zeros(nb * fi, slots, 2).index_copy_(1, self.dense_analysis_index, coeff.view(nb * fi, -1, 2))
+            xh = torch.view_as_complex(full).view(nb, fi, n_l, 2 * n_l, 2 * n_l).permute(2, 3, 0, 4, 1)
+        else:
+            xh = _so3_analysis(x, self.e_alpha, self.e_gamma, self.w_analysis, self.mp_sign, n_l).permute(2, 0, 3, 1, 4)
         xh = xh.reshape(n_l, 2 * n_l * nb, 2 * n_l * fi)  # [l, m*B, p*I]
         ys = torch.view_as_complex(self.frozen_spectrum) if self.frozen else self.kernel_spectrum()
         z = torch.bmm(xh, ys)  # [l, m*B, n*O], complex
         z = _add_bias(z, self.frozen_bias if self.frozen else self.bias, nb, fo)
-        a_roll = self.a_synthesis_roll if with_roll else None
-        return _so3_synthesis(z, self.d_synthesis, self.g_synthesis, self.a_synthesis, n_l, nb, fo, a_roll)
+        if not self.dense_out:
+            a_roll = self.a_synthesis_roll if with_roll else None
+            return _so3_synthesis(z, self.d_synthesis, self.g_synthesis, self.a_synthesis, n_l, nb, fo, a_roll)
+        bo2 = 2 * n_l
+        zr = torch.view_as_real(z).view(n_l, 2 * n_l, nb, n_l + 1, fo, 2).permute(2, 4, 0, 1, 3, 5)
+        zr = zr.reshape(nb * fo, n_l * 2 * n_l * (n_l + 1), 2).index_select(1, self.dense_synthesis_index)
+        zr = zr.reshape(nb * fo, -1)  # [(B, O), (valid l, m, n, re/im)]
+        if not with_roll:
+            return torch.mm(zr, self.dense_synthesis).view(nb, fo, bo2, bo2, bo2)
+        out = torch.mm(zr, torch.cat([self.dense_synthesis, self.dense_synthesis_roll], 1))
+        return out.view(nb, fo, 2, bo2 * bo2 * bo2).permute(2, 0, 1, 3).reshape(2 * nb, fo, bo2, bo2, bo2)
 
 
 def so3_integrate(x: torch.Tensor) -> torch.Tensor:
