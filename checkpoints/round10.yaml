@@ -305,7 +305,7 @@ train:
   mining: cached
   cache_refresh: 200
   consistency_weight: 1.0
-  threads: 1
+  threads: 2
   checkpoint_every: 100
   log_every: 50
 train_per_model:
