@@ -562,3 +562,23 @@ def test_extra_windows_cut_the_same_drive_again_from_fewer_scans(tmp_path) -> No
     assert all(len(a.scan_stamps) < len(b.scan_stamps) for a, b in zip(short[1:-1], full[1:-1], strict=True))
     again = sim_source(spec, cfg, cache, [10.0])  # both windows come from the cache
     assert [len(s.points) for s in again.submaps] == [len(s.points) for s in src.submaps]
+
+
+def test_half_windows_cut_each_key_pose_from_one_side_only(tmp_path) -> None:
+    from spherevlad_ros.core.submaps import SubmapCache, SubmapConfig, build_one_sided_submaps
+    from spherevlad_ros.training.recipe import sim_source
+
+    spec = {"preset": "village", "sensor": "vlp16", "seed": 5, "length": 40.0, "revisit": "none", "scan_spacing": 2.0}
+    cfg = SubmapConfig(spacing=5.0, window=20.0, radius=40.0, voxel_size=0.4, max_scans=20)
+    src = sim_source(spec, cfg, SubmapCache(tmp_path), half_windows=["ahead", "behind"])
+    n = len(src.submaps) // 3
+    full, ahead, behind = src.submaps[:n], src.submaps[n : 2 * n], src.submaps[2 * n :]
+    assert n > 2 and len(behind) == n
+    for f, a, b in zip(full, ahead, behind, strict=True):
+        np.testing.assert_allclose([a.position, b.position], [f.position, f.position])
+        assert a.scan_stamps.min() >= f.stamp and b.scan_stamps.max() <= f.stamp  # one side of the key scan each
+        assert set(a.scan_stamps) | set(b.scan_stamps) <= set(f.scan_stamps)
+    # a drive's first full submap is already one-sided: the same scans as its "ahead" cut
+    assert np.array_equal(full[0].scan_stamps, ahead[0].scan_stamps)
+    with pytest.raises(ValueError, match="side"):
+        build_one_sided_submaps([], cfg, "left")

@@ -347,6 +347,40 @@ def build_submaps(frames: Iterable[Any], config: SubmapConfig | None = None, *, 
     return list(iter_submaps(frames, config, progress=progress))
 
 
+SIDES = ("ahead", "behind")
+
+
+class _OneSidedBuilder(SubmapBuilder):
+    """A `SubmapBuilder` whose submaps hold only the scans on one side of their key pose."""
+
+    def __init__(self, config: SubmapConfig, side: str) -> None:
+        super().__init__(config)
+        self.side = side
+
+    def _build(self, key: _Key) -> Submap | PendingSubmap:
+        every = self._scans
+        sign = 1.0 if self.side == "ahead" else -1.0
+        self._scans = deque(s for s in every if sign * (s.distance - key.distance) >= -1e-9)
+        try:
+            return super()._build(key)
+        finally:
+            self._scans = every
+
+
+def build_one_sided_submaps(frames: Iterable[Any], config: SubmapConfig, side: str) -> list[Submap]:
+    """The submaps of `build_submaps` at the same key poses, each from the scans of one side of its key pose only
+    ("ahead": the half window after it, as a drive's first submap is; "behind": the half before, as its last)."""
+    if side not in SIDES:
+        raise ValueError(f"side must be one of {SIDES}, got {side!r}")
+    builder = _OneSidedBuilder(config, side)
+    out: list[Submap] = []
+    for frame in frames:
+        stamp, points, pose = _frame_tuple(frame)
+        out.extend(builder.add(points, pose, stamp))
+    out.extend(builder.flush())
+    return out
+
+
 def fingerprint_frames(frames: Iterable[Any]) -> str:
     """Content hash of a sequence of frames (stamps, poses, points), for inputs without a cheaper identity."""
     h = hashlib.sha256()
@@ -385,11 +419,13 @@ class SubmapCache:
         *,
         fingerprint: str | None = None,
         progress: bool = True,
+        build: Callable[[Iterable[Any], SubmapConfig], list[Submap]] | None = None,
     ) -> list[Submap]:
         """Cached submaps for these inputs and settings, building (and storing) them on a miss.
 
         `frames` may be a callable returning the frames, so a hit never reads a scan. Without a
-        `fingerprint` the dataset's `fingerprint()` is used, else a content hash of the frames.
+        `fingerprint` the dataset's `fingerprint()` is used, else a content hash of the frames. `build` replaces
+        `build_submaps` (its fingerprint must then say what it builds).
         """
         if fingerprint is None:
             source = frames() if callable(frames) else frames
@@ -401,7 +437,7 @@ class SubmapCache:
             self.logger.info("submap cache hit: %s (%d submaps)", directory, len(cached))
             return cached
         source = frames() if callable(frames) else frames
-        submaps = build_submaps(source, config, progress=progress)
+        submaps = build_submaps(source, config, progress=progress) if build is None else build(source, config)
         self.save(directory, submaps, config, fingerprint)
         return submaps
 

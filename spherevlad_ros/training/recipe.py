@@ -5,8 +5,9 @@
 submap; yaw augmentation then rolls columns) and keeps a bounded subset of every submap's points for the
 occasional continuous-yaw / translation re-projection.
 
-`data.extra_windows` (metres) cuts every simulated drive again with those windows at the same key poses, so
-training sees places from fewer scans too, as a drive's first and last submaps are.
+`data.extra_windows` (metres) cuts every simulated drive again with those windows at the same key poses, and
+`data.half_windows` ("ahead", "behind") with only the scans on that side of each key pose, so training sees places
+from fewer scans too, as a drive's first and last submaps are.
 
 Place groups: every simulated drive is its own world (a seed makes a town), and every KITTI sequence is its
 own place, so submaps of different sources are negatives of each other and never positives.
@@ -32,7 +33,16 @@ import torch
 import yaml
 
 from spherevlad_ros.core.geometry import gravity_aligned, transform_points
-from spherevlad_ros.core.submaps import Submap, SubmapCache, SubmapConfig, build_submaps, crop_radius, voxel_downsample
+from spherevlad_ros.core.submaps import (
+    SIDES,
+    Submap,
+    SubmapCache,
+    SubmapConfig,
+    build_one_sided_submaps,
+    build_submaps,
+    crop_radius,
+    voxel_downsample,
+)
 from spherevlad_ros.io.datasets import KittiDataset, open_dataset
 from spherevlad_ros.model.projection import ProjectionConfig, project_numpy
 
@@ -49,6 +59,7 @@ DEFAULT_RECIPE: dict[str, Any] = {
         "kitti": {"root": "../shared/data/kitti_mini/sequences", "sequences": [], "scans": True},
         "reproject_max_points": 20000,
         "extra_windows": [],
+        "half_windows": [],
     },
     "tuples": {"positive_radius": 8.0, "negative_radius": 16.0, "num_positives": 2, "num_negatives": 18},
     "augment": {"roll": True, "reproject_probability": 0.2, "max_translation": 1.0},
@@ -105,13 +116,18 @@ def window_config(submap_cfg: SubmapConfig, window: float) -> SubmapConfig:
 
 
 def sim_source(
-    spec: dict, submap_cfg: SubmapConfig, cache: SubmapCache | None, extra_windows: Sequence[float] = ()
+    spec: dict,
+    submap_cfg: SubmapConfig,
+    cache: SubmapCache | None,
+    extra_windows: Sequence[float] = (),
+    half_windows: Sequence[str] = (),
 ) -> Source:
     """Submaps of one simulated drive (cached by its arguments and the simulator's code).
 
-    With `extra_windows` the drive is also cut with those (shorter) windows at the same key poses: the same places
-    seen from fewer scans, as the first and last submaps of any drive are (half a window), added to the same
-    place group so they are each other's positives.
+    With `extra_windows` the drive is also cut with those (shorter, centred) windows at the same key poses, and with
+    `half_windows` ("ahead", "behind") from the scans of one side of each key pose only, as a drive's first and last
+    submaps are: the same places seen from fewer scans, added to the same place group so they are each other's
+    positives.
     """
     from spherevlad_ros.sim.simulation import code_fingerprint  # the simulator: seconds to import
 
@@ -129,6 +145,16 @@ def sim_source(
             submaps.extend(build_submaps(drive(), cfg))
         else:
             submaps.extend(cache.get_or_build(drive, cfg, fingerprint=fingerprint, progress=False))
+    for side in half_windows:
+
+        def build(frames: Any, cfg: SubmapConfig, side: str = side) -> list[Submap]:
+            return build_one_sided_submaps(frames, cfg, side)
+
+        if cache is None:
+            submaps.extend(build(drive(), submap_cfg))
+        else:
+            keyed = f"{fingerprint}:{side}"
+            submaps.extend(cache.get_or_build(drive, submap_cfg, fingerprint=keyed, progress=False, build=build))
     return Source("sim", dict(spec), submaps)
 
 
@@ -175,8 +201,11 @@ def collect_sources(recipe: dict, key: str = "data", *, log: Callable[[str], Non
     section = recipe[key]
     sources = []
     extra_windows = [float(w) for w in section.get("extra_windows", [])]
+    half_windows = [str(side) for side in section.get("half_windows", [])]
+    if any(side not in SIDES for side in half_windows):
+        raise ValueError(f"data.half_windows takes {SIDES}, got {half_windows}")
     for spec in section.get("sim", []):
-        src = sim_source(spec, submap_cfg, cache, extra_windows)
+        src = sim_source(spec, submap_cfg, cache, extra_windows, half_windows)
         log(f"{key}: sim {spec} -> {len(src.submaps)} submaps")
         sources.append(src)
     for spec in section.get("datasets", []):
