@@ -294,9 +294,13 @@ class SubmapBuilder:
         while len(self._scans) > 1 and self._scans[0].distance < lower:
             self._scans.popleft()
 
-    def _build(self, key: _Key) -> Submap | PendingSubmap:
+    def _window_scans(self, key: _Key) -> list[_Scan]:
+        """The kept scans a key's submap accumulates: those within +-window/2 of its travelled distance."""
         half = self.config.window / 2.0
-        scans = [s for s in self._scans if abs(s.distance - key.distance) <= half + 1e-9]
+        return [s for s in self._scans if abs(s.distance - key.distance) <= half + 1e-9]
+
+    def _build(self, key: _Key) -> Submap | PendingSubmap:
+        scans = self._window_scans(key)
         if len(scans) > self.config.max_scans:
             # Evenly thinned, always keeping the key scan itself.
             keep = set(np.linspace(0, len(scans) - 1, self.config.max_scans).round().astype(int).tolist())
@@ -336,7 +340,11 @@ def iter_submaps(
         if total is None and hasattr(frames, "__len__"):
             total = len(frames)  # type: ignore[arg-type]
         iterable = tqdm(frames, total=total, desc="submaps", unit="scan")
-    for frame in iterable:
+    yield from _feed(builder, iterable)
+
+
+def _feed(builder: SubmapBuilder, frames: Iterable[Any]) -> Iterator[Any]:
+    for frame in frames:
         stamp, points, pose = _frame_tuple(frame)
         yield from builder.add(points, pose, stamp)
     yield from builder.flush()
@@ -357,14 +365,9 @@ class _OneSidedBuilder(SubmapBuilder):
         super().__init__(config)
         self.side = side
 
-    def _build(self, key: _Key) -> Submap | PendingSubmap:
-        every = self._scans
+    def _window_scans(self, key: _Key) -> list[_Scan]:
         sign = 1.0 if self.side == "ahead" else -1.0
-        self._scans = deque(s for s in every if sign * (s.distance - key.distance) >= -1e-9)
-        try:
-            return super()._build(key)
-        finally:
-            self._scans = every
+        return [s for s in super()._window_scans(key) if sign * (s.distance - key.distance) >= -1e-9]
 
 
 def build_one_sided_submaps(frames: Iterable[Any], config: SubmapConfig, side: str) -> list[Submap]:
@@ -372,13 +375,7 @@ def build_one_sided_submaps(frames: Iterable[Any], config: SubmapConfig, side: s
     ("ahead": the half window after it, as a drive's first submap is; "behind": the half before, as its last)."""
     if side not in SIDES:
         raise ValueError(f"side must be one of {SIDES}, got {side!r}")
-    builder = _OneSidedBuilder(config, side)
-    out: list[Submap] = []
-    for frame in frames:
-        stamp, points, pose = _frame_tuple(frame)
-        out.extend(builder.add(points, pose, stamp))
-    out.extend(builder.flush())
-    return out
+    return list(_feed(_OneSidedBuilder(config, side), frames))
 
 
 def fingerprint_frames(frames: Iterable[Any]) -> str:

@@ -281,7 +281,7 @@ def _so3_dense(b_in: int, b_out: int, constants: Constants, dense_in: bool, dens
     t = {k: torch.from_numpy(v) for k, v in constants.items()}
     # empty where unused: TorchScript compiles both branches of the forward, so every buffer must exist
     empty = np.zeros((0, 0))
-    out: Constants = {"dense_analysis": empty, "dense_synthesis": empty, "dense_synthesis_roll": empty}
+    out: Constants = {"dense_analysis": empty, "dense_synthesis": empty}
     if dense_in:
         b2 = 2 * b_in
         basis = torch.eye(b2**3, dtype=torch.float64).reshape(-1, 1, b2, b2, b2)
@@ -297,8 +297,9 @@ def _so3_dense(b_in: int, b_out: int, constants: Constants, dense_in: bool, dens
         z = z.reshape(-1, n_l, 2 * n_l, n_l + 1).permute(1, 2, 0, 3).reshape(n_l, -1, n_l + 1)
         syn = _so3_synthesis(z, t["d_synthesis"], t["g_synthesis"], t["a_synthesis"], n_l, 2 * len(valid), 1,
                              t["a_synthesis_roll"])  # fmt: skip
-        out["dense_synthesis"] = syn[: 2 * len(valid)].reshape(2 * len(valid), -1).numpy()
-        out["dense_synthesis_roll"] = syn[2 * len(valid) :].reshape(2 * len(valid), -1).numpy()
+        # [(valid l, m, n, re/im), (signal | rolled signal)]: the rolled copy's columns after the signal's
+        both = syn.reshape(2, 2 * len(valid), -1).permute(1, 0, 2).reshape(2 * len(valid), -1)
+        out["dense_synthesis"] = both.numpy()
     return out
 
 
@@ -530,8 +531,8 @@ class SO3Convolution(_SphericalConvolution):
         zr = zr.reshape(nb * fo, n_l * 2 * n_l * (n_l + 1), 2).index_select(1, self.dense_synthesis_index)
         zr = zr.reshape(nb * fo, -1)  # [(B, O), (valid l, m, n, re/im)]
         if not with_roll:
-            return torch.mm(zr, self.dense_synthesis).view(nb, fo, bo2, bo2, bo2)
-        out = torch.mm(zr, torch.cat([self.dense_synthesis, self.dense_synthesis_roll], 1))
+            return torch.mm(zr, self.dense_synthesis[:, : bo2 * bo2 * bo2]).view(nb, fo, bo2, bo2, bo2)
+        out = torch.mm(zr, self.dense_synthesis)
         return out.view(nb, fo, 2, bo2 * bo2 * bo2).permute(2, 0, 1, 3).reshape(2 * nb, fo, bo2, bo2, bo2)
 
 

@@ -25,6 +25,7 @@ import json
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -139,22 +140,20 @@ def sim_source(
             frames.extend(sim_frames(spec))
         return frames
 
+    # (settings, cache key, builder) of every cut of the drive
+    cuts: list[tuple[SubmapConfig, str, Callable[[Any, SubmapConfig], list[Submap]]]] = [
+        (cfg, fingerprint, build_submaps)
+        for cfg in [submap_cfg, *(window_config(submap_cfg, w) for w in extra_windows)]
+    ]
+    cuts += [
+        (submap_cfg, f"{fingerprint}:{side}", partial(build_one_sided_submaps, side=side)) for side in half_windows
+    ]
     submaps: list[Submap] = []
-    for cfg in [submap_cfg, *(window_config(submap_cfg, w) for w in extra_windows)]:
+    for cfg, key, build in cuts:
         if cache is None:
-            submaps.extend(build_submaps(drive(), cfg))
+            submaps.extend(build(drive(), cfg))
         else:
-            submaps.extend(cache.get_or_build(drive, cfg, fingerprint=fingerprint, progress=False))
-    for side in half_windows:
-
-        def build(frames: Any, cfg: SubmapConfig, side: str = side) -> list[Submap]:
-            return build_one_sided_submaps(frames, cfg, side)
-
-        if cache is None:
-            submaps.extend(build(drive(), submap_cfg))
-        else:
-            keyed = f"{fingerprint}:{side}"
-            submaps.extend(cache.get_or_build(drive, submap_cfg, fingerprint=keyed, progress=False, build=build))
+            submaps.extend(cache.get_or_build(drive, cfg, fingerprint=key, progress=False, build=build))
     return Source("sim", dict(spec), submaps)
 
 
