@@ -1,4 +1,4 @@
-# Round 11 (planned; docs/model_card.md "Round 10"): as round 10, but each of round 6's 40 simulated drives is cut,
+# Round 11 (docs/model_card.md "Round 11"; ran 8,000 steps, not shipped): as round 10, but each of round 6's 40 simulated drives is cut,
 # besides the 20 m window, from one side of each key pose only (data.half_windows: the half window ahead of it, as a
 # drive's first submap is, and the half behind, as its last is), instead of round 10's centred 10 m window, which
 # did not reach the drive-start misses. The shipped SphereVLAD++ as init_from; Adam 1e-4 halved every 2000 steps,
