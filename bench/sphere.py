@@ -6,7 +6,8 @@ shared machine); per layer the forward's GEMM FLOPs (torch.profiler), the achiev
 time spent outside GEMMs; the invariant network's encoder (8 rolled copies, see model/network.py) and both
 networks end to end at batch 1; and the peak resident-memory increase of each whole-encoder run (fresh process).
 With --baseline REV the same encoder figures of spherevlad_ros/sphere at git revision REV are measured in the same
-run, with the ratios.
+run, with the ratios. Freed memory is kept for reuse, as training does (`core/allocator.py`; --default-allocator
+leaves glibc's malloc as it is).
 Run: .venv/bin/python bench/sphere.py [--repeats N] [--threads 1 2] [--batches 1 8 22] [--baseline REV]
 """
 
@@ -29,6 +30,7 @@ import torch
 from torch import nn
 from torch.profiler import ProfilerActivity, profile
 
+from spherevlad_ros.core.allocator import retain_freed_memory
 from spherevlad_ros.core.threads import limit_blas_threads
 from spherevlad_ros.model import build_model
 from spherevlad_ros.sphere import inference_blocks, official_conv_blocks
@@ -164,6 +166,11 @@ def main() -> None:
     parser.add_argument("--cpu-time", action="store_true", help="time with the thread's CPU clock (1 thread only)")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
     parser.add_argument("--baseline", help="git revision whose sphere package is timed alongside (e.g. HEAD~3)")
+    parser.add_argument(
+        "--default-allocator",
+        action="store_true",
+        help="leave glibc's malloc as it is (training keeps freed memory for reuse: core/allocator.py)",
+    )
     args = parser.parse_args()
     baseline = _baseline_blocks(args.baseline) if args.baseline else None
     global CPU_TIME
@@ -181,6 +188,8 @@ def main() -> None:
         f"calibration (1 thread, min): 512^3 sgemm {gemm:.2f} ms = {2 * 512**3 / gemm / 1e6:.0f} GFLOP/s, "
         f"64 MiB copy {copy:.1f} ms = {2 * 64 / 1024 / copy * 1e3:.1f} GiB/s (read + write)"
     )
+    retained = False if args.default_allocator else retain_freed_memory()
+    print(f"allocator: {'freed memory kept for reuse, as training runs' if retained else 'glibc default'}")
     for threads in args.threads:
         torch.set_num_threads(threads)
         for batch in args.batches:

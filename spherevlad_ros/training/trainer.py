@@ -28,6 +28,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
+from spherevlad_ros.core.allocator import retain_freed_memory
 from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.model.model_file import load_model
 from spherevlad_ros.training.augment import Augmenter
@@ -83,6 +84,9 @@ class TrainConfig:
     device: str = "auto"
     threads: int | None = None
     workers: int = 0
+    retain_memory: bool = True
+    """Keep freed heap memory in the process for the next step (`core.allocator.retain_freed_memory`): the same
+    large activations are allocated every step, and memory returned to the OS is faulted in again."""
     checkpoint_dir: str | None = None
     checkpoint_every: int = 50
     log_every: int = 10
@@ -251,6 +255,8 @@ class Trainer:
             dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
         self.rank = dist.get_rank() if self.distributed else 0
         set_torch_threads(cfg.threads or None)
+        if cfg.retain_memory:
+            retain_freed_memory()
         torch.manual_seed(cfg.seed)
         self.module = model.to(self.device)
         self.model: nn.Module = self.module
