@@ -67,6 +67,37 @@ def test_tuples_self_positive_padding_and_errors() -> None:
         TupleMiner(pos, config=TupleConfig(positive_radius=20, negative_radius=10))
 
 
+def test_sibling_views_draw_another_cut_of_the_same_key_pose() -> None:
+    # two cuts of one drive at every key pose (indices k and 10 + k), and a second drive at the same coordinates
+    line = np.array([[3.0 * k, 0, 0] for k in range(10)])
+    pos = np.concatenate([line, line, line])
+    groups = np.array([0] * 20 + [1] * 10)
+    plain = TupleMiner(pos, groups)
+    assert list(plain.siblings(3)) == [13] and list(plain.siblings(13)) == [3]
+    assert len(plain.siblings(23)) == 0  # another drive is another place, whatever its coordinates
+    rng = np.random.default_rng(0)
+    assert all(plain.view_of(3, rng) == 3 for _ in range(20))  # sibling_views 0: the anchor itself
+    always = TupleMiner(pos, groups, TupleConfig(sibling_views=1.0))
+    assert all(always.view_of(3, rng) == 13 for _ in range(20))
+    assert always.view_of(23, rng) == 23  # no sibling: the anchor
+    half = TupleMiner(pos, groups, TupleConfig(sibling_views=0.5))
+    drawn = [half.view_of(4, rng) for _ in range(200)]
+    assert 60 < drawn.count(14) < 140 and set(drawn) == {4, 14}
+    with pytest.raises(ValueError, match="sibling_views"):
+        TupleMiner(pos, groups, TupleConfig(sibling_views=1.5))
+
+
+def test_lazy_view_without_siblings_is_the_anchor_augmented_as_before() -> None:
+    pos = np.array([[20.0 * k, 0, 0] for k in range(30)])
+    pano = torch.rand(30, 8, 8)
+    aug = Augmenter(AugmentConfig())
+    data = TupleDataset(pano, TupleMiner(pos), aug, views=True, lazy=True)
+    assert torch.equal(data.view(5, 1234), data.member(5, 1234))
+    twin = np.concatenate([pos, pos])
+    sib = TupleDataset(torch.cat([pano, pano.flip(-1)]), TupleMiner(twin, None, TupleConfig(sibling_views=1.0)), None)
+    assert torch.equal(sib.view(5, 1234), pano[5].flip(-1))  # the other cut's panorama
+
+
 # -- loss ------------------------------------------------------------------------------------------------------------
 def _hand_example() -> tuple[torch.Tensor, ...]:
     a = torch.tensor([[0.0, 0.0]])

@@ -156,6 +156,11 @@ class TupleDataset(Dataset):
         getter = (lambda: self.points(int(index))) if self.points is not None else None
         return self.augmenter(pano, np.random.default_rng(int(seed)), getter)
 
+    def view(self, anchor: int, seed: int) -> torch.Tensor:
+        """The anchor's second view (2b, 2b) drawn from `seed`: the augmented anchor, or with the miner's
+        `sibling_views` another cut of its key pose."""
+        return self.member(self.miner.view_of(anchor, np.random.default_rng([int(seed), 1])), int(seed))
+
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         anchor = int(self.anchors[i])
         rng = np.random.default_rng([self.seed, self.epoch, anchor])
@@ -172,9 +177,10 @@ class TupleDataset(Dataset):
             out.append(pano)
         item = {"panoramas": torch.stack(out).unsqueeze(1), "indices": torch.from_numpy(members)}
         if self.views:
-            pano = self.panoramas[anchor]
+            source = self.miner.view_of(anchor, rng)
+            pano = self.panoramas[source]
             if self.augmenter is not None:
-                getter = (lambda: self.points(anchor)) if self.points is not None else None
+                getter = (lambda: self.points(source)) if self.points is not None else None
                 pano = self.augmenter(pano, rng, getter)
             item["view"] = pano.unsqueeze(0)
         return item
@@ -366,7 +372,7 @@ class Trainer:
         """Augmented panoramas (B * 5 [+ B views], 1, 2b, 2b) of the chosen members of lazy tuples."""
         picked = [self.dataset.member(int(indices[r, c]), int(seeds[r, c])) for r in range(len(idx)) for c in idx[r]]
         if self.config.consistency_weight > 0.0:
-            picked += [self.dataset.member(int(indices[r, 0]), int(seeds[r, -1])) for r in range(len(idx))]
+            picked += [self.dataset.view(int(indices[r, 0]), int(seeds[r, -1])) for r in range(len(idx))]
         return torch.stack(picked).unsqueeze(1).to(self.device)
 
     def loss_of(

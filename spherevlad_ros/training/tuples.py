@@ -12,6 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+SIBLING_RADIUS = 1e-3
+"""Metres within which two submaps of one group share their key pose (cuts of one drive at the same pose)."""
+
 
 @dataclass(frozen=True)
 class TupleConfig:
@@ -24,6 +27,10 @@ class TupleConfig:
     self_positives: bool = True
     """Pad missing positives with the anchor itself (augmentation makes it a distinct view): needed for places
     seen once, such as the short real KITTI sequences, which have no natural revisit."""
+    sibling_views: float = 0.0
+    """Probability that the anchor's second view (the consistency term's) is another cut of the same key pose
+    (`data.half_windows`, `data.extra_windows`: the same place from fewer scans) instead of the anchor again, where
+    it has one: the term then pulls the descriptors of the two cuts together."""
 
 
 @dataclass(frozen=True)
@@ -52,19 +59,25 @@ class TupleMiner:
         self.config = config or TupleConfig()
         if not self.config.positive_radius < self.config.negative_radius:
             raise ValueError("positive_radius must be smaller than negative_radius")
+        if not 0.0 <= self.config.sibling_views <= 1.0:
+            raise ValueError(f"sibling_views must be in [0, 1], got {self.config.sibling_views}")
         self.positions = positions
         self.groups = np.zeros(len(positions), np.int64) if groups is None else np.asarray(groups, np.int64)
         if self.groups.shape != (len(positions),):
             raise ValueError("groups must have one entry per position")
         self._near_pos: list[np.ndarray] = []
         self._near_neg: list[np.ndarray] = []  # indices closer than negative_radius in the same group (not negatives)
+        self._siblings: list[np.ndarray] = [np.empty(0, np.int64)] * len(positions)  # same group, same key pose
         for g in np.unique(self.groups):
             members = np.flatnonzero(self.groups == g)
             tree = cKDTree(positions[members])
             pos = tree.query_ball_point(positions[members], self.config.positive_radius)
             near = tree.query_ball_point(positions[members], self.config.negative_radius)
+            same = tree.query_ball_point(positions[members], SIBLING_RADIUS)
             for local, idx in enumerate(members):
                 self._set(idx, members[np.asarray(pos[local], np.int64)], members[np.asarray(near[local], np.int64)])
+                others = members[np.asarray(same[local], np.int64)]
+                self._siblings[idx] = np.sort(others[others != idx])
         self._all = np.arange(len(positions))
 
     def _set(self, idx: int, pos: np.ndarray, near: np.ndarray) -> None:
@@ -76,6 +89,17 @@ class TupleMiner:
 
     def __len__(self) -> int:
         return len(self.positions)
+
+    def siblings(self, idx: int) -> np.ndarray:
+        """Other submaps of the same group at the same key pose (within SIBLING_RADIUS): other cuts of its scans."""
+        return self._siblings[idx]
+
+    def view_of(self, anchor: int, rng: np.random.Generator) -> int:
+        """The submap whose augmentation is the anchor's second view: a sibling with probability sibling_views."""
+        siblings = self._siblings[anchor]
+        if self.config.sibling_views > 0.0 and len(siblings) and rng.random() < self.config.sibling_views:
+            return int(rng.choice(siblings))
+        return int(anchor)
 
     def positives(self, idx: int) -> np.ndarray:
         """Other submaps of the same group within positive_radius of submap idx."""
