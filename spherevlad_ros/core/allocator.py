@@ -2,10 +2,10 @@
 
 A training step allocates and frees the same large activations every time: the first block's output alone is
 23 MB at batch 22. By default glibc serves blocks of that size with mmap and unmaps them when they are freed,
-and it returns free memory at the top of the heap to the OS, so every step faults the same pages in again (at
-about 2 GiB/s here, a third of a forward+backward pass: bench/sphere.py). Raising both thresholds keeps the
-blocks in the heap, where the next step reuses them. glibc has no other interface for it than mallopt, which
-torch and numpy do not wrap, hence ctypes.
+and it returns free memory at the top of the heap to the OS, so every step faults the same pages in again: a
+fifth of the encoder's forward+backward pass at batch 22 on one thread (`bench/sphere.py --default-allocator`).
+Raising both thresholds keeps the blocks in the heap, where the next step reuses them. glibc has no other
+interface for it than mallopt, which torch and numpy do not wrap, hence ctypes.
 """
 
 from __future__ import annotations

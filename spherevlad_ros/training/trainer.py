@@ -114,7 +114,8 @@ class TrainConfig:
 class TupleDataset(Dataset):
     """Item i = {"panoramas": augmented (1 + P + N + 1, 1, 2b, 2b), "indices": their submaps (1 + P + N + 1,)}
     of the tuple anchored at anchors[i]; with `views`, also "view": a second augmentation of the anchor
-    (1, 2b, 2b), drawn after the members so the tuple itself stays the same.
+    (1, 2b, 2b), or of another cut of its key pose (`TupleConfig.sibling_views`), drawn after the members so the
+    tuple itself stays the same.
 
     With `lazy`, items hold no panoramas but "seeds" (one per member, plus the view's last): the trainer then
     augments only the members it forwards (`member`), which is what cached mining needs (5 of 22).
