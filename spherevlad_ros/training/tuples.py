@@ -65,9 +65,10 @@ class TupleMiner:
         self.groups = np.zeros(len(positions), np.int64) if groups is None else np.asarray(groups, np.int64)
         if self.groups.shape != (len(positions),):
             raise ValueError("groups must have one entry per position")
-        self._near_pos: list[np.ndarray] = []
-        self._near_neg: list[np.ndarray] = []  # indices closer than negative_radius in the same group (not negatives)
-        self._siblings: list[np.ndarray] = [np.empty(0, np.int64)] * len(positions)  # same group, same key pose
+        empty = np.empty(0, np.int64)
+        self._near_pos: list[np.ndarray] = [empty] * len(positions)
+        self._near_neg: list[np.ndarray] = [empty] * len(positions)  # closer than negative_radius, same group
+        self._siblings: list[np.ndarray] = [empty] * len(positions)  # same group, same key pose
         for g in np.unique(self.groups):
             members = np.flatnonzero(self.groups == g)
             tree = cKDTree(positions[members])
@@ -75,17 +76,10 @@ class TupleMiner:
             near = tree.query_ball_point(positions[members], self.config.negative_radius)
             same = tree.query_ball_point(positions[members], SIBLING_RADIUS)
             for local, idx in enumerate(members):
-                self._set(idx, members[np.asarray(pos[local], np.int64)], members[np.asarray(near[local], np.int64)])
-                others = members[np.asarray(same[local], np.int64)]
-                self._siblings[idx] = np.sort(others[others != idx])
+                self._near_pos[idx] = _others(members, pos[local], idx)
+                self._near_neg[idx] = np.sort(members[np.asarray(near[local], np.int64)])
+                self._siblings[idx] = _others(members, same[local], idx)
         self._all = np.arange(len(positions))
-
-    def _set(self, idx: int, pos: np.ndarray, near: np.ndarray) -> None:
-        while len(self._near_pos) <= idx:
-            self._near_pos.append(np.empty(0, np.int64))
-            self._near_neg.append(np.empty(0, np.int64))
-        self._near_pos[idx] = np.sort(pos[pos != idx])
-        self._near_neg[idx] = np.sort(near)
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -145,3 +139,9 @@ class TupleMiner:
             others = np.setdiff1d(candidates, negatives)
         other = int(rng.choice(others))
         return TrainingTuple(int(anchor), positives.astype(np.int64), negatives.astype(np.int64), other)
+
+
+def _others(members: np.ndarray, hits: list[int], idx: int) -> np.ndarray:
+    """Sorted submap indices of a k-d tree hit list (local to `members`), without submap idx itself."""
+    found = members[np.asarray(hits, np.int64)]
+    return np.sort(found[found != idx])
