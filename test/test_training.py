@@ -87,6 +87,29 @@ def test_sibling_views_draw_another_cut_of_the_same_key_pose() -> None:
         TupleMiner(pos, groups, TupleConfig(sibling_views=1.5))
 
 
+def test_real_anchors_repeat_and_draw_real_negatives() -> None:
+    # 100 simulated submaps of one drive, then 3 real places (groups 1..3) of 4 scans each
+    pos = np.concatenate([[[20.0 * k, 0, 0] for k in range(100)], np.zeros((12, 3))])
+    groups = np.array([0] * 100 + [1] * 4 + [2] * 4 + [3] * 4)
+    real = groups > 0
+    plain = TupleMiner(pos, groups, real=real)
+    config = TupleConfig(real_anchor_repeat=5, real_negatives=6)
+    mixed = TupleMiner(pos, groups, config, real=real)
+    anchors = mixed.anchors()
+    assert len(anchors) == len(plain.anchors()) + 4 * 12 and np.sum(anchors == 100) == 5
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        t = mixed.sample(100, rng)
+        assert np.sum(real[t.negatives]) >= 6 and not np.any(groups[t.negatives] == 1)  # 8 real negatives exist
+        assert len(set(t.negatives)) == len(t.negatives)
+    for anchor, miner in [(5, mixed), (100, TupleMiner(pos, groups, TupleConfig(real_anchor_repeat=5), real))]:
+        # a simulated anchor, or real_negatives 0: the draws of before
+        a, b = miner.sample(anchor, np.random.default_rng(3)), plain.sample(anchor, np.random.default_rng(3))
+        assert np.array_equal(a.indices(), b.indices())
+    with pytest.raises(ValueError, match="real_negatives"):
+        TupleMiner(pos, groups, TupleConfig(real_negatives=19), real)
+
+
 def test_lazy_view_without_siblings_is_the_anchor_augmented_as_before() -> None:
     pos = np.array([[20.0 * k, 0, 0] for k in range(30)])
     pano = torch.rand(30, 8, 8)

@@ -262,6 +262,13 @@ class TrainingData:
     def __len__(self) -> int:
         return len(self.positions)
 
+    @property
+    def real(self) -> np.ndarray:
+        """Per submap: whether it comes from real scans (every source but the simulator; none without sources)."""
+        if not self.sources:
+            return np.zeros(len(self.groups), bool)
+        return np.array([src["kind"] != "sim" for src in self.sources], bool)[self.groups]
+
     def point_getter(self) -> Callable[[int], np.ndarray]:
         return lambda i: self.points[i].astype(np.float32)
 

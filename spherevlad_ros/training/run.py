@@ -164,7 +164,7 @@ def _train_stage(
     projection = projection_of(recipe)
     torch.manual_seed(seed)
     net = build_model(name, projection.bandwidth, variant=variant)
-    miner = TupleMiner(data.positions, data.groups, TupleConfig(**recipe["tuples"]))
+    miner = TupleMiner(data.positions, data.groups, TupleConfig(**recipe["tuples"]), data.real)
     augmenter = Augmenter(AugmentConfig(**augment, projection=projection))
     views = config.consistency_weight > 0.0
     lazy = config.mining == "cached"

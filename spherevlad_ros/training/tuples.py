@@ -31,6 +31,12 @@ class TupleConfig:
     """Probability that the anchor's second view (the consistency term's) is another cut of the same key pose
     (`data.half_windows`, `data.extra_windows`: the same place from fewer scans) instead of the anchor again, where
     it has one: the term then pulls the descriptors of the two cuts together."""
+    real_anchor_repeat: int = 1
+    """Tuples each real submap (KITTI, a user's dataset) anchors per epoch: a few dozen real submaps among
+    thousands of simulated ones are otherwise almost never an anchor."""
+    real_negatives: int = 0
+    """Of a real anchor's negatives, up to this many drawn from the other real places (the rest as usual): random
+    negatives are almost all simulated, so real scans of different places are otherwise never held apart."""
 
 
 @dataclass(frozen=True)
@@ -50,7 +56,13 @@ class TrainingTuple:
 class TupleMiner:
     """Finds positives and negatives of every submap once (k-d tree), then draws tuples from them with a given rng."""
 
-    def __init__(self, positions: np.ndarray, groups: np.ndarray | None = None, config: TupleConfig | None = None):
+    def __init__(
+        self,
+        positions: np.ndarray,
+        groups: np.ndarray | None = None,
+        config: TupleConfig | None = None,
+        real: np.ndarray | None = None,
+    ):
         positions = np.asarray(positions, dtype=np.float64)
         if positions.ndim != 2 or positions.shape[1] not in (2, 3) or len(positions) == 0:
             raise ValueError(f"positions must be (M, 2) or (M, 3) with M > 0, got {positions.shape}")
@@ -61,10 +73,15 @@ class TupleMiner:
             raise ValueError("positive_radius must be smaller than negative_radius")
         if not 0.0 <= self.config.sibling_views <= 1.0:
             raise ValueError(f"sibling_views must be in [0, 1], got {self.config.sibling_views}")
+        if self.config.real_anchor_repeat < 1 or not 0 <= self.config.real_negatives <= self.config.num_negatives:
+            raise ValueError("real_anchor_repeat must be >= 1 and real_negatives in [0, num_negatives]")
         self.positions = positions
         self.groups = np.zeros(len(positions), np.int64) if groups is None else np.asarray(groups, np.int64)
         if self.groups.shape != (len(positions),):
             raise ValueError("groups must have one entry per position")
+        self.real = np.zeros(len(positions), bool) if real is None else np.asarray(real, bool)
+        if self.real.shape != (len(positions),):
+            raise ValueError("real must have one entry per position")
         empty = np.empty(0, np.int64)
         self._near_pos: list[np.ndarray] = [empty] * len(positions)
         self._near_neg: list[np.ndarray] = [empty] * len(positions)  # closer than negative_radius, same group
@@ -106,14 +123,15 @@ class TupleMiner:
         return mask
 
     def anchors(self) -> np.ndarray:
-        """Submaps that can anchor a tuple: enough positives (or self padding) and enough negatives."""
+        """Submaps that can anchor a tuple (enough positives, or self padding, and enough negatives), each real one
+        `real_anchor_repeat` times."""
         cfg = self.config
         ok = []
         for i in range(len(self)):
             n_neg = len(self) - len(self._near_neg[i])
             has_pos = len(self._near_pos[i]) >= cfg.num_positives or (cfg.self_positives and cfg.num_positives > 0)
             if has_pos and n_neg >= cfg.num_negatives + 1:
-                ok.append(i)
+                ok.extend([i] * (cfg.real_anchor_repeat if self.real[i] else 1))
         return np.asarray(ok, np.int64)
 
     def sample(self, anchor: int, rng: np.random.Generator) -> TrainingTuple:
@@ -130,7 +148,14 @@ class TupleMiner:
         candidates = self._all[neg_mask]
         if len(candidates) < cfg.num_negatives + 1:
             raise ValueError(f"submap {anchor} has {len(candidates)} negatives, {cfg.num_negatives + 1} needed")
-        negatives = rng.choice(candidates, cfg.num_negatives, replace=False)
+        real = self.real[candidates] if cfg.real_negatives and self.real[anchor] else None
+        if real is not None and real.any():
+            k = min(cfg.real_negatives, int(real.sum()))
+            first = rng.choice(candidates[real], k, replace=False)
+            rest = rng.choice(np.setdiff1d(candidates, first), cfg.num_negatives - k, replace=False)
+            negatives = np.concatenate([first, rest])
+        else:
+            negatives = rng.choice(candidates, cfg.num_negatives, replace=False)
         other_mask = neg_mask.copy()
         for n in negatives:
             other_mask[self._near_neg[n]] = False
