@@ -76,12 +76,15 @@ def test_voxel_downsample_is_the_float64_mean_per_voxel_in_key_order():
     rng = np.random.default_rng(4)
     cloud = np.concatenate([rng.normal(0, 20, (3000, 4)), np.round(rng.uniform(-3, 3, (2000, 4)), 1)])
     cloud = cloud.astype(np.float32)
-    cell = np.floor(cloud[:, :3].astype(np.float64) / 0.4).astype(np.int64)
-    _, inverse, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
-    expected = np.stack(
-        [np.bincount(inverse.ravel(), weights=cloud[:, c].astype(np.float64)) / counts for c in range(4)], 1
-    ).astype(np.float32)
-    np.testing.assert_array_equal(voxel_downsample(cloud, 0.4), expected)
+    # 0.4 m: keys and positions packed into one sorted int64; 1e-4 m over a 1e6 m spread: too many keys for that
+    for scale, voxel in [(1.0, 0.4), (1e5, 1e-4)]:
+        scaled = cloud * np.float32(scale)
+        cell = np.floor(scaled[:, :3].astype(np.float64) / voxel).astype(np.int64)
+        _, inverse, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
+        expected = np.stack(
+            [np.bincount(inverse.ravel(), weights=scaled[:, c].astype(np.float64)) / counts for c in range(4)], 1
+        ).astype(np.float32)
+        np.testing.assert_array_equal(voxel_downsample(scaled, voxel), expected)
 
 
 def test_voxel_downsample_rejects_bad_shape():

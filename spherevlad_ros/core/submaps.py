@@ -35,10 +35,33 @@ LOG = logging.getLogger(__name__)
 CACHE_FORMAT = 1
 
 
+def _voxel_groups(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Group of every point (voxels numbered in ascending (x, y, z) order) and the points per voxel, from the
+    non-negative voxel indices idx (3, N): `np.unique(idx.T, axis=0)`'s inverse and counts.
+
+    Where the packed voxel key and the point's position fit one int64 together, both are packed into it and
+    sorted as values: numpy's SIMD sort of values is several times faster than its argsort or a row-wise unique.
+    """
+    span = idx.max(axis=1) + 1
+    shift = max(1, int(idx.shape[1] - 1).bit_length())
+    if float(np.prod(span, dtype=np.float64)) >= 2.0 ** (62 - shift):
+        _, inverse, counts = np.unique(idx.T, axis=0, return_inverse=True, return_counts=True)
+        return inverse.reshape(-1), counts
+    key = (idx[0] * span[1] + idx[1]) * span[2] + idx[2]
+    packed = np.sort((key << shift) | np.arange(len(key), dtype=np.int64))
+    ordered = packed >> shift
+    first = np.empty(len(key), dtype=bool)
+    first[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+    inverse = np.empty(len(key), dtype=np.intp)
+    inverse[packed & ((1 << shift) - 1)] = np.cumsum(first) - 1
+    return inverse, np.diff(np.append(np.flatnonzero(first), len(key)))
+
+
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Centroid of the points in each occupied voxel (all columns averaged), float32, in ascending voxel-key order.
 
-    Vectorised numpy (a packed integer key, one argsort, `np.bincount`) rather than open3d: it keeps extra columns
+    Vectorised numpy (a packed integer key, one sort, `np.bincount`) rather than open3d: it keeps extra columns
     such as intensity, needs no conversion to an open3d cloud and no heavy import in the node. Columns are worked on
     as contiguous rows, and the grouping is `np.unique`'s (same inverse and counts) without its extra passes.
     """
@@ -50,17 +73,7 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     rows = np.ascontiguousarray(points.T, dtype=np.float64)  # (C, N)
     cell = np.floor(rows[:3] / voxel_size)
     cell -= cell.min(axis=1, keepdims=True)  # exact: whole numbers well below 2^53
-    idx = cell.astype(np.int64)
-    span = idx.max(axis=1) + 1
-    key = (idx[0] * span[1] + idx[1]) * span[2] + idx[2]
-    order = np.argsort(key)
-    ordered = key[order]
-    first = np.empty(len(key), dtype=bool)
-    first[0] = True
-    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
-    inverse = np.empty(len(key), dtype=np.intp)
-    inverse[order] = np.cumsum(first) - 1
-    counts = np.diff(np.append(np.flatnonzero(first), len(key)))
+    inverse, counts = _voxel_groups(cell.astype(np.int64))
     out = np.empty((len(counts), points.shape[1]), dtype=np.float32)
     for c in range(points.shape[1]):
         out[:, c] = np.bincount(inverse, weights=rows[c], minlength=len(counts)) / counts
