@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from spherevlad_ros.core.geometry import yaw_of
 from spherevlad_ros.descriptors.base import L2Distances
+from spherevlad_ros.descriptors.histogram import HistogramDescriptor
 from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
 from spherevlad_ros.evaluation.metrics import (
     chance_recall,
@@ -16,6 +19,9 @@ from spherevlad_ros.evaluation.metrics import (
 )
 from spherevlad_ros.evaluation.protocol import (
     ProtocolConfig,
+    distance_matrix,
+    encode,
+    evaluate_descriptor,
     find_revisits,
     perturbation,
     prepare,
@@ -330,3 +336,34 @@ def test_plots_including_cluster_histogram(tmp_path):
     assert {p.name for p in written} == {"recall_at_n.png", "recall_vs_yaw.png", "cluster_assignment.png"}
     assert all(p.stat().st_size > 1000 for p in written)
     assert plot_all({"descriptors": {"a": {"sets": {}}}}, tmp_path / "empty") == []
+
+
+def test_revisit_queries_are_also_searched_with_their_one_sided_cuts(drive_data):
+    frames, config, data = drive_data
+    assert len(data.query_cuts) == 2 and all(len(cuts) == len(data.database) for cuts in data.query_cuts)
+    for cuts in data.query_cuts:
+        assert [c.stamp for c in cuts] == [s.stamp for s in data.database]
+        assert all(len(c.scan_stamps) <= len(s.scan_stamps) for c, s in zip(cuts, data.database, strict=True))
+    assert len(data.query_cuts[0][1].scan_stamps) < len(data.database[1].scan_stamps)  # a cut, not the submap
+
+    descriptor = HistogramDescriptor()
+    both = evaluate_descriptor(descriptor, data, config)["sets"]
+    full = evaluate_descriptor(descriptor, dataclasses.replace(data, query_cuts=[]), config)["sets"]
+    db = encode(descriptor, [s.points for s in data.database], 16)
+    for qs in data.query_sets:
+        if not qs.name.startswith("revisits"):
+            assert both[qs.name] == full[qs.name]  # map-cut queries have no cuts
+            continue
+        d = distance_matrix(descriptor, db[qs.source], db)
+        assert score(d, qs, db_positions(data), config) == full[qs.name]
+        for cuts in data.query_cuts:
+            d = np.minimum(
+                d, distance_matrix(descriptor, encode(descriptor, [cuts[i].points for i in qs.source], 16), db)
+            )
+        assert score(d, qs, db_positions(data), config) == both[qs.name]
+    off = prepare(frames, dataclasses.replace(config, one_sided_queries=False, sets=("revisits",)), progress=False)
+    assert off.query_cuts == [] and off.info["revisit_one_sided_queries"] is False
+
+
+def db_positions(data) -> np.ndarray:
+    return np.array([s.position for s in data.database])

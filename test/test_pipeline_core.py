@@ -10,6 +10,7 @@ import pytest
 from test_pipeline_support import loop_drive
 
 from spherevlad_ros.core.config import PipelineConfig, VerificationConfig
+from spherevlad_ros.core.database import DatabaseEntry, DescriptorDatabase
 from spherevlad_ros.core.geometry import yaw_matrix
 from spherevlad_ros.core.pipeline import PlaceRecognitionPipeline
 from spherevlad_ros.core.runner import ScanRunner
@@ -294,3 +295,52 @@ def test_panorama_yaw_from_a_canonical_yaw_model_is_the_submaps_own(frames, tmp_
         q = (pts @ yaw_matrix(-yaw)[:3, :3].T).astype(np.float32)  # T_match_query = Rz(yaw)
         best = panorama_yaws(descriptor.panorama(q), descriptor.panorama(pts), 1)[0]
         assert abs(np.angle(np.exp(1j * (best - yaw)))) < 2 * np.pi / 64 + 1e-6
+
+
+def test_find_matches_with_several_views_keeps_each_entrys_closest_view():
+    from test_database import filled, unit_rows
+
+    from spherevlad_ros.core.config import MatchingConfig
+    from spherevlad_ros.core.matching import find_matches
+    from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
+
+    db = filled(40)
+    config = MatchingConfig(top_k=4, max_distance=10.0, exclude_recent_s=0.0, exclude_recent_m=0.0)
+    views = np.stack([db.descriptors[7] * 0.9 + unit_rows(1, seed=5)[0] * 0.1, db.descriptors[21], unit_rows(1)[0]])
+    both = find_matches(db, TinyDescriptor(), views, 1e9, 1e9, config)
+    distances = {m.id: min(np.linalg.norm(db.descriptors[m.row] - v) for v in views) for m in both}
+    assert {m.row for m in both[:2]} == {0, 21} and both[1].distance < 1e-3 and both[2].row == 7
+    assert [m.distance for m in both] == pytest.approx(sorted(distances.values()), abs=1e-3)
+    assert len(both) == 4 and len({m.id for m in both}) == 4
+    one = find_matches(db, TinyDescriptor(), views[1], 1e9, 1e9, config)
+    assert one == find_matches(db, TinyDescriptor(), views[1:2], 1e9, 1e9, config)
+    sc = ScanContextDescriptor()
+    clouds = [np.random.default_rng(i).normal(0, 10, (500, 3)).astype(np.float32) for i in range(3)]
+    sc_db = DescriptorDatabase(sc.dim, "sc")
+    for i, c in enumerate(sc.compute_batch(clouds)):
+        sc_db.add(c, DatabaseEntry(stamp=float(i), pose=np.eye(4), frame="", session="s", distance=float(i)))
+    hits = find_matches(sc_db, sc, sc.compute_batch(clouds[1:]), 1e9, 1e9, MatchingConfig(max_distance=1.0))
+    assert {h.row for h in hits if h.distance < 1e-6} == {1, 2} and all(h.yaw is not None for h in hits)
+
+
+def test_one_sided_queries_encode_the_cuts_and_store_the_full_descriptor():
+    from spherevlad_ros.core.submaps import SubmapBuilder, SubmapConfig
+
+    builder = SubmapBuilder(SubmapConfig(spacing=4.0, window=8.0, voxel_size=0.0), deferred=True)
+    rng = np.random.default_rng(0)
+    pending = []
+    for k in range(14):
+        pose = np.eye(4)
+        pose[0, 3] = float(k)
+        pending += builder.add(rng.normal(0, 3, (200, 3)).astype(np.float32), pose, float(k))
+    middle = pending[1]
+    for enabled, calls in ((True, 3), (False, 1)):
+        desc = TinyDescriptor()
+        config = PipelineConfig.from_dict({"matching.one_sided_queries": enabled})
+        pipeline = PlaceRecognitionPipeline(config, descriptor=desc)
+        pipeline.add_submap(middle)
+        assert desc.calls == calls and len(pipeline.db) == 1
+        np.testing.assert_array_equal(pipeline.db.descriptors[0], desc.compute(middle.build().points))
+    desc = TinyDescriptor()
+    PlaceRecognitionPipeline(PipelineConfig(), descriptor=desc).add_submap(pending[0])  # the drive's start
+    assert desc.calls == 2  # the full submap and its one-sided cut behind (the key scan only); ahead is all of it

@@ -258,3 +258,22 @@ def test_thin_scan_keeps_one_original_point_per_voxel():
     originals = {tuple(p) for p in cloud.round(4)}
     assert all(tuple(p) in originals for p in thin.round(4))
     assert thin_scan(np.zeros((0, 3), np.float32), 1.0).shape == (0, 3)
+
+
+def test_pending_submap_sides_hold_the_scans_of_one_side_of_the_key_pose():
+    builder = SubmapBuilder(SubmapConfig(spacing=4.0, window=8.0, voxel_size=0.0), deferred=True)
+    done = []
+    for k in range(12):
+        pose = np.eye(4)
+        pose[0, 3] = float(k)
+        done += builder.add(np.full((5, 3), float(k)), pose, float(k))
+    first, second = done[0], done[1]  # key poses at 0 m and 4 m
+    assert first.side("ahead") is None  # the drive's first submap is one-sided already: every scan is ahead
+    assert list(first.side("behind").scan_stamps) == [0.0]  # only the key scan
+    assert list(second.scan_stamps) == [0, 1, 2, 3, 4, 5, 6, 7, 8]
+    ahead, behind = second.side("ahead"), second.side("behind")
+    assert list(ahead.scan_stamps) == [4, 5, 6, 7, 8] and list(behind.scan_stamps) == [0, 1, 2, 3, 4]
+    assert np.array_equal(np.unique(ahead.build().points[:, 0]), [4, 6, 8, 10, 12])  # scan k at x = 2k - 4 m
+    assert (ahead.id, ahead.stamp, ahead.distance) == (second.id, second.stamp, second.distance)
+    with pytest.raises(ValueError, match="side"):
+        second.side("left")

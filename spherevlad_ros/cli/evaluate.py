@@ -97,6 +97,12 @@ def register(subparsers: Any) -> None:
     q.add_argument("--render-scans", type=int, default=5, help="scans re-rendered per query (--query-source render)")
     q.add_argument("--exclude-m", type=float, default=50.0, help="revisits: skip the last N metres (default 50)")
     q.add_argument("--exclude-s", type=float, default=0.0, help="revisits: skip the last N seconds (default 0)")
+    q.add_argument(
+        "--no-one-sided-queries",
+        dest="one_sided_queries",
+        action="store_false",
+        help="revisits: search with the full submap only (default: also its one-sided cuts, as the node does)",
+    )
     q.add_argument("--seed", type=int, default=0, help="seed of the query perturbations")
 
     o = p.add_argument_group("output")
@@ -183,6 +189,7 @@ def _config(args: argparse.Namespace) -> Any:
         render_scans=args.render_scans,
         revisit_exclude_m=args.exclude_m,
         revisit_exclude_s=args.exclude_s,
+        one_sided_queries=args.one_sided_queries,
         sets=tuple(s.strip() for s in args.sets.split(",") if s.strip()),
         seed=args.seed,
     )

@@ -133,6 +133,12 @@ class MatchingConfig:
     localisation_only: bool = param(
         False, "Match against the loaded database without adding new submaps to it (localisation mode)."
     )
+    one_sided_queries: bool = param(
+        True,
+        "Also search with the submap cut from the scans ahead of and behind its key pose only (three "
+        "descriptors per submap; an entry's distance is the smallest): a drive's first and last submaps are "
+        "one-sided, and a learned descriptor of the full submap misses them.",
+    )
     index: str = param(
         "exact",
         "Database search: 'exact' (numpy) or 'faiss' (flat L2 index, same results, faster for large maps).",

@@ -34,6 +34,10 @@ def recent_mask(
     return same_session & too_new
 
 
+def _yaw_at(yaw: np.ndarray | None, i: int) -> float | None:
+    return None if yaw is None else float(yaw[i])
+
+
 def find_matches(
     db: DescriptorDatabase,
     descriptor: Descriptor,
@@ -45,26 +49,41 @@ def find_matches(
 ) -> list[Match]:
     """Top-k database entries within `max_distance` of `query`, closest first, recent ones excluded.
 
-    A descriptor of the "l2" metric is searched through the database's index; another (Scan Context) with its
-    own `distance_and_yaw`, which may give a yaw per match.
+    `query` is one descriptor (D,) or several views of the same submap (V, D) (its one-sided cuts, see
+    `MatchingConfig.one_sided_queries`): an entry's distance is then the smallest over the views. A descriptor of
+    the "l2" metric is searched through the database's index; another (Scan Context) with its own
+    `distance_and_yaw`, which may give a yaw per match.
     """
     if len(db) == 0:
         return []
+    views = np.asarray(query).reshape(-1, np.asarray(query).shape[-1]) if np.ndim(query) > 1 else [query]
     mask = recent_mask(db, stamp, distance, config, session_start)
     if descriptor.metric != "l2":
         rows = np.flatnonzero(~mask)
         if len(rows) == 0:
             return []
-        dist, yaw = descriptor.distance_and_yaw(query, db.descriptors[rows])
-        order = np.argsort(dist, kind="stable")[: config.top_k]
+        best_dist, best_yaw = None, None
+        for view in views:
+            dist, yaw = descriptor.distance_and_yaw(view, db.descriptors[rows])
+            dist = np.asarray(dist, dtype=np.float64)
+            if best_dist is None:
+                best_dist, best_yaw = dist, None if yaw is None else np.asarray(yaw, dtype=np.float64)
+                continue
+            closer = dist < best_dist
+            best_dist = np.where(closer, dist, best_dist)
+            if best_yaw is not None and yaw is not None:
+                best_yaw = np.where(closer, yaw, best_yaw)
+        order = np.argsort(best_dist, kind="stable")[: config.top_k]
         return [
-            Match(int(db.ids[rows[i]]), int(rows[i]), float(dist[i]), None if yaw is None else float(yaw[i]))
+            Match(int(db.ids[rows[i]]), int(rows[i]), float(best_dist[i]), _yaw_at(best_yaw, i))
             for i in order
-            if dist[i] <= config.max_distance
+            if best_dist[i] <= config.max_distance
         ]
-    found = db.search(query, config.top_k, exclude=mask)
-    return [
-        Match(int(i), db.row_of(int(i)), float(d))
-        for i, d in zip(found.ids, found.distances, strict=True)
-        if d <= config.max_distance
-    ]
+    best: dict[int, float] = {}
+    for view in views:
+        found = db.search(view, config.top_k, exclude=mask)
+        for i, d in zip(found.ids, found.distances, strict=True):
+            if d <= config.max_distance and d < best.get(int(i), np.inf):
+                best[int(i)] = float(d)
+    ranked = sorted(best.items(), key=lambda item: item[1])[: config.top_k]
+    return [Match(i, db.row_of(i), d) for i, d in ranked]

@@ -32,7 +32,7 @@ from spherevlad_ros.core.database import DatabaseEntry, DescriptorDatabase
 from spherevlad_ros.core.geometry import yaw_matrix
 from spherevlad_ros.core.matching import Match, find_matches
 from spherevlad_ros.core.odometry import GuardedOdometry
-from spherevlad_ros.core.submaps import PendingSubmap, Submap, SubmapBuilder
+from spherevlad_ros.core.submaps import SIDES, PendingSubmap, Submap, SubmapBuilder
 from spherevlad_ros.core.types import LoopCandidate, Scan, ScanResult
 from spherevlad_ros.core.verification import VerificationResult, panorama_yaws, prepare_cloud, verify
 from spherevlad_ros.descriptors.base import Descriptor
@@ -204,7 +204,8 @@ class PlaceRecognitionPipeline:
         """
         started = time.perf_counter()
         try:
-            published = self._match(submap.build(), started if completed is None else completed)
+            when = started if completed is None else completed
+            published = self._match(submap.build(), self._one_sided(submap), when)
         except Exception:  # a bug on one submap must not stop the stage (or the worker thread running it)
             self.log.exception("submap %d failed in the worker", submap.id)
             self.count_warning("worker_error")
@@ -215,9 +216,20 @@ class PlaceRecognitionPipeline:
             self._notify(self.on_candidate, accepted, "on_candidate")
         return published
 
-    def _match(self, submap: Submap, completed: float) -> list[LoopCandidate]:
+    def _one_sided(self, submap: PendingSubmap) -> list[np.ndarray]:
+        """Points of the submap's one-sided cuts that differ from it (`matching.one_sided_queries`)."""
+        if not self.config.matching.one_sided_queries or not isinstance(submap, PendingSubmap):
+            return []
+        cuts = [submap.side(side) for side in SIDES]
+        return [points for points in (cut.build().points for cut in cuts if cut is not None) if len(points)]
+
+    def _match(self, submap: Submap, one_sided: list[np.ndarray], completed: float) -> list[LoopCandidate]:
         t0 = time.perf_counter()
         desc = np.asarray(self.descriptor.compute(submap.points), dtype=np.float32).reshape(-1)
+        views = desc[None]
+        if one_sided and np.all(np.isfinite(desc)):
+            cuts = np.asarray(self.descriptor.compute_batch(one_sided), dtype=np.float32).reshape(len(one_sided), -1)
+            views = np.concatenate([views, cuts[np.all(np.isfinite(cuts), axis=1)]])
         encode_ms = (time.perf_counter() - t0) * 1000.0
         if not np.all(np.isfinite(desc)):
             self.count_warning("descriptor_nonfinite")
@@ -226,8 +238,9 @@ class PlaceRecognitionPipeline:
         with self._lock:
             _recent(self._encode_ms, encode_ms)
             matches = find_matches(
-                self.db, self.descriptor, desc, submap.stamp, submap.distance, self.config.matching, self._session_start
-            )
+                self.db, self.descriptor, views, submap.stamp, submap.distance, self.config.matching,
+                self._session_start,
+            )  # fmt: skip
             hits = [(m, self.db.entry(m.row)) for m in matches]
         candidate = None
         for match, entry in hits[: self.config.verification.max_candidates]:

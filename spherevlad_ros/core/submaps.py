@@ -20,7 +20,7 @@ import os
 import tempfile
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -185,10 +185,30 @@ class PendingSubmap:
     scans: list[tuple[np.ndarray, np.ndarray]]
     config: SubmapConfig
     pose_stamp: float | None = None
+    scan_distances: np.ndarray | None = None
+    """Travelled distance at each scan (for `side`); None: unknown, no one-sided cuts."""
 
     def build(self) -> Submap:
         points = accumulate(self.scans, self.pose, self.config)
         return Submap(self.id, self.stamp, self.pose, points, self.scan_stamps, self.distance, self.pose_stamp)
+
+    def side(self, side: str) -> PendingSubmap | None:
+        """The same submap from the scans on one side of its key pose only ("ahead" or "behind", the key scan in
+        both), as a drive's first (last) submap is; None when that is every scan, or no scan distances are known."""
+        if side not in SIDES:
+            raise ValueError(f"side must be one of {SIDES}, got {side!r}")
+        if self.scan_distances is None or len(self.scan_distances) != len(self.scans):
+            return None
+        sign = 1.0 if side == "ahead" else -1.0
+        keep = np.flatnonzero(sign * (self.scan_distances - self.distance) >= -1e-9)
+        if len(keep) in (0, len(self.scans)):
+            return None
+        return replace(
+            self,
+            scans=[self.scans[i] for i in keep],
+            scan_stamps=self.scan_stamps[keep],
+            scan_distances=self.scan_distances[keep],
+        )
 
 
 @dataclass
@@ -329,6 +349,7 @@ class SubmapBuilder:
             scans=[(s.points, s.pose) for s in scans],
             config=self.config,
             pose_stamp=key.pose_stamp,
+            scan_distances=np.array([s.distance for s in scans], dtype=np.float64),
         )
         return pending if self.deferred else pending.build()
 
@@ -389,6 +410,14 @@ def build_one_sided_submaps(frames: Iterable[Any], config: SubmapConfig, side: s
     if side not in SIDES:
         raise ValueError(f"side must be one of {SIDES}, got {side!r}")
     return list(_feed(_OneSidedBuilder(config, side), frames))
+
+
+def build_query_cuts(frames: Iterable[Any], config: SubmapConfig, side: str) -> list[Submap]:
+    """Per key pose of `build_submaps`, the one-sided cut the pipeline also searches with (`PendingSubmap.side`,
+    `matching.one_sided_queries`), or the submap itself where that cut would hold every scan."""
+    if side not in SIDES:
+        raise ValueError(f"side must be one of {SIDES}, got {side!r}")
+    return [(pending.side(side) or pending).build() for pending in _feed(SubmapBuilder(config, deferred=True), frames)]
 
 
 def fingerprint_frames(frames: Iterable[Any]) -> str:

@@ -16,6 +16,9 @@ Query sets, each scored with Recall@1..25 and Recall@1% (`metrics.py`):
   query against the submaps of its past (more than `revisit_exclude_m` metres of travel and
   `revisit_exclude_s` seconds before it); it is a revisit when one of them lies within the success radius,
   in the same direction when the headings differ by less than 45 deg, reverse when by more than 135 deg.
+  With `one_sided_queries` (default, as the pipeline's `matching.one_sided_queries`) a revisit query is also
+  searched with its cuts from the scans ahead of and behind its key pose; a database entry's distance is the
+  smallest of the three.
 
 Where perturbed queries come from (`query_source`):
 
@@ -35,6 +38,7 @@ import logging
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -42,10 +46,12 @@ import numpy as np
 
 from spherevlad_ros.core.geometry import transform_points, yaw_matrix
 from spherevlad_ros.core.submaps import (
+    SIDES,
     Submap,
     SubmapCache,
     SubmapConfig,
     accumulate,
+    build_query_cuts,
     build_submaps,
     crop_radius,
     iter_submaps,
@@ -87,6 +93,8 @@ class ProtocolConfig:
     render_scans: int = 5
     revisit_exclude_m: float = 50.0
     revisit_exclude_s: float = 0.0
+    one_sided_queries: bool = True
+    """Revisit queries are also searched with their one-sided cuts (the pipeline's `matching.one_sided_queries`)."""
     same_direction_deg: float = 45.0
     reverse_direction_deg: float = 135.0
     max_n: int = MAX_N
@@ -411,6 +419,9 @@ class ProtocolData:
     query_sets: list[QuerySet]
     revisits: Revisits | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    query_cuts: list[list[Submap]] = field(default_factory=list)
+    """Per side ("ahead", "behind"), the one-sided cut of every database submap (`build_query_cuts`), with which
+    revisit queries are also searched; empty: not."""
 
 
 def _database_and_sources(
@@ -501,9 +512,12 @@ def prepare(
             again = frame_list if frame_list is not None else (frames() if callable(frames) else frames)
         sets.extend(density_sets(database, again, config, rng, renderer))
     revisits = None
+    cuts: list[list[Submap]] = []
     if "revisits" in config.sets:
         rev_sets, revisits = revisit_sets(database, config)
         sets.extend(rev_sets)
+        if config.one_sided_queries and rev_sets:
+            cuts = _query_cuts(frames, frame_list, config, cache_dir, fingerprint)
     info = {
         "database_submaps": len(database),
         "drive_length_m": float(database[-1].distance),
@@ -514,7 +528,26 @@ def prepare(
     }
     if revisits is not None:
         info["revisits"] = {d: int((revisits.direction == d).sum()) for d in ("same", "reverse", "oblique")}
-    return ProtocolData(database, sets, revisits, info)
+        info["revisit_one_sided_queries"] = bool(cuts)
+    return ProtocolData(database, sets, revisits, info, cuts)
+
+
+def _query_cuts(
+    frames: Iterable[Any] | Callable[[], Iterable[Any]],
+    frame_list: list[Any] | None,
+    config: ProtocolConfig,
+    cache_dir: str | Path | None,
+    fingerprint: str | None,
+) -> list[list[Submap]]:
+    """The one-sided cuts of the database submaps, per side (cached with the database when it is)."""
+    cfg = config.submap_config()
+    if cache_dir is not None and fingerprint is not None and frame_list is None:
+        cache = SubmapCache(Path(cache_dir))
+        builds = {side: partial(build_query_cuts, side=side) for side in SIDES}
+        keys = {side: f"{fingerprint}:query-{side}" for side in SIDES}
+        return [cache.get_or_build(frames, cfg, fingerprint=keys[s], progress=False, build=builds[s]) for s in SIDES]
+    source = frame_list if frame_list is not None else list(frames() if callable(frames) else frames)
+    return [build_query_cuts(source, cfg, side) for side in SIDES]
 
 
 def snr_report(descriptor: Descriptor, database: Sequence[Submap], config: ProtocolConfig) -> Any:
@@ -534,11 +567,18 @@ def evaluate_descriptor(descriptor: Descriptor, data: ProtocolData, config: Prot
     search_s, searched = 0.0, 0
     db_pos = np.array([s.position for s in data.database])
     results: dict[str, Any] = {}
+    reused = [qs.source for qs in data.query_sets if qs.reuse_database_descriptors and len(qs)]
+    rows = np.unique(np.concatenate(reused)) if reused and data.query_cuts else np.zeros(0, np.int64)
+    t = time.perf_counter()
+    cut_rows = [encode(descriptor, [cuts[i].points for i in rows], config.batch_size) for cuts in data.query_cuts]
+    encode_s, encoded = encode_s + time.perf_counter() - t, encoded + len(rows) * len(data.query_cuts)
     for qs in data.query_sets:
         if len(qs) == 0:
             continue
+        views = []
         if qs.reuse_database_descriptors:
             q = db[qs.source]
+            views = [side[np.searchsorted(rows, qs.source)] for side in cut_rows]
         else:
             t = time.perf_counter()
             q = encode(descriptor, qs.points, config.batch_size, f"{descriptor.name} {qs.name}")
@@ -546,6 +586,8 @@ def evaluate_descriptor(descriptor: Descriptor, data: ProtocolData, config: Prot
             encoded += len(q)
         t = time.perf_counter()
         d = distance_matrix(descriptor, q, db)
+        for view in views:  # the query's one-sided cuts: an entry's distance is the smallest
+            d = np.minimum(d, distance_matrix(descriptor, view, db))
         search_s += time.perf_counter() - t
         searched += len(q)
         results[qs.name] = score(d, qs, db_pos, config)
