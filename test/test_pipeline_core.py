@@ -135,6 +135,18 @@ def test_full_queue_drops_the_oldest_and_counts_it(frames):
     pipeline.close()
 
 
+def test_a_backlog_skips_the_one_sided_cuts_before_dropping(frames):
+    slow = TinyDescriptor(delay=0.2)
+    pipeline = ThreadedPipeline(PlaceRecognitionPipeline(fast_config(**{"worker.queue_size": 4}), descriptor=slow))
+    for f in frames[:12]:
+        pipeline.process_scan(Scan(f.stamp, f.points))
+    assert pipeline.wait_idle(30)
+    stats = pipeline.stats()
+    assert stats["warnings.one_sided_skipped"] > 0  # popped with half of the queue waiting
+    assert stats["database_size"] + stats["submaps_dropped"] == stats["submaps"]
+    pipeline.close()
+
+
 def test_blocking_queue_drops_nothing(frames):
     slow = TinyDescriptor(delay=0.1)
     config = fast_config(**{"worker.queue_size": 1, "worker.block_when_full": True})
@@ -144,6 +156,7 @@ def test_blocking_queue_drops_nothing(frames):
         assert pipeline.wait_idle(30)
         stats = pipeline.stats()
         assert stats["submaps_dropped"] == 0 and stats["database_size"] == stats["submaps"] == 8
+        assert "warnings.one_sided_skipped" not in stats  # offline: every submap searched with its cuts
 
 
 def test_callback_errors_do_not_stop_the_pipeline(frames):

@@ -196,16 +196,23 @@ class PlaceRecognitionPipeline:
             self.log.exception(f"{name} callback failed")  # one message per callback (the node rate-limits by it)
 
     # ------------------------------------------------------------------ submap stage
-    def add_submap(self, submap: PendingSubmap, completed: float | None = None) -> list[LoopCandidate]:
+    def add_submap(
+        self, submap: PendingSubmap, completed: float | None = None, one_sided: bool = True
+    ) -> list[LoopCandidate]:
         """Encode, search, verify and store one completed submap; returns the loop closures it published.
 
         `completed`: the `time.perf_counter()` at which the submap was handed over (candidates' latency counts
-        from it; default now). Never raises: a failure is logged and counted (`worker_error`).
+        from it; default now). `one_sided=False` skips the one-sided cuts (`matching.one_sided_queries`) for this
+        submap, counted as `one_sided_skipped` (a worker about to drop submaps). Never raises: a failure is logged
+        and counted (`worker_error`).
         """
         started = time.perf_counter()
         try:
             when = started if completed is None else completed
-            published = self._match(submap.build(), self._one_sided(submap), when)
+            if not one_sided and self.config.matching.one_sided_queries:
+                self.count_warning("one_sided_skipped")
+            cuts = self._one_sided(submap) if one_sided else []
+            published = self._match(submap.build(), cuts, when)
         except Exception:  # a bug on one submap must not stop the stage (or the worker thread running it)
             self.log.exception("submap %d failed in the worker", submap.id)
             self.count_warning("worker_error")

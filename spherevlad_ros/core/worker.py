@@ -92,10 +92,14 @@ class ThreadedPipeline:
                 if self._closed:
                     return
                 job = self._queue.popleft()
+                worker = self.pipeline.config.worker
+                # half the queue waiting: this submap skips its one-sided cuts (two encodings) to catch up before
+                # the queue drops submaps
+                behind = not worker.block_when_full and len(self._queue) >= max(1, worker.queue_size // 2)
                 self._busy = True
                 self._cv.notify_all()  # a producer may be waiting for room
             try:
-                self.pipeline.add_submap(job.submap, job.enqueued)  # never raises
+                self.pipeline.add_submap(job.submap, job.enqueued, one_sided=not behind)  # never raises
             finally:
                 with self._cv:
                     self._busy = False
