@@ -236,7 +236,10 @@ class PlaceRecognitionPipeline:
         views = desc[None]
         if one_sided and np.all(np.isfinite(desc)):
             cuts = np.asarray(self.descriptor.compute_batch(one_sided), dtype=np.float32).reshape(len(one_sided), -1)
-            views = np.concatenate([views, cuts[np.all(np.isfinite(cuts), axis=1)]])
+            finite = np.all(np.isfinite(cuts), axis=1)
+            if not finite.all():
+                self.count_warning("descriptor_nonfinite", int((~finite).sum()))  # that cut is not searched
+            views = np.concatenate([views, cuts[finite]])
         encode_ms = (time.perf_counter() - t0) * 1000.0
         if not np.all(np.isfinite(desc)):
             self.count_warning("descriptor_nonfinite")
@@ -245,9 +248,14 @@ class PlaceRecognitionPipeline:
         with self._lock:
             _recent(self._encode_ms, encode_ms)
             matches = find_matches(
-                self.db, self.descriptor, views, submap.stamp, submap.distance, self.config.matching,
+                self.db,
+                self.descriptor,
+                views,
+                submap.stamp,
+                submap.distance,
+                self.config.matching,
                 self._session_start,
-            )  # fmt: skip
+            )
             hits = [(m, self.db.entry(m.row)) for m in matches]
         candidate = None
         for match, entry in hits[: self.config.verification.max_candidates]:
