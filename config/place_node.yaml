@@ -77,9 +77,9 @@
       exclude_recent_m: 40.0
       # Match against the loaded database without adding new submaps to it (localisation mode).
       localisation_only: false
-      # Also search with the submap cut from the scans ahead of and behind its key pose only (three descriptors per
-      # submap; an entry's distance is the smallest): a drive's first and last submaps are one-sided, and a learned
-      # descriptor of the full submap misses them.
+      # Also describe each submap by its cuts from the scans ahead of and behind its key pose only (three descriptors
+      # per submap, all stored): an entry's distance is the smallest over the nine pairs of views. A drive's first and
+      # last submaps are one-sided, and a learned descriptor of the full submap misses them.
       one_sided_queries: true
       # Database search: 'exact' (numpy) or 'faiss' (flat L2 index, same results, faster for large maps). [one of:
       # 'exact', 'faiss']

@@ -210,3 +210,39 @@ def test_empty_database_round_trip(tmp_path):
     DescriptorDatabase(16, "x").save(tmp_path / "db")
     back = DescriptorDatabase.load(tmp_path / "db", expected_identity="x", expected_dim=16)
     assert len(back) == 0 and back.next_id == 0
+
+
+@pytest.mark.parametrize("index", ["exact", "faiss"])
+def test_entry_views_are_searched_as_their_entry_and_persisted(tmp_path, index):
+    if index != "exact":
+        pytest.importorskip("faiss")
+    db = filled(30, index=index)
+    q = unit_rows(1, seed=11)[0]
+    plain = db.search(q, 3)
+    assert q.tolist() not in db.descriptors.tolist()
+    views = np.stack([unit_rows(1, seed=12)[0], q])  # the second view of this entry is the query itself
+    db.add(unit_rows(1, seed=13)[0], DatabaseEntry(stamp=50.0, distance=200.0, views=views))
+    found = db.search(q, 3)
+    assert found.ids[0] == 30 and found.distances[0] < 1e-3
+    np.testing.assert_array_equal(found.ids[1:], plain.ids[:2])
+    assert 30 not in db.search(q, 3, exclude=[30]).ids  # excluded with its entry
+    assert db.view_rows.tolist() == [30, 30] and db.view_descriptors.shape == (2, 32)
+    db.save(tmp_path / "db")
+    back = DescriptorDatabase.load(tmp_path / "db", index=index)
+    np.testing.assert_array_equal(back.entries[30].views, views)
+    assert back.entries[0].views is None and back.search(q, 3).ids.tolist() == found.ids.tolist()
+    with pytest.raises(ValueError, match="views"):
+        db.add(unit_rows(1)[0], DatabaseEntry(stamp=51.0, views=np.full((1, 32), np.nan)))
+
+
+def test_a_database_without_view_files_loads_without_views(tmp_path):
+    import json
+
+    filled(5).save(tmp_path / "db")
+    meta = json.loads((tmp_path / "db" / "meta.json").read_text())
+    for key, name in (("views_sha256", "views.npy"), ("view_counts_sha256", "view_counts.npy")):
+        del meta[key]
+        (tmp_path / "db" / name).unlink()
+    (tmp_path / "db" / "meta.json").write_text(json.dumps(meta))
+    back = DescriptorDatabase.load(tmp_path / "db")
+    assert len(back) == 5 and all(e.views is None for e in back.entries) and len(back.view_rows) == 0

@@ -356,10 +356,10 @@ def test_revisit_queries_are_also_searched_with_their_one_sided_cuts(drive_data)
             continue
         d = distance_matrix(descriptor, db[qs.source], db)
         assert score(d, qs, db_positions(data), config) == full[qs.name]
-        for cuts in data.query_cuts:
-            d = np.minimum(
-                d, distance_matrix(descriptor, encode(descriptor, [cuts[i].points for i in qs.source], 16), db)
-            )
+        sides = [encode(descriptor, [c.points for c in cuts], 16) for cuts in data.query_cuts]
+        for a in [db, *sides]:  # the nine pairs of views of query and entry
+            for b in [db, *sides]:
+                d = np.minimum(d, distance_matrix(descriptor, a[qs.source], b))
         assert score(d, qs, db_positions(data), config) == both[qs.name]
     off = prepare(frames, dataclasses.replace(config, one_sided_queries=False, sets=("revisits",)), progress=False)
     assert off.query_cuts == [] and off.info["revisit_one_sided_queries"] is False

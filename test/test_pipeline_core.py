@@ -334,9 +334,14 @@ def test_find_matches_with_several_views_keeps_each_entrys_closest_view():
         sc_db.add(c, DatabaseEntry(stamp=float(i), pose=np.eye(4), frame="", session="s", distance=float(i)))
     hits = find_matches(sc_db, sc, sc.compute_batch(clouds[1:]), 1e9, 1e9, MatchingConfig(max_distance=1.0))
     assert {h.row for h in hits if h.distance < 1e-6} == {1, 2} and all(h.yaw is not None for h in hits)
+    entry = DatabaseEntry(stamp=3.0, pose=np.eye(4), frame="", session="s", distance=3.0)
+    entry.views = sc.compute_batch(clouds[2:3])  # an entry whose one-sided cut is cloud 2
+    sc_db.add(sc.compute(clouds[0] * 2.0), entry)
+    hits = find_matches(sc_db, sc, sc.compute(clouds[2]), 1e9, 1e9, MatchingConfig(max_distance=1.0))
+    assert {h.row for h in hits if h.distance < 1e-6} == {2, 3}
 
 
-def test_one_sided_queries_encode_the_cuts_and_store_the_full_descriptor():
+def test_one_sided_queries_encode_the_cuts_and_store_them_as_the_entrys_views():
     from spherevlad_ros.core.submaps import SubmapBuilder, SubmapConfig
 
     builder = SubmapBuilder(SubmapConfig(spacing=4.0, window=8.0, voxel_size=0.0), deferred=True)
@@ -354,6 +359,12 @@ def test_one_sided_queries_encode_the_cuts_and_store_the_full_descriptor():
         pipeline.add_submap(middle)
         assert desc.calls == calls and len(pipeline.db) == 1
         np.testing.assert_array_equal(pipeline.db.descriptors[0], desc.compute(middle.build().points))
+        views = pipeline.db.entries[0].views
+        if enabled:  # the cuts are stored as the entry's views
+            cuts = [desc.compute(middle.side(side).build().points) for side in ("ahead", "behind")]
+            np.testing.assert_array_equal(views, np.stack(cuts))
+        else:
+            assert views is None
     desc = TinyDescriptor()
     PlaceRecognitionPipeline(PipelineConfig(), descriptor=desc).add_submap(pending[0])  # the drive's start
     assert desc.calls == 2  # the full submap and its one-sided cut behind (the key scan only); ahead is all of it

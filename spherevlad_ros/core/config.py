@@ -135,9 +135,9 @@ class MatchingConfig:
     )
     one_sided_queries: bool = param(
         True,
-        "Also search with the submap cut from the scans ahead of and behind its key pose only (three "
-        "descriptors per submap; an entry's distance is the smallest): a drive's first and last submaps are "
-        "one-sided, and a learned descriptor of the full submap misses them.",
+        "Also describe each submap by its cuts from the scans ahead of and behind its key pose only (three "
+        "descriptors per submap, all stored): an entry's distance is the smallest over the nine pairs of views. "
+        "A drive's first and last submaps are one-sided, and a learned descriptor of the full submap misses them.",
     )
     index: str = param(
         "exact",

@@ -62,6 +62,11 @@ class DescriptorDatabase:
         self._next_id = 0
         self._faiss: Any = None
         self._faiss_count = 0
+        # descriptors of the entries' one-sided cuts, each searched as its entry (row) too
+        self._vdesc = np.zeros((0, self.dim), np.float32)
+        self._vsqnorm = np.zeros(0, np.float64)
+        self._vrow = np.zeros(0, np.int64)
+        self._vn = 0
 
     # ------------------------------------------------------------------ contents
     def __len__(self) -> int:
@@ -87,6 +92,16 @@ class DescriptorDatabase:
     @property
     def next_id(self) -> int:
         return self._next_id
+
+    @property
+    def view_descriptors(self) -> np.ndarray:
+        """Descriptors of the entries' one-sided cuts, float32 (V, dim) (a view: do not modify)."""
+        return self._vdesc[: self._vn]
+
+    @property
+    def view_rows(self) -> np.ndarray:
+        """The row of the entry each of `view_descriptors` belongs to."""
+        return self._vrow[: self._vn]
 
     def entry(self, row: int) -> DatabaseEntry:
         return self.entries[row]
@@ -128,6 +143,10 @@ class DescriptorDatabase:
             raise DatabaseError("one entry per descriptor is needed")
         if not np.all(np.isfinite(desc)):
             raise DatabaseError("descriptor contains NaN or Inf")
+        for e in entries:
+            views = None if e.views is None else np.asarray(e.views, dtype=np.float32)
+            if views is not None and (views.ndim != 2 or views.shape[1] != self.dim or not np.isfinite(views).all()):
+                raise DatabaseError(f"entry views must be finite (V, {self.dim}) descriptors")
         n0, n1 = self._n, self._n + len(desc)
         self._reserve(n1)
         self._desc[n0:n1] = desc
@@ -150,7 +169,32 @@ class DescriptorDatabase:
         self.entries.extend(entries)
         self._n = n1
         self._next_id = next_id
+        self._add_views(entries, n0)
         return ids
+
+    def _add_views(self, entries: list[DatabaseEntry], first_row: int) -> None:
+        views, rows = [], []
+        for i, e in enumerate(entries):
+            if e.views is not None and len(e.views):
+                e.views = np.ascontiguousarray(np.asarray(e.views, dtype=np.float32).reshape(-1, self.dim))
+                views.append(e.views)
+                rows.append(np.full(len(e.views), first_row + i, np.int64))
+        if not views:
+            return
+        new = np.concatenate(views)
+        n0, n1 = self._vn, self._vn + len(new)
+        if n1 > len(self._vdesc):
+            cap = max(n1, 2 * len(self._vdesc), 64)
+            shapes = {"_vdesc": (cap, self.dim), "_vsqnorm": (cap,), "_vrow": (cap,)}
+            for name, shape in shapes.items():
+                dtype = getattr(self, name).dtype
+                grown = np.zeros(shape, dtype)
+                grown[:n0] = getattr(self, name)[:n0]
+                setattr(self, name, grown)
+        self._vdesc[n0:n1] = new
+        self._vsqnorm[n0:n1] = np.einsum("ij,ij->i", new, new, dtype=np.float64)
+        self._vrow[n0:n1] = np.concatenate(rows)
+        self._vn = n1
 
     # ------------------------------------------------------------------ search
     def search(
@@ -177,12 +221,49 @@ class DescriptorDatabase:
         if distance is not None:
             rows = np.flatnonzero(~mask) if mask is not None else np.arange(self._n)
             d = np.asarray(distance(q, self._desc[rows]), dtype=np.float64)
-            return self._top(rows, d, k)
-        if self.index_kind != "exact" and self._n >= 1:
-            found = self._faiss_search(q, k, mask)
-            if found is not None:
-                return found
-        return self._exact(q, k, mask)
+            found = self._top(rows, d, k)
+        else:
+            found = None
+            if self.index_kind != "exact" and self._n >= 1:
+                found = self._faiss_search(q, k, mask)
+            if found is None:
+                found = self._exact(q, k, mask)
+        return self._with_views(found, q, k, mask, distance) if self._vn else found
+
+    def view_distances(
+        self, q: np.ndarray, distance: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    ) -> np.ndarray:
+        """Per row, the smallest distance from q to the entry's one-sided cuts (inf for an entry without)."""
+        views = self._vdesc[: self._vn]
+        if distance is None:
+            d2 = self._vsqnorm[: self._vn] - 2.0 * (views @ q).astype(np.float64) + float(q @ q)
+            d = np.sqrt(np.maximum(d2, 0.0))
+        else:
+            d = np.asarray(distance(q, views), dtype=np.float64)
+        best = np.full(self._n, np.inf)
+        np.minimum.at(best, self._vrow[: self._vn], d)
+        return best
+
+    def _with_views(
+        self,
+        found: SearchResult,
+        q: np.ndarray,
+        k: int,
+        mask: np.ndarray | None,
+        distance: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
+    ) -> SearchResult:
+        """`found` (the entries' own descriptors) merged with the entries' cuts: each entry at its smaller distance."""
+        best = self.view_distances(q, distance)
+        if mask is not None:
+            best[mask] = np.inf
+        rows = np.flatnonzero(np.isfinite(best))
+        for entry_id, d in zip(found.ids, found.distances, strict=True):
+            row = self.row_of(int(entry_id))
+            best[row] = min(best[row], float(d))
+        rows = np.union1d(rows, [self.row_of(int(i)) for i in found.ids]).astype(np.int64)
+        if len(rows) == 0:
+            return found
+        return self._top(rows, best[rows], min(k, len(rows)))
 
     def _exclusion_mask(self, exclude: np.ndarray | Iterable[int] | None) -> np.ndarray | None:
         if exclude is None:
@@ -273,4 +354,5 @@ class DescriptorDatabase:
         db.entries = entries
         db._n = count
         db._next_id = stored.next_id
+        db._add_views(entries, 0)
         return db

@@ -6,6 +6,8 @@ On disk a database is a directory holding
   entries.csv      id, stamps, travelled distance, frame, session, pose (12 values, row-major 3x4)
   clouds.npy       float32 (P, 3): the submaps' (downsampled) points kept for geometric verification,
   cloud_counts.npy int64 (count,): how many of those points belong to each entry (0 = none kept)
+  views.npy        float32 (V, dim): descriptors of the entries' one-sided cuts, searched as their entries too,
+  view_counts.npy  int64 (count,): how many of those belong to each entry (both absent in older databases: none)
 `write_database` writes a complete new directory next to the target, fsyncs it, then swaps it in with one atomic
 rename (renameat2 RENAME_EXCHANGE; plain renames plus recovery on read where that is missing), so a kill -9
 at any moment leaves the old or the new database loadable, never a mix.
@@ -36,7 +38,8 @@ FORMAT = "spherevlad_ros.descriptor_database"
 FORMAT_VERSION = 1
 _META, _DESC, _ENTRIES = "meta.json", "descriptors.npy", "entries.csv"
 _CLOUDS, _COUNTS = "clouds.npy", "cloud_counts.npy"
-_FILES = frozenset({_META, _DESC, _ENTRIES, _CLOUDS, _COUNTS})
+_VIEWS, _VIEW_COUNTS = "views.npy", "view_counts.npy"
+_FILES = frozenset({_META, _DESC, _ENTRIES, _CLOUDS, _COUNTS, _VIEWS, _VIEW_COUNTS})
 MAX_META_BYTES = 1 << 20
 MAX_DIM = 1 << 20
 MAX_ID = 1 << 62  # ids are int64 in memory; far below its limit so a session can always add more
@@ -88,6 +91,9 @@ def write_database(
         clouds = [e.cloud if e.cloud is not None else np.zeros((0, 3), np.float32) for e in entries]
         counts_bytes = _npy_bytes(np.array([len(c) for c in clouds], dtype=np.int64))
         clouds_bytes = _npy_bytes(np.concatenate(clouds) if clouds else np.zeros((0, 3), np.float32))
+        views = [e.views if e.views is not None else np.zeros((0, dim), np.float32) for e in entries]
+        view_counts_bytes = _npy_bytes(np.array([len(v) for v in views], dtype=np.int64))
+        views_bytes = _npy_bytes(np.concatenate(views).astype(np.float32) if views else np.zeros((0, dim), np.float32))
         meta = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -99,12 +105,16 @@ def write_database(
             "entries_sha256": hashlib.sha256(entries_bytes).hexdigest(),
             "clouds_sha256": hashlib.sha256(clouds_bytes).hexdigest(),
             "cloud_counts_sha256": hashlib.sha256(counts_bytes).hexdigest(),
+            "views_sha256": hashlib.sha256(views_bytes).hexdigest(),
+            "view_counts_sha256": hashlib.sha256(view_counts_bytes).hexdigest(),
             **{k: v for k, v in meta.items() if k not in _RESERVED_META},
         }
         _write_synced(tmp / _DESC, desc_bytes)
         _write_synced(tmp / _ENTRIES, entries_bytes)
         _write_synced(tmp / _CLOUDS, clouds_bytes)
         _write_synced(tmp / _COUNTS, counts_bytes)
+        _write_synced(tmp / _VIEWS, views_bytes)
+        _write_synced(tmp / _VIEW_COUNTS, view_counts_bytes)
         # meta.json last: a directory without it is never a database.
         _write_synced(tmp / _META, json.dumps(meta, indent=2, sort_keys=True, default=_json_default).encode())
         _fsync_dir(tmp)
@@ -176,6 +186,10 @@ def validate_contents(dim: int, next_id: int, descriptors: np.ndarray, entries: 
             raise DatabaseError(f"{where}: pose is not a finite 4x4 matrix")
         if e.cloud is not None and not np.all(np.isfinite(e.cloud)):
             raise DatabaseError(f"{where}: cloud holds NaN or Inf points")
+        if e.views is not None:
+            views = np.asarray(e.views)
+            if views.ndim != 2 or views.shape[1] != dim or not np.all(np.isfinite(views)):
+                raise DatabaseError(f"{where}: views are not finite ({dim},)-descriptors")
 
 
 def _short(value: Any) -> str:
@@ -249,6 +263,16 @@ def read_database(
     clouds = _npy(clouds_raw, target / _CLOUDS, np.float32, (total, 3))
     for e, chunk in zip(entries, np.split(clouds, np.cumsum(counts)[:-1]) if count else [], strict=True):
         e.cloud = chunk if len(chunk) else None
+    if "view_counts_sha256" in meta:  # databases written before the one-sided cuts have none
+        raw = _read_checked(target / _VIEW_COUNTS, meta.get("view_counts_sha256"), _NPY_HEADER + 8 * count)
+        view_counts = _npy(raw, target / _VIEW_COUNTS, np.int64, (count,))
+        if np.any(view_counts < 0) or np.any(view_counts > 64):
+            raise DatabaseError(f"{target / _VIEW_COUNTS} holds negative or impossible counts")
+        total = int(view_counts.sum()) if count else 0
+        raw = _read_checked(target / _VIEWS, meta.get("views_sha256"), _NPY_HEADER + 4 * total * dim)
+        views = _npy(raw, target / _VIEWS, np.float32, (total, dim))
+        for e, chunk in zip(entries, np.split(views, np.cumsum(view_counts)[:-1]) if count else [], strict=True):
+            e.views = chunk if len(chunk) else None
     validate_contents(dim, next_id, desc, entries, f"{target} is corrupt")
     extra = {k: v for k, v in meta.items() if k not in _RESERVED_META}
     return StoredDatabase(dim, identity, next_id, desc, entries, extra)
@@ -265,6 +289,8 @@ _RESERVED_META = {
     "entries_sha256",
     "clouds_sha256",
     "cloud_counts_sha256",
+    "views_sha256",
+    "view_counts_sha256",
 }
 
 

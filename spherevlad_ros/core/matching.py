@@ -62,12 +62,25 @@ def find_matches(
         rows = np.flatnonzero(~mask)
         if len(rows) == 0:
             return []
+        allowed = ~mask
+        cut_rows = db.view_rows
+        cut_keep = allowed[cut_rows] if len(cut_rows) else np.zeros(0, bool)
+        where = np.full(len(db), -1, np.int64)
+        where[rows] = np.arange(len(rows))
         best_dist, best_yaw = None, None
         for view in views:
             dist, yaw = descriptor.distance_and_yaw(view, db.descriptors[rows])
             dist = np.asarray(dist, dtype=np.float64)
+            yaw = None if yaw is None else np.asarray(yaw, dtype=np.float64)
+            if cut_keep.any():  # the entries' own one-sided cuts, each at its entry's place
+                cd, cy = descriptor.distance_and_yaw(view, db.view_descriptors[cut_keep])
+                for j, r in enumerate(where[cut_rows[cut_keep]]):
+                    if cd[j] < dist[r]:
+                        dist[r] = cd[j]
+                        if yaw is not None and cy is not None:
+                            yaw[r] = cy[j]
             if best_dist is None:
-                best_dist, best_yaw = dist, None if yaw is None else np.asarray(yaw, dtype=np.float64)
+                best_dist, best_yaw = dist, yaw
                 continue
             closer = dist < best_dist
             best_dist = np.where(closer, dist, best_dist)

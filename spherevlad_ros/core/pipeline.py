@@ -267,7 +267,7 @@ class PlaceRecognitionPipeline:
                 break
         with self._lock:
             if not self.localisation_only:
-                self.db.add(desc, self._entry(submap, cloud))
+                self.db.add(desc, self._entry(submap, cloud, views[1:] if len(views) > 1 else None))
             rejected = self._consistency.rejected
             published = self._consistency.submit(candidate, submap.id)
             if self._consistency.rejected > rejected:
@@ -277,9 +277,10 @@ class PlaceRecognitionPipeline:
                 _recent(self._latency_ms, accepted.latency_ms)
         return published
 
-    def _entry(self, submap: Submap, cloud: np.ndarray) -> DatabaseEntry:
+    def _entry(self, submap: Submap, cloud: np.ndarray, views: np.ndarray | None = None) -> DatabaseEntry:
         stamps = submap.scan_stamps
         return DatabaseEntry(
+            views=views,
             stamp=submap.stamp,
             pose=submap.pose,
             frame="",

@@ -99,3 +99,6 @@ class DatabaseEntry:
     stamp_end: float = math.nan
     id: int = -1
     """-1 = assigned by `add`; a value >= the database's next id is kept (ids only ever increase)."""
+    views: np.ndarray | None = field(default=None, repr=False)
+    """Descriptors (V, dim) float32 of the submap's one-sided cuts (`matching.one_sided_queries`), searched as
+    this entry too (persisted), or None."""

@@ -16,9 +16,9 @@ Query sets, each scored with Recall@1..25 and Recall@1% (`metrics.py`):
   query against the submaps of its past (more than `revisit_exclude_m` metres of travel and
   `revisit_exclude_s` seconds before it); it is a revisit when one of them lies within the success radius,
   in the same direction when the headings differ by less than 45 deg, reverse when by more than 135 deg.
-  With `one_sided_queries` (default, as the pipeline's `matching.one_sided_queries`) a revisit query is also
-  searched with its cuts from the scans ahead of and behind its key pose; a database entry's distance is the
-  smallest of the three.
+  With `one_sided_queries` (default, as the pipeline's `matching.one_sided_queries`) a revisit query and the
+  database entries also have their cuts from the scans ahead of and behind their key pose; an entry's distance
+  is the smallest over the nine pairs of views.
 
 Where perturbed queries come from (`query_source`):
 
@@ -420,8 +420,8 @@ class ProtocolData:
     revisits: Revisits | None = None
     info: dict[str, Any] = field(default_factory=dict)
     query_cuts: list[list[Submap]] = field(default_factory=list)
-    """Per side ("ahead", "behind"), the one-sided cut of every database submap (`build_query_cuts`), with which
-    revisit queries are also searched; empty: not."""
+    """Per side ("ahead", "behind"), the one-sided cut of every database submap (`build_query_cuts`), the extra
+    views of revisit queries and of the entries they search; empty: none."""
 
 
 def _database_and_sources(
@@ -567,18 +567,20 @@ def evaluate_descriptor(descriptor: Descriptor, data: ProtocolData, config: Prot
     search_s, searched = 0.0, 0
     db_pos = np.array([s.position for s in data.database])
     results: dict[str, Any] = {}
-    reused = [qs.source for qs in data.query_sets if qs.reuse_database_descriptors and len(qs)]
-    rows = np.unique(np.concatenate(reused)) if reused and data.query_cuts else np.zeros(0, np.int64)
-    t = time.perf_counter()
-    cut_rows = [encode(descriptor, [cuts[i].points for i in rows], config.batch_size) for cuts in data.query_cuts]
-    encode_s, encoded = encode_s + time.perf_counter() - t, encoded + len(rows) * len(data.query_cuts)
+    cuts = []
+    if data.query_cuts and any(qs.reuse_database_descriptors and len(qs) for qs in data.query_sets):
+        t = time.perf_counter()
+        cuts = [encode(descriptor, [c.points for c in side], config.batch_size) for side in data.query_cuts]
+        encode_s, encoded = encode_s + time.perf_counter() - t, encoded + len(db) * len(cuts)
     for qs in data.query_sets:
         if len(qs) == 0:
             continue
-        views = []
+        pairs = []
         if qs.reuse_database_descriptors:
             q = db[qs.source]
-            views = [side[np.searchsorted(rows, qs.source)] for side in cut_rows]
+            # the query's cuts against the entries and their cuts, and the query against the entries' cuts
+            views = [q, *(side[qs.source] for side in cuts)]
+            pairs = [(a, b) for a in views for b in [db, *cuts]][1:]
         else:
             t = time.perf_counter()
             q = encode(descriptor, qs.points, config.batch_size, f"{descriptor.name} {qs.name}")
@@ -586,8 +588,8 @@ def evaluate_descriptor(descriptor: Descriptor, data: ProtocolData, config: Prot
             encoded += len(q)
         t = time.perf_counter()
         d = distance_matrix(descriptor, q, db)
-        for view in views:  # the query's one-sided cuts: an entry's distance is the smallest
-            d = np.minimum(d, distance_matrix(descriptor, view, db))
+        for a, b in pairs:  # one-sided cuts: an entry's distance is the smallest over the pairs of views
+            d = np.minimum(d, distance_matrix(descriptor, a, b))
         search_s += time.perf_counter() - t
         searched += len(q)
         results[qs.name] = score(d, qs, db_pos, config)
