@@ -115,18 +115,17 @@ class DescriptorDatabase:
         return row
 
     def _reserve(self, n: int) -> None:
-        if n <= len(self._desc):
+        self._grow(("_desc", "_sqnorm", "_stamps", "_dists", "_ids"), n, self._n)
+
+    def _grow(self, names: tuple[str, ...], n: int, used: int) -> None:
+        """Room for n rows in the named arrays (first axis; capacity doubled), keeping their `used` first rows."""
+        arrays = [getattr(self, name) for name in names]
+        if n <= len(arrays[0]):
             return
-        cap = max(n, 2 * len(self._desc), 64)
-        for name, shape, dtype in (
-            ("_desc", (cap, self.dim), np.float32),
-            ("_sqnorm", (cap,), np.float64),
-            ("_stamps", (cap,), np.float64),
-            ("_dists", (cap,), np.float64),
-            ("_ids", (cap,), np.int64),
-        ):
-            grown = np.zeros(shape, dtype)
-            grown[: self._n] = getattr(self, name)[: self._n]
+        cap = max(n, 2 * len(arrays[0]), 64)
+        for name, old in zip(names, arrays, strict=True):
+            grown = np.zeros((cap, *old.shape[1:]), old.dtype)
+            grown[:used] = old[:used]
             setattr(self, name, grown)
 
     def add(self, descriptor: np.ndarray, entry: DatabaseEntry) -> int:
@@ -183,14 +182,7 @@ class DescriptorDatabase:
             return
         new = np.concatenate(views)
         n0, n1 = self._vn, self._vn + len(new)
-        if n1 > len(self._vdesc):
-            cap = max(n1, 2 * len(self._vdesc), 64)
-            shapes = {"_vdesc": (cap, self.dim), "_vsqnorm": (cap,), "_vrow": (cap,)}
-            for name, shape in shapes.items():
-                dtype = getattr(self, name).dtype
-                grown = np.zeros(shape, dtype)
-                grown[:n0] = getattr(self, name)[:n0]
-                setattr(self, name, grown)
+        self._grow(("_vdesc", "_vsqnorm", "_vrow"), n1, n0)
         self._vdesc[n0:n1] = new
         self._vsqnorm[n0:n1] = np.einsum("ij,ij->i", new, new, dtype=np.float64)
         self._vrow[n0:n1] = np.concatenate(rows)
