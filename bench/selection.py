@@ -6,7 +6,7 @@ score = mean of three R@1 figures (%), all on selection data, none held out:
   uses (urban VLP-16 301, suburban HDL-64E 302, campus OS1-64 303, urban OS1-128 304, village HDL-64E 305, highway
   OS1-64 306; 400 m, a sweep every 2 m), pooled per direction, as `spherevlad evaluate --sets revisits` (with the
   one-sided queries the node makes, so rounds 6-14's scores, computed without them, are not comparable: the
-  shipped SphereVLAD++ scores 94.09 without and 97.19 with them);
+  shipped SphereVLAD++ scores 94.09 without and 97.90 with them);
 - KITTI 00-02 density: the mean of the five density cells of `bench/place_recognition.py --query-sequences 00 01
   02` (the training sequences).
 
