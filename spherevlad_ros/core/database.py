@@ -248,11 +248,9 @@ class DescriptorDatabase:
         best = self.view_distances(q, distance)
         if mask is not None:
             best[mask] = np.inf
+        found_rows = np.array([self.row_of(int(i)) for i in found.ids], np.int64)
+        best[found_rows] = np.minimum(best[found_rows], found.distances)
         rows = np.flatnonzero(np.isfinite(best))
-        for entry_id, d in zip(found.ids, found.distances, strict=True):
-            row = self.row_of(int(entry_id))
-            best[row] = min(best[row], float(d))
-        rows = np.union1d(rows, [self.row_of(int(i)) for i in found.ids]).astype(np.int64)
         if len(rows) == 0:
             return found
         return self._top(rows, best[rows], min(k, len(rows)))

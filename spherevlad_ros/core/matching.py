@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -36,6 +37,17 @@ def recent_mask(
 
 def _yaw_at(yaw: np.ndarray | None, i: int) -> float | None:
     return None if yaw is None else float(yaw[i])
+
+
+def _take_closer(dist: np.ndarray, yaw: np.ndarray | None, at: np.ndarray, d: np.ndarray, d_yaw: Any) -> None:
+    """dist[at[j]] = d[j] (and its yaw) where that is closer; of several closer ones at one place, the first
+    of the closest."""
+    best = np.full(len(dist), np.inf)
+    np.minimum.at(best, at, d)
+    hit = np.flatnonzero((d == best[at]) & (d < dist[at]))[::-1]  # reversed: the first one is written last
+    dist[at[hit]] = d[hit]
+    if yaw is not None and d_yaw is not None:
+        yaw[at[hit]] = np.asarray(d_yaw, np.float64)[hit]
 
 
 def find_matches(
@@ -74,11 +86,7 @@ def find_matches(
             yaw = None if yaw is None else np.asarray(yaw, dtype=np.float64)
             if cut_keep.any():  # the entries' own one-sided cuts, each at its entry's place
                 cd, cy = descriptor.distance_and_yaw(view, db.view_descriptors[cut_keep])
-                for j, r in enumerate(where[cut_rows[cut_keep]]):
-                    if cd[j] < dist[r]:
-                        dist[r] = cd[j]
-                        if yaw is not None and cy is not None:
-                            yaw[r] = cy[j]
+                _take_closer(dist, yaw, where[cut_rows[cut_keep]], np.asarray(cd, np.float64), cy)
             if best_dist is None:
                 best_dist, best_yaw = dist, yaw
                 continue

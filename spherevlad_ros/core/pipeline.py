@@ -225,7 +225,7 @@ class PlaceRecognitionPipeline:
 
     def _one_sided(self, submap: PendingSubmap) -> list[np.ndarray]:
         """Points of the submap's one-sided cuts that differ from it (`matching.one_sided_queries`)."""
-        if not self.config.matching.one_sided_queries or not isinstance(submap, PendingSubmap):
+        if not self.config.matching.one_sided_queries:
             return []
         cuts = [submap.side(side) for side in SIDES]
         return [points for points in (cut.build().points for cut in cuts if cut is not None) if len(points)]
