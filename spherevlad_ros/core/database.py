@@ -142,9 +142,9 @@ class DescriptorDatabase:
             raise DatabaseError("one entry per descriptor is needed")
         if not np.all(np.isfinite(desc)):
             raise DatabaseError("descriptor contains NaN or Inf")
-        for e in entries:
-            views = None if e.views is None else np.asarray(e.views, dtype=np.float32)
-            if views is not None and (views.ndim != 2 or views.shape[1] != self.dim or not np.isfinite(views).all()):
+        views = [None if e.views is None else np.ascontiguousarray(e.views, dtype=np.float32) for e in entries]
+        for v in views:
+            if v is not None and (v.ndim != 2 or v.shape[1] != self.dim or not np.isfinite(v).all()):
                 raise DatabaseError(f"entry views must be finite (V, {self.dim}) descriptors")
         n0, n1 = self._n, self._n + len(desc)
         self._reserve(n1)
@@ -163,6 +163,7 @@ class DescriptorDatabase:
             e.pose = np.asarray(e.pose, dtype=np.float64).reshape(4, 4)
             if e.cloud is not None:
                 e.cloud = np.ascontiguousarray(np.asarray(e.cloud, dtype=np.float32).reshape(-1, 3))
+            e.views = views[i]
             self._stamps[n0 + i] = e.stamp
             self._dists[n0 + i] = e.distance
         self.entries.extend(entries)
@@ -175,7 +176,6 @@ class DescriptorDatabase:
         views, rows = [], []
         for i, e in enumerate(entries):
             if e.views is not None and len(e.views):
-                e.views = np.ascontiguousarray(np.asarray(e.views, dtype=np.float32).reshape(-1, self.dim))
                 views.append(e.views)
                 rows.append(np.full(len(e.views), first_row + i, np.int64))
         if not views:
