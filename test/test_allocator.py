@@ -15,8 +15,9 @@ def test_retain_freed_memory_is_idempotent_and_harmless() -> None:
     first = retain_freed_memory()
     assert retain_freed_memory() == first
     assert first is (platform.libc_ver()[0] == "glibc")
-    x = torch.randn(6_000_000)  # 24 MB: below the raised mmap threshold, served from the heap
-    assert torch.isfinite(x.clone().sum())
+    for n in (6_000_000, 20_000_000):  # 24 and 80 MB: from the heap, above glibc's largest mmap threshold too
+        x = torch.randn(n)
+        assert torch.isfinite(x.clone().sum())
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="mallopt is glibc's")
