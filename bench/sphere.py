@@ -4,7 +4,9 @@ Prints, per thread count and batch: per-layer and whole-encoder latency, forward
 backward (train mode), as median and minimum over repeats (min is the best estimate of uncontended time on a
 shared machine); per layer the forward's GEMM FLOPs (torch.profiler), the achieved GFLOP/s and the share of its
 time spent outside GEMMs; the invariant network's encoder (8 rolled copies, see model/network.py) and both
-networks end to end at batch 1; and the peak resident-memory increase of each whole-encoder run (fresh process).
+networks end to end at batch 1; above batch 8 the invariant SphereVLAD++'s training pass (forward + backward, the
+shipped network's training cost) with its minor page faults per pass; and the peak resident-memory increase of
+each whole-encoder run (fresh process).
 With --baseline REV the same encoder figures of spherevlad_ros/sphere at git revision REV are measured in the same
 run, with the ratios. Freed memory is kept for reuse, as training does (`core/allocator.py`; --default-allocator
 leaves glibc's malloc as it is).
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import resource
 import statistics
 import subprocess
 import sys
@@ -225,6 +228,14 @@ def main() -> None:
                     f"\nthreads={threads} batch={batch}: encoder {old_fwd[1] / fwd[1]:.2f}x faster forward, "
                     f"{old_bwd[1] / bwd[1]:.2f}x forward+backward than at {args.baseline} (min times, same run)"
                 )
+            faults = None
+            if batch > 8:  # a training pass of the shipped network: its largest activations are the 2 conv1 copies
+                run = _forward_backward(build_model("spherevlad++", BANDWIDTH, variant="invariant").train(), xs[0])
+                run()  # the first pass faults in what the next ones reuse
+                before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+                train_pass = _time(run, repeats)
+                faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / (repeats + 2)
+                rows.append(("SphereVLAD++ invariant, training pass", (0.0, 0.0), train_pass))
             if batch <= 8:
                 x0 = xs[0][:1]
                 for variant in ("official", "invariant"):
@@ -254,6 +265,10 @@ def main() -> None:
                         "fwd_bwd_min_ms": bmin,
                     }
                 )
+            if faults is not None:
+                print(f"  minor page faults per training pass of the invariant network: {faults:.0f}")
+                results.append({"threads": threads, "batch": batch, "layer": "invariant training pass",
+                                "minor_faults": faults})  # fmt: skip
             print(f"  {'layer (forward)':38s} {'GEMM GFLOP':>10s} {'GFLOP/s':>8s} {'time outside GEMMs':>19s}")
             for name, gflop, rate, other in roof:
                 print(f"  {name:38s} {gflop:10.4f} {rate:8.1f} {other:18.0%}")
