@@ -326,6 +326,35 @@ def test_consistency_term_uses_a_second_view_of_the_anchor() -> None:
     assert len(Trainer(net, ds, cfg).train()) == 2 * math.ceil(len(ds) / 4)
 
 
+def test_ordinal_term_orders_the_positives_by_their_distance() -> None:
+    torch.manual_seed(0)
+    ds = _toy_dataset()
+    batch = torch.stack([ds[i]["panoramas"] for i in range(8)])
+    indices = torch.stack([ds[i]["indices"] for i in range(8)])
+    net = TinyNet()
+
+    def loss(**ordinal: float) -> float:
+        cfg = TrainConfig(batch_tuples=4, mining="cached", checkpoint_every=0, **ordinal)
+        trainer = Trainer(net, ds, cfg)  # a fresh descriptor cache each time
+        net.eval()  # running batch-norm statistics: the extra positive does not change the others' descriptors
+        with torch.no_grad():
+            return trainer.loss_of(batch, indices).item()
+
+    plain = loss()
+    # the toy's submaps of a place lie within 2.8 m of each other: a 100 m gap orders no pair, a 0.3 m gap most
+    assert loss(ordinal_weight=1.0, ordinal_gap=100.0) == pytest.approx(plain, abs=1e-6)
+    assert loss(ordinal_weight=1.0, ordinal_gap=0.3, ordinal_margin=1.0) > plain + 0.1
+    trainer = Trainer(net, ds, TrainConfig(batch_tuples=4, mining="cached", checkpoint_every=0, ordinal_weight=1.0))
+    extra, sign = trainer._ordinal_pairs(indices, torch.ones(8, dtype=torch.long))
+    assert torch.equal(extra, torch.full((8,), 2)) and set(sign.tolist()) <= {-1.0, 0.0, 1.0}
+    net.train()
+    ds.lazy = True  # as the recipe trains: only the forwarded members are augmented
+    cfg = TrainConfig(lr=1e-2, batch_tuples=4, epochs=2, mining="cached", ordinal_weight=1.0, ordinal_gap=0.3,
+                      consistency_weight=1.0, checkpoint_every=0)  # fmt: skip
+    ds.views = True
+    assert len(Trainer(net, ds, cfg).train()) == 2 * math.ceil(len(ds) / 4)
+
+
 def test_init_from_starts_from_weights_with_a_fresh_optimiser(tmp_path) -> None:
     torch.manual_seed(0)
     first = Trainer(TinyNet(), _toy_dataset(), TrainConfig(lr=1e-2, batch_tuples=4, max_steps=5,
@@ -368,6 +397,10 @@ def test_train_config_rejects_bad_combinations() -> None:
         TrainConfig(mining="exact", consistency_weight=1.0)
     with pytest.raises(ValueError):
         TrainConfig(mining="cached", consistency_weight=-1.0)
+    with pytest.raises(ValueError):
+        TrainConfig(mining="exact", ordinal_weight=1.0)
+    with pytest.raises(ValueError):
+        TrainConfig(mining="cached", ordinal_weight=1.0, ordinal_gap=-1.0)
 
 
 @pytest.mark.parametrize("mining", ["exact", "cached"])

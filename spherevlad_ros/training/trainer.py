@@ -75,6 +75,14 @@ class TrainConfig:
     """Weight of the yaw-consistency term: the squared distance between the anchor's descriptor and that of a
     second, independently augmented view of the anchor (the dataset's "view", see `TupleDataset(views=True)`),
     added to the quadruplet loss. 0 (default): the paper's loss alone."""
+    ordinal_weight: float = 0.0
+    """Weight of the ordering term between a tuple's positives: when one lies at least `ordinal_gap` metres
+    farther from the anchor than another, [ordinal_margin + d(a, nearer) - d(a, farther)]_+ (squared descriptor
+    distances), so a neighbour submap a few metres on does not rank above the place itself. Needs mining "cached"
+    and 2+ positives; one more member per tuple is forwarded (the positive that is not the hardest). 0 (default):
+    off."""
+    ordinal_margin: float = 0.05
+    ordinal_gap: float = 2.0
     init_from: str | None = None
     """Checkpoint (a `last.pt`) or model file (a shipped `spherevlad_ros/models/<name>.pt`) whose network weights
     start a run that has no checkpoint of its own to resume; optimiser, scheduler and step count start fresh
@@ -109,6 +117,10 @@ class TrainConfig:
             raise ValueError("consistency_weight must be >= 0")
         if self.consistency_weight > 0.0 and self.mining != "cached":
             raise ValueError("consistency_weight needs mining 'cached'")
+        if self.ordinal_weight < 0.0 or self.ordinal_margin < 0.0 or self.ordinal_gap < 0.0:
+            raise ValueError("ordinal_weight, ordinal_margin and ordinal_gap must be >= 0")
+        if self.ordinal_weight > 0.0 and self.mining != "cached":
+            raise ValueError("ordinal_weight needs mining 'cached'")
 
 
 class TupleDataset(Dataset):
@@ -273,6 +285,8 @@ class Trainer:
         self.dataset = dataset
         self.num_pos = dataset.miner.config.num_positives
         self.num_neg = dataset.miner.config.num_negatives
+        if cfg.ordinal_weight > 0.0 and self.num_pos < 2:
+            raise ValueError("ordinal_weight needs tuples with 2 or more positives")
         self.optimizer = torch.optim.Adam(self.module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
         self.sampler = AnchorSampler(dataset.anchors, seed=cfg.seed, shuffle=True)
@@ -369,12 +383,33 @@ class Trainer:
         self.cache = torch.cat(parts)
         self.cache_step = self.step
 
-    def _lazy_inputs(self, indices: torch.Tensor, seeds: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        """Augmented panoramas (B * 5 [+ B views], 1, 2b, 2b) of the chosen members of lazy tuples."""
+    def _lazy_inputs(
+        self, indices: torch.Tensor, seeds: torch.Tensor, idx: torch.Tensor, extra: torch.Tensor | None
+    ) -> torch.Tensor:
+        """Augmented panoramas (B * 5 [+ B views] [+ B extra positives], 1, 2b, 2b) of the chosen members of lazy
+        tuples."""
         picked = [self.dataset.member(int(indices[r, c]), int(seeds[r, c])) for r in range(len(idx)) for c in idx[r]]
         if self.config.consistency_weight > 0.0:
             picked += [self.dataset.view(int(indices[r, 0]), int(seeds[r, -1])) for r in range(len(idx))]
+        if extra is not None:
+            picked += [self.dataset.member(int(indices[r, c]), int(seeds[r, c])) for r, c in enumerate(extra)]
         return torch.stack(picked).unsqueeze(1).to(self.device)
+
+    def _ordinal_pairs(self, indices: torch.Tensor, star: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per tuple, the positive column to forward besides the hardest positive `star` (B,), and +1 / -1 / 0:
+        the hardest positive is the farther / nearer one by at least `ordinal_gap` metres, or neither."""
+        pos = torch.as_tensor(self.dataset.miner.positions, dtype=torch.float64)
+        idx = indices.cpu()
+        gaps = (pos[idx[:, 1 : 1 + self.num_pos], :2] - pos[idx[:, :1], :2]).norm(dim=-1)  # (B, P)
+        star = star.cpu()
+        rows = torch.arange(len(idx))
+        star_gap = gaps[rows, star - 1]
+        # the positive farthest from the hardest one in metres: the pair that says most about the ordering
+        other = (gaps - star_gap.unsqueeze(1)).abs().argmax(1)
+        diff = star_gap - gaps[rows, other]
+        gap = self.config.ordinal_gap
+        sign = torch.where(diff >= gap, 1.0, torch.where(-diff >= gap, -1.0, 0.0))
+        return other + 1, sign
 
     def loss_of(
         self,
@@ -399,18 +434,31 @@ class Trainer:
                 self.refresh_cache()
             idx = hardest_indices(self.cache[indices.to(self.device)], self.num_pos, self.num_neg)
             consistency = cfg.consistency_weight > 0.0 and (view is not None or lazy)
+            extra = sign = None
+            if cfg.ordinal_weight > 0.0:
+                extra, sign = self._ordinal_pairs(indices, idx[:, 1])
             if lazy:
-                inputs = self._lazy_inputs(indices, seeds, idx.cpu())
+                inputs = self._lazy_inputs(indices, seeds, idx.cpu(), extra)
             else:
                 inputs = batch[rows, idx].flatten(0, 1)
                 if consistency:
                     inputs = torch.cat([inputs, view.to(self.device)])
+                if extra is not None:
+                    inputs = torch.cat([inputs, batch[rows[:, 0], extra.to(self.device)]])
             out = self.model(inputs)
             five = out[: b * 5].view(b, 5, -1)
             self.cache[indices.to(self.device)[rows, idx]] = five.detach().float()
             loss = reduced_quadruplet_loss(five, cfg.margin1, cfg.margin2)
             if consistency:
-                loss = loss + cfg.consistency_weight * (five[:, 0] - out[b * 5 :]).pow(2).sum(-1).mean()
+                loss = loss + cfg.consistency_weight * (five[:, 0] - out[b * 5 : b * 6]).pow(2).sum(-1).mean()
+            if extra is not None and sign is not None:
+                other = out[-b:]
+                self.cache[indices.to(self.device)[rows[:, 0], extra.to(self.device)]] = other.detach().float()
+                d_star = (five[:, 0] - five[:, 1]).pow(2).sum(-1)
+                d_other = (five[:, 0] - other).pow(2).sum(-1)
+                order = -sign.to(out) * (d_star - d_other)  # d(a, nearer) - d(a, farther), 0 where unordered
+                term = (cfg.ordinal_margin + order).clamp(min=0.0) * sign.abs().to(out)
+                loss = loss + cfg.ordinal_weight * term.mean()
             return loss
         if cfg.mining == "exact":
             with torch.no_grad():
