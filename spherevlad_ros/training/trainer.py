@@ -398,9 +398,9 @@ class Trainer:
     def _ordinal_pairs(self, indices: torch.Tensor, star: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per tuple, the positive column to forward besides the hardest positive `star` (B,), and +1 / -1 / 0:
         the hardest positive is the farther / nearer one by at least `ordinal_gap` metres, or neither."""
-        pos = torch.as_tensor(self.dataset.miner.positions, dtype=torch.float64)
-        idx = indices.cpu()
-        gaps = (pos[idx[:, 1 : 1 + self.num_pos], :2] - pos[idx[:, :1], :2]).norm(dim=-1)  # (B, P)
+        pos = self.dataset.miner.positions
+        idx = indices.cpu().numpy()
+        gaps = torch.from_numpy(np.linalg.norm(pos[idx[:, 1 : 1 + self.num_pos], :2] - pos[idx[:, :1], :2], axis=-1))
         star = star.cpu()
         rows = torch.arange(len(idx))
         star_gap = gaps[rows, star - 1]
