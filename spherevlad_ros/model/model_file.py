@@ -1,7 +1,7 @@
 """SphereVLAD(++) model files: one TorchScript archive with the projection inside and metadata beside it.
 
-The archive's ``forward(points (N, 3) float) -> (512,)`` projects and encodes one submap, so every consumer
-projects points the same way; ``encode_panoramas(x [B, 1, 2b, 2b]) -> [B, 512]`` encodes a batch of
+The archive's ``forward(points (N, 3) float) -> (D,)`` projects and encodes one submap, so every consumer
+projects points the same way; ``encode_panoramas(x [B, 1, 2b, 2b]) -> [B, D]`` encodes a batch of
 panoramas, ``project(points) -> (2b, 2b)`` exposes the projection and ``soft_assignments(x) -> [B, 32, N]``
 the NetVLAD assignments (for the SNR diagnostic). ``metadata.json`` in the archive's ``_extra_files`` holds
 the model name, bandwidth, radius, normalisation, descriptor size, training data and command, package
@@ -62,11 +62,18 @@ def _quiet_jit() -> Iterator[None]:
 
 
 class ScriptedSphereVlad(nn.Module):
-    """What a model file holds: the network plus its projection settings (scripted on export)."""
+    """What a model file holds: the network plus its projection settings (scripted on export).
 
-    def __init__(self, net: nn.Module, projection: ProjectionConfig):
+    With `ring_key_weight` w > 0 the descriptor is [d, w k] / sqrt(1 + w^2): the network's unit descriptor d
+    followed by the panorama's unit ring key k (its mean over azimuth, one value per row: with the height signal
+    the mean height of each range ring, Scan Context's ring key), so it stays a unit vector of 512 + 2b values.
+    The ring key is the same for every column roll of the panorama, like d.
+    """
+
+    def __init__(self, net: nn.Module, projection: ProjectionConfig, ring_key_weight: float = 0.0):
         super().__init__()
         self.net = net
+        self.ring_key_weight = float(ring_key_weight)
         self.bandwidth = int(projection.bandwidth)
         self.radius = float(projection.radius)
         self.normalisation = str(projection.normalisation)
@@ -97,8 +104,14 @@ class ScriptedSphereVlad(nn.Module):
 
     @torch.jit.export
     def encode_panoramas(self, panoramas: torch.Tensor) -> torch.Tensor:
-        """Descriptors [B, 512] of panoramas [B, 1, 2b, 2b]."""
-        return self.net(panoramas)
+        """Descriptors [B, D] of panoramas [B, 1, 2b, 2b] (D = 512, or 512 + 2b with the ring key)."""
+        descriptors = self.net(panoramas)
+        if self.ring_key_weight <= 0.0:
+            return descriptors
+        ring = panoramas.mean(3).flatten(1)
+        ring = ring / torch.linalg.vector_norm(ring, 2.0, [1], True).clamp_min(1e-12)
+        scale = 1.0 / math.sqrt(1.0 + self.ring_key_weight * self.ring_key_weight)
+        return torch.cat([descriptors, ring * self.ring_key_weight], 1) * scale
 
     @torch.jit.export
     def soft_assignments(self, panoramas: torch.Tensor) -> torch.Tensor:
@@ -106,9 +119,9 @@ class ScriptedSphereVlad(nn.Module):
         return self.net.soft_assignments(panoramas)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        """Descriptor (512,) of one submap given as points (N, 3) in its gravity-aligned frame."""
+        """Descriptor (D,) of one submap given as points (N, 3) in its gravity-aligned frame."""
         panorama = self.project(points)
-        return self.net(panorama.unsqueeze(0).unsqueeze(0))[0]
+        return self.encode_panoramas(panorama.unsqueeze(0).unsqueeze(0))[0]
 
 
 def weights_sha256(tensors: dict[str, torch.Tensor], keys: Sequence[str]) -> str:
@@ -134,13 +147,18 @@ def export_model(
     name: str,
     projection: ProjectionConfig | None = None,
     training: dict | None = None,
+    ring_key_weight: float = 0.0,
 ) -> dict:
     """Script `model` (eval mode, CPU) with its projection into one file at `path`; return the metadata.
 
     `training` describes where the weights come from (e.g. {"data": ..., "command": ..., "epochs": ...}); it
-    must be JSON-serialisable. The file is written atomically.
+    must be JSON-serialisable. `ring_key_weight` > 0 appends the panorama's ring key to the descriptor
+    (`ScriptedSphereVlad`). The file is written atomically.
     """
     projection = projection or ProjectionConfig(bandwidth=getattr(model, "bandwidth", 32))
+    ring_key_weight = float(ring_key_weight)
+    if not math.isfinite(ring_key_weight) or ring_key_weight < 0.0:
+        raise ValueError(f"ring_key_weight must be a finite number >= 0, got {ring_key_weight}")
     if name not in MODEL_NAMES:
         raise ValueError(f"unknown model name {name!r}; choose one of {MODEL_NAMES}")
     if getattr(model, "bandwidth", projection.bandwidth) != projection.bandwidth:
@@ -151,7 +169,8 @@ def export_model(
     if isinstance(net, SphereVLADNet):
         net = net.for_inference()
     state_keys = list(net.state_dict().keys())
-    wrapper = ScriptedSphereVlad(net, projection).eval()
+    dim = int(getattr(net, "descriptor_dim", 512)) + (2 * projection.bandwidth if ring_key_weight else 0)
+    wrapper = ScriptedSphereVlad(net, projection, ring_key_weight).eval()
     with _quiet_jit():
         scripted = torch.jit.script(wrapper)
     tensors = {k.removeprefix("net."): v for k, v in _module_tensors(scripted).items()}
@@ -169,7 +188,8 @@ def export_model(
         "height_offset": projection.height_offset,
         "height_span": projection.height_span,
         "variant": str(getattr(net, "variant", "official")),
-        "descriptor_dim": int(getattr(net, "descriptor_dim", 512)),
+        "descriptor_dim": dim,
+        "ring_key_weight": ring_key_weight,
         "attention": bool(getattr(net, "use_attention", name == "spherevlad++")),
         "batch_norm": any(isinstance(m, nn.BatchNorm3d) for m in net.modules()),
         "training": dict(training or {}),
@@ -260,6 +280,9 @@ def _check_metadata(metadata: dict, path: Path) -> None:
         raise ModelFileError(f"{path}: unsupported model file format {metadata['format']!r} (expected {FORMAT})")
     if metadata["name"] not in MODEL_NAMES:
         raise ModelFileError(f"{path}: unknown model name {metadata['name']!r}")
+    ring = metadata.get("ring_key_weight", 0.0)
+    if isinstance(ring, bool) or not isinstance(ring, (int, float)) or not ring >= 0.0 or not math.isfinite(ring):
+        raise ModelFileError(f"{path}: metadata 'ring_key_weight' should be a number >= 0, got {ring!r}")
     try:
         projection_from_metadata(metadata)
     except (ValueError, TypeError) as exc:
@@ -302,6 +325,7 @@ class LoadedModel:
         self.dim: int = int(metadata["descriptor_dim"])
         self.projection = projection_from_metadata(metadata)
         self.variant: str = str(metadata.get("variant", "official"))
+        self.ring_key_weight = float(metadata.get("ring_key_weight", 0.0))
         # what makes descriptors comparable: the weights AND the projection (same weights, other radius: other space)
         p = self.projection
         settings = f"{self.sha256}|b={p.bandwidth}|r={p.radius!r}|{p.normalisation}"
@@ -313,6 +337,8 @@ class LoadedModel:
             settings += f"|h={p.canonical_harmonic}"
         if p.signal != "range":
             settings += f"|signal={p.signal}|{p.height_offset!r}|{p.height_span!r}"
+        if self.ring_key_weight:
+            settings += f"|ring_key={self.ring_key_weight!r}"
         self.identity: str = hashlib.sha256(settings.encode()).hexdigest()
 
     def __repr__(self) -> str:
@@ -327,12 +353,12 @@ class LoadedModel:
             return self.module.project(self._points_tensor(points)).cpu().numpy()
 
     def encode_points(self, points: np.ndarray) -> np.ndarray:
-        """Descriptor (512,) float32 of one submap (N, 3); an empty cloud gives the all -1 panorama's descriptor."""
+        """Descriptor (D,) float32 of one submap (N, 3); an empty cloud gives the all -1 panorama's descriptor."""
         with torch.inference_mode():
             return self.module(self._points_tensor(points)).cpu().numpy().astype(np.float32, copy=False)
 
     def encode_batch(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
-        """Descriptors (B, 512) float32 of several submaps, encoded in one batch."""
+        """Descriptors (B, D) float32 of several submaps, encoded in one batch."""
         if len(clouds) == 0:
             return np.zeros((0, self.dim), dtype=np.float32)
         with torch.inference_mode():
@@ -340,7 +366,7 @@ class LoadedModel:
             return self.module.encode_panoramas(panoramas).cpu().numpy().astype(np.float32, copy=False)
 
     def encode_panoramas(self, panoramas: torch.Tensor) -> torch.Tensor:
-        """Descriptors [B, 512] of panoramas [B, 1, 2b, 2b] (moved to the model's device)."""
+        """Descriptors [B, D] of panoramas [B, 1, 2b, 2b] (moved to the model's device)."""
         size = 2 * self.projection.bandwidth
         if panoramas.dim() != 4 or tuple(panoramas.shape[1:]) != (1, size, size):
             raise ValueError(f"panoramas must have shape [B, 1, {size}, {size}], got {tuple(panoramas.shape)}")
@@ -446,6 +472,7 @@ def rescript_model(src: str | Path, dst: str | Path | None = None) -> dict:
         name=meta["name"],
         projection=projection_from_metadata(meta),
         training=meta.get("training", {}),
+        ring_key_weight=float(meta.get("ring_key_weight", 0.0)),
     )
     if new["weights_sha256"] != meta["weights_sha256"]:
         raise ModelFileError(f"re-scripting {src} changed its weights: {meta['weights_sha256'][:12]} -> "
