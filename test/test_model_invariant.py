@@ -203,3 +203,39 @@ def test_a_height_signal_model_file_states_its_input_and_is_invariant_at_every_y
         else:
             assert change < 2e-2, yaw
     assert exact >= 5
+
+
+def test_ring_key_is_appended_at_its_weight_and_keeps_roll_invariance(tmp_path) -> None:
+    net = _trained_like("spherevlad++", "invariant")
+    projection = ProjectionConfig(bandwidth=16, subcolumns=2, signal="height")
+    export_model(net, tmp_path / "plain.pt", name="spherevlad++", projection=projection)
+    export_model(net, tmp_path / "ring.pt", name="spherevlad++", projection=projection, ring_key_weight=0.5)
+    plain, ring = load_model(tmp_path / "plain.pt", device="cpu"), load_model(tmp_path / "ring.pt", device="cpu")
+    assert ring.dim == 512 + 32 and ring.metadata["ring_key_weight"] == 0.5 and ring.ring_key_weight == 0.5
+    assert plain.dim == 512 and plain.ring_key_weight == 0.0 and ring.identity != plain.identity
+    assert ring.sha256 == plain.sha256
+    rng = np.random.default_rng(2)
+    points = np.concatenate([rng.uniform(-40, 40, (6000, 3)), rng.normal([8, 3, 1], 2, (2000, 3))]).astype(np.float32)
+    d, base = ring.encode_points(points), plain.encode_points(points)
+    scale = 1.0 / np.sqrt(1.25)
+    np.testing.assert_allclose(d[:512], base * scale, atol=1e-6)
+    key = ring.project(points).mean(1)
+    np.testing.assert_allclose(d[512:], 0.5 * scale * key / np.linalg.norm(key), atol=1e-6)
+    assert abs(float(np.linalg.norm(d)) - 1.0) < 1e-5
+    np.testing.assert_allclose(ring.encode_batch([points, points[::2]])[0], d, atol=1e-5)
+    pano = torch.from_numpy(ring.project(points))[None, None]
+    for k in (1, 5, 31):
+        moved = ring.encode_panoramas(torch.roll(pano, k, dims=3))
+        assert float((moved - ring.encode_panoramas(pano)).norm()) < 1e-5, k
+
+
+def test_ring_key_weight_is_checked_and_kept_by_rescripting(tmp_path) -> None:
+    from spherevlad_ros.model import rescript_model
+
+    net = _trained_like("spherevlad", "invariant")
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="ring_key_weight"):
+            export_model(net, tmp_path / "bad.pt", name="spherevlad", ring_key_weight=bad)
+    export_model(net, tmp_path / "ring.pt", name="spherevlad", projection=ProjectionConfig(16), ring_key_weight=1.0)
+    meta = rescript_model(tmp_path / "ring.pt", tmp_path / "again.pt")
+    assert meta["ring_key_weight"] == 1.0 and meta["descriptor_dim"] == 512 + 32

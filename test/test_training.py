@@ -458,6 +458,21 @@ def test_export_command_writes_a_loadable_model(tmp_path) -> None:
     assert main([*args, "--bandwidth", "8", "--signal", "height", "--height-offset", "1.7"]) == 0
     height = load_model(out, device="cpu").projection
     assert (height.signal, height.height_offset, height.height_span) == ("height", 1.7, 8.0)
+    assert main([*args, "--bandwidth", "8", "--ring-key-weight", "1"]) == 0
+    ring = load_model(out, device="cpu")
+    assert ring.ring_key_weight == 1.0 and ring.dim == 512 + 16
+    assert "--ring-key-weight 1" in ring.metadata["training"]["command"]
+
+
+def test_recipe_ring_key_weight_per_model() -> None:
+    from spherevlad_ros.training.run import ring_key_weight_of
+
+    assert ring_key_weight_of({}, "spherevlad++") == 0.0
+    assert ring_key_weight_of({"export": {"ring_key_weight": 0.5}}, "spherevlad") == 0.5
+    recipe = {"export": {"ring_key_weight": {"spherevlad++": 1}}}
+    assert ring_key_weight_of(recipe, "spherevlad++") == 1.0 and ring_key_weight_of(recipe, "spherevlad") == 0.0
+    with pytest.raises(ValueError, match="ring_key_weight"):
+        ring_key_weight_of({"export": {"ring_key_weight": "high"}}, "spherevlad++")
 
 
 def _random_training_data(seed: int = 0):

@@ -92,12 +92,20 @@ def cmd_export(args: argparse.Namespace) -> int:
             f"{args.checkpoint} does not hold {args.model} weights: missing {missing[:3]}, unexpected {unexpected[:3]}"
         )
     training = {
-        "command": f"spherevlad export --checkpoint {args.checkpoint} --model {args.model} --variant {args.variant}",
+        "command": f"spherevlad export --checkpoint {args.checkpoint} --model {args.model} --variant {args.variant}"
+        + (f" --ring-key-weight {args.ring_key_weight:g}" if args.ring_key_weight else ""),
         "checkpoint": str(args.checkpoint),
         "steps": int(state.get("step", 0)),
         "config": state.get("config", {}),
     }
-    meta = export_model(net.eval(), args.output, name=args.model, projection=projection, training=training)
+    meta = export_model(
+        net.eval(),
+        args.output,
+        name=args.model,
+        projection=projection,
+        training=training,
+        ring_key_weight=args.ring_key_weight,
+    )
     _log(f"wrote {args.output} (weights {meta['weights_sha256'][:12]})")
     return 0
 
@@ -169,6 +177,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     e.add_argument(
         "--variant", default="invariant", choices=["invariant", "official"], help="network variant (default invariant)"
+    )
+    e.add_argument(
+        "--ring-key-weight",
+        type=float,
+        default=0.0,
+        help="append the panorama's ring key at this weight to the descriptor (model/model_file.py; 0: none)",
     )
     e.set_defaults(func=_one_line_errors(cmd_export))
 

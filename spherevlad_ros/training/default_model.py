@@ -24,6 +24,7 @@ from spherevlad_ros.training.report import evaluate_models
 from spherevlad_ros.training.run import (
     export_of,
     load_data,
+    ring_key_weight_of,
     train_model,
     training_metadata,
 )
@@ -73,7 +74,14 @@ def train_default(
             projection, variant = export_of(recipe, name)
             shipped = build_model(name, projection.bandwidth, variant=variant)
             shipped.load_state_dict(net.state_dict())
-            export_model(shipped, summary[name]["path"], name=name, projection=projection, training=training)
+            export_model(
+                shipped,
+                summary[name]["path"],
+                name=name,
+                projection=projection,
+                training=training,
+                ring_key_weight=ring_key_weight_of(recipe, name),
+            )
             os.chmod(summary[name]["path"], 0o644)
             log(f"{name}: wrote {summary[name]['path']}")
     if evaluate and recipe.get("evaluation"):
@@ -101,5 +109,12 @@ def _reexport(loaded, path: Path, name: str, recipe: dict, training: dict) -> No
     net = build_model(name, projection.bandwidth, variant=variant)
     scripted = loaded.module.state_dict()
     net.load_state_dict({k: scripted[f"net.{k}"] for k in net.state_dict()})
-    export_model(net.eval(), path, name=name, projection=projection, training=training)
+    export_model(
+        net.eval(),
+        path,
+        name=name,
+        projection=projection,
+        training=training,
+        ring_key_weight=ring_key_weight_of(recipe, name),
+    )
     os.chmod(path, 0o644)

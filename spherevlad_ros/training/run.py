@@ -37,6 +37,17 @@ def export_of(recipe: dict, name: str) -> tuple[ProjectionConfig, str]:
     return projection, str(section.get("variant", variant_of(recipe, name)))
 
 
+def ring_key_weight_of(recipe: dict, name: str) -> float:
+    """The ring key weight a recipe ships `name` with (`export.ring_key_weight`: a number for every model, or
+    {model name: number}; 0, the default, ships the network's descriptor alone)."""
+    value = recipe.get("export", {}).get("ring_key_weight", 0.0)
+    if isinstance(value, dict):
+        value = value.get(name, 0.0)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"export.ring_key_weight should be a number or {{model: number}}, got {value!r}")
+    return float(value)
+
+
 def variant_of(recipe: dict, name: str | None = None) -> str:
     """The network variant a recipe ships for `name`: its last fine-tuning stage's, else the recipe's (default
     "official")."""
