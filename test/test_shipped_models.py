@@ -39,7 +39,8 @@ def test_shipped_model_loads_with_complete_metadata(name: str) -> None:
     assert path.stat().st_size < 5 * 1024 * 1024
     model = load_model(path, device="cpu")
     meta = model.metadata
-    assert meta["name"] == name and meta["bandwidth"] == 32 and meta["descriptor_dim"] == 512
+    ring = 64 if meta.get("ring_key_weight", 0.0) > 0 else 0  # the ring key appends one value per row
+    assert meta["name"] == name and meta["bandwidth"] == 32 and meta["descriptor_dim"] == 512 + ring
     assert meta["state_keys"] == list(build_model(name).state_dict().keys())  # official state_dict layout
     training = meta["training"]
     for key in REQUIRED_TRAINING_KEYS:
@@ -50,7 +51,7 @@ def test_shipped_model_loads_with_complete_metadata(name: str) -> None:
     assert "untrained" not in training["command"]
     assert "metrics" in training
     d = model.encode_points(np.random.default_rng(0).uniform(-30, 30, (5000, 3)).astype(np.float32))
-    assert d.shape == (512,) and math.isclose(float(np.linalg.norm(d)), 1.0, rel_tol=1e-4)
+    assert d.shape == (512 + ring,) and math.isclose(float(np.linalg.norm(d)), 1.0, rel_tol=1e-4)
 
 
 @pytest.fixture(scope="module")
