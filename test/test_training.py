@@ -355,6 +355,25 @@ def test_ordinal_term_orders_the_positives_by_their_distance() -> None:
     assert len(Trainer(net, ds, cfg).train()) == 2 * math.ceil(len(ds) / 4)
 
 
+def test_ring_key_weight_trains_on_the_model_files_descriptor() -> None:
+    from spherevlad_ros.model.ring_key import append_ring_key
+
+    torch.manual_seed(0)
+    ds = _toy_dataset()
+    net = TinyNet()
+    cfg = TrainConfig(lr=1e-2, batch_tuples=4, epochs=1, mining="cached", ring_key_weight=1.0, checkpoint_every=0)
+    trainer = Trainer(net, ds, cfg)
+    trainer.refresh_cache()
+    assert trainer.cache.shape == (60, 8 + 8)  # the toy's 8 descriptor values and 8 panorama rows
+    x = ds.panoramas[:3].unsqueeze(1)
+    ring = append_ring_key(torch.zeros(3, 8), x, 1.0)[:, 8:]  # the cache holds batch-statistics descriptors
+    torch.testing.assert_close(trainer.cache[:3, 8:], ring)
+    torch.testing.assert_close(trainer.cache.norm(dim=1), torch.ones(60))
+    assert len(trainer.train()) == math.ceil(len(ds) / 4)
+    with pytest.raises(ValueError, match="ring_key_weight"):
+        TrainConfig(ring_key_weight=-1.0)
+
+
 def test_init_from_starts_from_weights_with_a_fresh_optimiser(tmp_path) -> None:
     torch.manual_seed(0)
     first = Trainer(TinyNet(), _toy_dataset(), TrainConfig(lr=1e-2, batch_tuples=4, max_steps=5,

@@ -35,6 +35,7 @@ from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.errors import ModelFileError
 from spherevlad_ros.model.network import MODEL_NAMES, SphereVLADNet, build_model
 from spherevlad_ros.model.projection import ProjectionConfig, as_points_array, project_tensor
+from spherevlad_ros.model.ring_key import append_ring_key
 
 FORMAT = "spherevlad_ros.model/1"
 METADATA_FILE = "metadata.json"
@@ -64,10 +65,8 @@ def _quiet_jit() -> Iterator[None]:
 class ScriptedSphereVlad(nn.Module):
     """What a model file holds: the network plus its projection settings (scripted on export).
 
-    With `ring_key_weight` w > 0 the descriptor is [d, w k] / sqrt(1 + w^2): the network's unit descriptor d
-    followed by the panorama's unit ring key k (its mean over azimuth, one value per row: with the height signal
-    the mean height of each range ring, Scan Context's ring key), so it stays a unit vector of 512 + 2b values.
-    The ring key is the same for every column roll of the panorama, like d.
+    With `ring_key_weight` w > 0 the descriptor is the network's followed by the panorama's ring key at weight w
+    (`model.ring_key.append_ring_key`): a unit vector of 512 + 2b values, the same for every column roll like d.
     """
 
     def __init__(self, net: nn.Module, projection: ProjectionConfig, ring_key_weight: float = 0.0):
@@ -108,10 +107,7 @@ class ScriptedSphereVlad(nn.Module):
         descriptors = self.net(panoramas)
         if self.ring_key_weight <= 0.0:
             return descriptors
-        ring = panoramas.mean(3).flatten(1)
-        ring = ring / torch.linalg.vector_norm(ring, 2.0, [1], True).clamp_min(1e-12)
-        scale = 1.0 / math.sqrt(1.0 + self.ring_key_weight * self.ring_key_weight)
-        return torch.cat([descriptors, ring * self.ring_key_weight], 1) * scale
+        return append_ring_key(descriptors, panoramas, self.ring_key_weight)
 
     @torch.jit.export
     def soft_assignments(self, panoramas: torch.Tensor) -> torch.Tensor:

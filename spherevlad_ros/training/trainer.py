@@ -31,6 +31,7 @@ from torch.utils.data import DataLoader, Dataset
 from spherevlad_ros.core.allocator import retain_freed_memory
 from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.model.model_file import load_model
+from spherevlad_ros.model.ring_key import append_ring_key
 from spherevlad_ros.training.augment import Augmenter
 from spherevlad_ros.training.loss import (
     REDUCTIONS,
@@ -83,6 +84,10 @@ class TrainConfig:
     off."""
     ordinal_margin: float = 0.05
     ordinal_gap: float = 2.0
+    ring_key_weight: float = 0.0
+    """Train on the descriptor a model file with this `ring_key_weight` gives (the network's followed by the
+    panorama's ring key, `model.ring_key`): mining, the cache and every loss term use it. 0 (default): the
+    network's descriptor alone."""
     init_from: str | None = None
     """Checkpoint (a `last.pt`) or model file (a shipped `spherevlad_ros/models/<name>.pt`) whose network weights
     start a run that has no checkpoint of its own to resume; optimiser, scheduler and step count start fresh
@@ -121,6 +126,8 @@ class TrainConfig:
             raise ValueError("ordinal_weight, ordinal_margin and ordinal_gap must be >= 0")
         if self.ordinal_weight > 0.0 and self.mining != "cached":
             raise ValueError("ordinal_weight needs mining 'cached'")
+        if not math.isfinite(self.ring_key_weight) or self.ring_key_weight < 0.0:
+            raise ValueError("ring_key_weight must be a finite number >= 0")
 
 
 class TupleDataset(Dataset):
@@ -379,9 +386,15 @@ class Trainer:
         parts = []
         with frozen_bn_stats(self.module):
             for i in range(0, len(pano), batch):
-                parts.append(self.module(pano[i : i + batch].unsqueeze(1).to(self.device)).float())
+                parts.append(self._describe(self.module, pano[i : i + batch].unsqueeze(1).to(self.device)).float())
         self.cache = torch.cat(parts)
         self.cache_step = self.step
+
+    def _describe(self, net: nn.Module, panoramas: torch.Tensor) -> torch.Tensor:
+        """The descriptors training works with: the network's, with the ring key appended if configured."""
+        out = net(panoramas)
+        weight = self.config.ring_key_weight
+        return append_ring_key(out, panoramas, weight) if weight > 0.0 else out
 
     def _lazy_inputs(
         self, indices: torch.Tensor, seeds: torch.Tensor, idx: torch.Tensor, extra: torch.Tensor | None
@@ -445,7 +458,7 @@ class Trainer:
                     inputs = torch.cat([inputs, view.to(self.device)])
                 if extra is not None:
                     inputs = torch.cat([inputs, batch[rows[:, 0], extra.to(self.device)]])
-            out = self.model(inputs)
+            out = self._describe(self.model, inputs)
             five = out[: b * 5].view(b, 5, -1)
             self.cache[indices.to(self.device)[rows, idx]] = five.detach().float()
             loss = reduced_quadruplet_loss(five, cfg.margin1, cfg.margin2)
@@ -462,12 +475,12 @@ class Trainer:
             return loss
         if cfg.mining == "exact":
             with torch.no_grad():
-                emb = self.module(batch.flatten(0, 1)).view(b, t, -1)
+                emb = self._describe(self.module, batch.flatten(0, 1)).view(b, t, -1)
             idx = hardest_indices(emb, self.num_pos, self.num_neg)
             with frozen_bn_stats(self.module):
-                five = self.model(batch[rows, idx].flatten(0, 1)).view(b, 5, -1)
+                five = self._describe(self.model, batch[rows, idx].flatten(0, 1)).view(b, 5, -1)
             return reduced_quadruplet_loss(five, cfg.margin1, cfg.margin2)
-        emb = self.model(batch.flatten(0, 1)).view(b, t, -1)
+        emb = self._describe(self.model, batch.flatten(0, 1)).view(b, t, -1)
         a, p, n, o = split_tuple(emb, self.num_pos, self.num_neg)
         return lazy_quadruplet_loss(a, p, n, o, cfg.margin1, cfg.margin2, cfg.reduction)
 
