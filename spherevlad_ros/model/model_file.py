@@ -66,7 +66,7 @@ class ScriptedSphereVlad(nn.Module):
     """What a model file holds: the network plus its projection settings (scripted on export).
 
     With `ring_key_weight` w > 0 the descriptor is the network's followed by the panorama's ring key at weight w
-    (`model.ring_key.append_ring_key`): a unit vector of 512 + 2b values, the same for every column roll like d.
+    (`model.ring_key.append_ring_key`): a unit vector of 512 + 2b values, as roll invariant as the network's.
     """
 
     def __init__(self, net: nn.Module, projection: ProjectionConfig, ring_key_weight: float = 0.0):
