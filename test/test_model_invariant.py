@@ -239,3 +239,65 @@ def test_ring_key_weight_is_checked_and_kept_by_rescripting(tmp_path) -> None:
     export_model(net, tmp_path / "ring.pt", name="spherevlad", projection=ProjectionConfig(16), ring_key_weight=1.0)
     meta = rescript_model(tmp_path / "ring.pt", tmp_path / "again.pt")
     assert meta["ring_key_weight"] == 1.0 and meta["descriptor_dim"] == 512 + 32
+
+
+def test_ring_spectrum_is_appended_and_keeps_roll_invariance(tmp_path) -> None:
+    from spherevlad_ros.model.ring_key import RingSpectrum
+
+    net = _trained_like("spherevlad++", "invariant")
+    projection = ProjectionConfig(bandwidth=16, subcolumns=2, signal="height")
+    export_model(net, tmp_path / "ring.pt", name="spherevlad++", projection=projection, ring_key_weight=1.0)
+    spectrum = RingSpectrum(weight=0.5, rings=8, harmonics=4)
+    export_model(net, tmp_path / "spec.pt", name="spherevlad++", projection=projection, ring_key_weight=1.0,
+                 ring_spectrum=spectrum)  # fmt: skip
+    ring, spec = load_model(tmp_path / "ring.pt", device="cpu"), load_model(tmp_path / "spec.pt", device="cpu")
+    assert spec.dim == 512 + 32 + 8 * 4 and spec.ring_spectrum == spectrum and ring.ring_spectrum is None
+    assert spec.metadata["ring_spectrum"] == {"weight": 0.5, "rings": 8, "harmonics": 4}
+    assert spec.sha256 == ring.sha256 and spec.identity != ring.identity
+    rng = np.random.default_rng(3)
+    points = np.concatenate([rng.uniform(-40, 40, (6000, 3)), rng.normal([8, 3, 1], 2, (2000, 3))]).astype(np.float32)
+    d, base = spec.encode_points(points), ring.encode_points(points)
+    scale = np.sqrt(2.0) / np.sqrt(2.25)  # [d, k] / sqrt(2) -> [d, k, 0.5 s] / sqrt(2.25)
+    np.testing.assert_allclose(d[:544], base * scale, atol=1e-6)
+    coarse = spec.project(points).reshape(8, 4, 32).mean(1)  # 8 coarse rings of 4 rows
+    magnitudes = (np.abs(np.fft.rfft(coarse, axis=1))[:, 1:5] / 32).ravel()  # harmonics 1..4
+    np.testing.assert_allclose(d[544:], 0.5 / np.sqrt(2.25) * magnitudes / np.linalg.norm(magnitudes), atol=1e-6)
+    assert abs(float(np.linalg.norm(d)) - 1.0) < 1e-5
+    np.testing.assert_allclose(spec.encode_batch([points, points[::2]])[0], d, atol=1e-5)
+    pano = torch.from_numpy(spec.project(points))[None, None]
+    for k in (1, 5, 31):
+        moved = spec.encode_panoramas(torch.roll(pano, k, dims=3))
+        assert float((moved - spec.encode_panoramas(pano)).norm()) < 1e-5, k
+
+
+def test_ring_spectrum_is_checked_and_kept_by_rescripting(tmp_path) -> None:
+    import json
+
+    from spherevlad_ros.errors import ModelFileError
+    from spherevlad_ros.model import rescript_model
+    from spherevlad_ros.model.model_file import METADATA_FILE
+    from spherevlad_ros.model.ring_key import RingSpectrum
+
+    for bad in ({"weight": 0.0}, {"weight": float("nan")}, {"rings": 0}, {"harmonics": 1.5}, {"weight": True}):
+        with pytest.raises(ValueError, match="ring_spectrum"):
+            RingSpectrum(**{"weight": 1.0, **bad})
+    with pytest.raises(ValueError, match="ring_spectrum"):
+        RingSpectrum.from_dict({"weight": 1.0, "bins": 3})
+    net = _trained_like("spherevlad", "invariant")
+    for bad in (RingSpectrum(rings=5), RingSpectrum(harmonics=17)):  # 32 rows; at most 16 harmonics at b = 16
+        with pytest.raises(ValueError, match="ring_spectrum"):
+            export_model(net, tmp_path / "bad.pt", name="spherevlad", projection=ProjectionConfig(16),
+                         ring_spectrum=bad)  # fmt: skip
+    export_model(net, tmp_path / "spec.pt", name="spherevlad", projection=ProjectionConfig(16),
+                 ring_spectrum=RingSpectrum(1.0, 16, 8))  # fmt: skip
+    meta = rescript_model(tmp_path / "spec.pt", tmp_path / "again.pt")
+    assert meta["ring_spectrum"] == {"weight": 1.0, "rings": 16, "harmonics": 8}
+    assert meta["descriptor_dim"] == 512 + 128 and meta["ring_key_weight"] == 0.0
+    # a file whose metadata says rings that do not divide its panorama is refused with one clear error
+    extra = {METADATA_FILE: ""}
+    module = torch.jit.load(str(tmp_path / "spec.pt"), _extra_files=extra)
+    broken = json.loads(extra[METADATA_FILE])
+    broken["ring_spectrum"]["rings"] = 5
+    torch.jit.save(module, str(tmp_path / "broken.pt"), _extra_files={METADATA_FILE: json.dumps(broken)})
+    with pytest.raises(ModelFileError, match="ring_spectrum"):
+        load_model(tmp_path / "broken.pt", device="cpu")

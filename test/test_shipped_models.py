@@ -42,11 +42,14 @@ def test_shipped_model_loads_with_complete_metadata(name: str) -> None:
     from pathlib import Path
 
     from spherevlad_ros.training.recipe import load_recipe
-    from spherevlad_ros.training.run import ring_key_weight_of
+    from spherevlad_ros.training.run import ring_key_weight_of, ring_spectrum_of
 
     recipe = load_recipe(Path(__file__).resolve().parent.parent / "config" / "default_model.yaml")
     assert meta.get("ring_key_weight", 0.0) == ring_key_weight_of(recipe, name)  # what `make model` writes
     ring = 64 if meta.get("ring_key_weight", 0.0) > 0 else 0  # the ring key appends one value per row
+    spectrum = ring_spectrum_of(recipe, name)
+    assert model.ring_spectrum == spectrum
+    ring += spectrum.dim if spectrum is not None else 0
     assert meta["name"] == name and meta["bandwidth"] == 32 and meta["descriptor_dim"] == 512 + ring
     assert meta["state_keys"] == list(build_model(name).state_dict().keys())  # official state_dict layout
     training = meta["training"]

@@ -374,6 +374,26 @@ def test_ring_key_weight_trains_on_the_model_files_descriptor() -> None:
         TrainConfig(ring_key_weight=-1.0)
 
 
+def test_ring_spectrum_trains_on_the_model_files_descriptor() -> None:
+    from spherevlad_ros.model.ring_key import append_ring_features
+
+    torch.manual_seed(0)
+    ds = _toy_dataset()
+    spectrum = {"weight": 1.0, "rings": 4, "harmonics": 2}
+    cfg = TrainConfig(lr=1e-2, batch_tuples=4, epochs=1, mining="cached", ring_key_weight=1.0,
+                      ring_spectrum=spectrum, checkpoint_every=0)  # fmt: skip
+    trainer = Trainer(TinyNet(), ds, cfg)
+    trainer.refresh_cache()
+    assert trainer.cache.shape == (60, 8 + 8 + 4 * 2)  # descriptor, ring key, 4 rings x 2 harmonics
+    x = ds.panoramas[:3].unsqueeze(1)
+    appended = append_ring_features(torch.zeros(3, 8), x, 1.0, 1.0, 4, 2)[:, 8:]
+    torch.testing.assert_close(trainer.cache[:3, 8:], appended)
+    torch.testing.assert_close(trainer.cache.norm(dim=1), torch.ones(60))
+    assert len(trainer.train()) == math.ceil(len(ds) / 4)
+    with pytest.raises(ValueError, match="ring_spectrum"):
+        TrainConfig(ring_spectrum={"weight": -1.0})
+
+
 def test_init_from_starts_from_weights_with_a_fresh_optimiser(tmp_path) -> None:
     torch.manual_seed(0)
     first = Trainer(TinyNet(), _toy_dataset(), TrainConfig(lr=1e-2, batch_tuples=4, max_steps=5,
@@ -481,6 +501,10 @@ def test_export_command_writes_a_loadable_model(tmp_path) -> None:
     ring = load_model(out, device="cpu")
     assert ring.ring_key_weight == 1.0 and ring.dim == 512 + 16
     assert "--ring-key-weight 1" in ring.metadata["training"]["command"]
+    assert main([*args, "--bandwidth", "8", "--ring-spectrum-weight", "1", "--ring-spectrum-rings", "4"]) == 0
+    spec = load_model(out, device="cpu")
+    assert spec.ring_spectrum is not None and (spec.ring_spectrum.rings, spec.ring_spectrum.harmonics) == (4, 8)
+    assert spec.dim == 512 + 4 * 8 and "--ring-spectrum-rings 4" in spec.metadata["training"]["command"]
 
 
 def test_recipe_ring_key_weight_per_model() -> None:
@@ -492,6 +516,20 @@ def test_recipe_ring_key_weight_per_model() -> None:
     assert ring_key_weight_of(recipe, "spherevlad++") == 1.0 and ring_key_weight_of(recipe, "spherevlad") == 0.0
     with pytest.raises(ValueError, match="ring_key_weight"):
         ring_key_weight_of({"export": {"ring_key_weight": "high"}}, "spherevlad++")
+
+
+def test_recipe_ring_spectrum_per_model() -> None:
+    from spherevlad_ros.model.ring_key import RingSpectrum
+    from spherevlad_ros.training.run import ring_spectrum_of
+
+    assert ring_spectrum_of({}, "spherevlad++") is None
+    every = {"export": {"ring_spectrum": {"weight": 0.5}}}
+    assert ring_spectrum_of(every, "spherevlad") == RingSpectrum(0.5, 16, 8)
+    recipe = {"export": {"ring_spectrum": {"spherevlad++": {"weight": 1, "rings": 8, "harmonics": 4}}}}
+    assert ring_spectrum_of(recipe, "spherevlad++") == RingSpectrum(1.0, 8, 4)
+    assert ring_spectrum_of(recipe, "spherevlad") is None
+    with pytest.raises(ValueError, match="ring_spectrum"):
+        ring_spectrum_of({"export": {"ring_spectrum": {"weight": "high"}}}, "spherevlad++")
 
 
 def _random_training_data(seed: int = 0):

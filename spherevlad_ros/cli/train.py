@@ -15,6 +15,7 @@ import yaml
 
 from spherevlad_ros.errors import SphereVladError
 from spherevlad_ros.model import ProjectionConfig, build_model, export_model
+from spherevlad_ros.model.ring_key import RingSpectrum
 from spherevlad_ros.training.default_model import train_default
 from spherevlad_ros.training.recipe import load_recipe
 from spherevlad_ros.training.run import load_data, projection_of, train_model, training_metadata
@@ -82,6 +83,9 @@ def cmd_export(args: argparse.Namespace) -> int:
         signal=args.signal,
         height_offset=args.height_offset,
     )
+    spectrum = None
+    if args.ring_spectrum_weight:
+        spectrum = RingSpectrum(args.ring_spectrum_weight, args.ring_spectrum_rings, args.ring_spectrum_harmonics)
     net = build_model(args.model, projection.bandwidth, variant=args.variant)
     try:
         missing, unexpected = net.load_state_dict(state["model"], strict=False)
@@ -93,7 +97,13 @@ def cmd_export(args: argparse.Namespace) -> int:
         )
     training = {
         "command": f"spherevlad export --checkpoint {args.checkpoint} --model {args.model} --variant {args.variant}"
-        + (f" --ring-key-weight {args.ring_key_weight:g}" if args.ring_key_weight else ""),
+        + (f" --ring-key-weight {args.ring_key_weight:g}" if args.ring_key_weight else "")
+        + (
+            f" --ring-spectrum-weight {args.ring_spectrum_weight:g} --ring-spectrum-rings {args.ring_spectrum_rings}"
+            f" --ring-spectrum-harmonics {args.ring_spectrum_harmonics}"
+            if args.ring_spectrum_weight
+            else ""
+        ),
         "checkpoint": str(args.checkpoint),
         "steps": int(state.get("step", 0)),
         "config": state.get("config", {}),
@@ -105,6 +115,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         projection=projection,
         training=training,
         ring_key_weight=args.ring_key_weight,
+        ring_spectrum=spectrum,
     )
     _log(f"wrote {args.output} (weights {meta['weights_sha256'][:12]})")
     return 0
@@ -184,6 +195,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=0.0,
         help="append the panorama's ring key at this weight to the descriptor (model/model_file.py; 0: none)",
     )
+    e.add_argument(
+        "--ring-spectrum-weight",
+        type=float,
+        default=0.0,
+        help="append the panorama's ring spectrum at this weight (model/ring_key.py; 0: none)",
+    )
+    e.add_argument("--ring-spectrum-rings", type=int, default=16, help="ring spectrum: coarse rings (divide 2b)")
+    e.add_argument("--ring-spectrum-harmonics", type=int, default=8, help="ring spectrum: harmonics 1..K per ring")
     e.set_defaults(func=_one_line_errors(cmd_export))
 
     d = subparsers.add_parser("train-default", help="train, evaluate and ship the default models (make model)")

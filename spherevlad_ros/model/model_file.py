@@ -35,7 +35,7 @@ from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.errors import ModelFileError
 from spherevlad_ros.model.network import MODEL_NAMES, SphereVLADNet, build_model
 from spherevlad_ros.model.projection import ProjectionConfig, as_points_array, project_tensor
-from spherevlad_ros.model.ring_key import append_ring_key
+from spherevlad_ros.model.ring_key import RingSpectrum, append_ring_features
 
 FORMAT = "spherevlad_ros.model/1"
 METADATA_FILE = "metadata.json"
@@ -65,14 +65,24 @@ def _quiet_jit() -> Iterator[None]:
 class ScriptedSphereVlad(nn.Module):
     """What a model file holds: the network plus its projection settings (scripted on export).
 
-    With `ring_key_weight` w > 0 the descriptor is the network's followed by the panorama's ring key at weight w
-    (`model.ring_key.append_ring_key`): a unit vector of 512 + 2b values, as roll invariant as the network's.
+    With `ring_key_weight` w > 0 the descriptor is the network's followed by the panorama's ring key at weight w,
+    and with a `ring_spectrum` by its ring spectrum (`model.ring_key.append_ring_features`): a unit vector of 512
+    + 2b (+ rings * harmonics) values, as roll invariant as the network's.
     """
 
-    def __init__(self, net: nn.Module, projection: ProjectionConfig, ring_key_weight: float = 0.0):
+    def __init__(
+        self,
+        net: nn.Module,
+        projection: ProjectionConfig,
+        ring_key_weight: float = 0.0,
+        ring_spectrum: RingSpectrum | None = None,
+    ):
         super().__init__()
         self.net = net
         self.ring_key_weight = float(ring_key_weight)
+        self.spectrum_weight = ring_spectrum.weight if ring_spectrum is not None else 0.0
+        self.spectrum_rings = ring_spectrum.rings if ring_spectrum is not None else 1
+        self.spectrum_harmonics = ring_spectrum.harmonics if ring_spectrum is not None else 1
         self.bandwidth = int(projection.bandwidth)
         self.radius = float(projection.radius)
         self.normalisation = str(projection.normalisation)
@@ -103,11 +113,19 @@ class ScriptedSphereVlad(nn.Module):
 
     @torch.jit.export
     def encode_panoramas(self, panoramas: torch.Tensor) -> torch.Tensor:
-        """Descriptors [B, D] of panoramas [B, 1, 2b, 2b] (D = 512, or 512 + 2b with the ring key)."""
+        """Descriptors [B, D] of panoramas [B, 1, 2b, 2b] (D = 512, plus 2b with the ring key, plus rings *
+        harmonics with the ring spectrum)."""
         descriptors = self.net(panoramas)
-        if self.ring_key_weight <= 0.0:
+        if self.ring_key_weight <= 0.0 and self.spectrum_weight <= 0.0:
             return descriptors
-        return append_ring_key(descriptors, panoramas, self.ring_key_weight)
+        return append_ring_features(
+            descriptors,
+            panoramas,
+            self.ring_key_weight,
+            self.spectrum_weight,
+            self.spectrum_rings,
+            self.spectrum_harmonics,
+        )
 
     @torch.jit.export
     def soft_assignments(self, panoramas: torch.Tensor) -> torch.Tensor:
@@ -144,17 +162,20 @@ def export_model(
     projection: ProjectionConfig | None = None,
     training: dict | None = None,
     ring_key_weight: float = 0.0,
+    ring_spectrum: RingSpectrum | None = None,
 ) -> dict:
     """Script `model` (eval mode, CPU) with its projection into one file at `path`; return the metadata.
 
     `training` describes where the weights come from (e.g. {"data": ..., "command": ..., "epochs": ...}); it
-    must be JSON-serialisable. `ring_key_weight` > 0 appends the panorama's ring key to the descriptor
-    (`ScriptedSphereVlad`). The file is written atomically.
+    must be JSON-serialisable. `ring_key_weight` > 0 appends the panorama's ring key to the descriptor, and
+    `ring_spectrum` its ring spectrum (`ScriptedSphereVlad`). The file is written atomically.
     """
     projection = projection or ProjectionConfig(bandwidth=getattr(model, "bandwidth", 32))
     ring_key_weight = float(ring_key_weight)
     if not math.isfinite(ring_key_weight) or ring_key_weight < 0.0:
         raise ValueError(f"ring_key_weight must be a finite number >= 0, got {ring_key_weight}")
+    if ring_spectrum is not None:
+        ring_spectrum.check(projection.bandwidth)
     if name not in MODEL_NAMES:
         raise ValueError(f"unknown model name {name!r}; choose one of {MODEL_NAMES}")
     if getattr(model, "bandwidth", projection.bandwidth) != projection.bandwidth:
@@ -166,7 +187,8 @@ def export_model(
         net = net.for_inference()
     state_keys = list(net.state_dict().keys())
     dim = int(getattr(net, "descriptor_dim", 512)) + (2 * projection.bandwidth if ring_key_weight else 0)
-    wrapper = ScriptedSphereVlad(net, projection, ring_key_weight).eval()
+    dim += ring_spectrum.dim if ring_spectrum is not None else 0
+    wrapper = ScriptedSphereVlad(net, projection, ring_key_weight, ring_spectrum).eval()
     with _quiet_jit():
         scripted = torch.jit.script(wrapper)
     tensors = {k.removeprefix("net."): v for k, v in _module_tensors(scripted).items()}
@@ -186,6 +208,7 @@ def export_model(
         "variant": str(getattr(net, "variant", "official")),
         "descriptor_dim": dim,
         "ring_key_weight": ring_key_weight,
+        "ring_spectrum": ring_spectrum.to_dict() if ring_spectrum is not None else None,
         "attention": bool(getattr(net, "use_attention", name == "spherevlad++")),
         "batch_norm": any(isinstance(m, nn.BatchNorm3d) for m in net.modules()),
         "training": dict(training or {}),
@@ -280,9 +303,21 @@ def _check_metadata(metadata: dict, path: Path) -> None:
     if isinstance(ring, bool) or not isinstance(ring, (int, float)) or not ring >= 0.0 or not math.isfinite(ring):
         raise ModelFileError(f"{path}: metadata 'ring_key_weight' should be a number >= 0, got {ring!r}")
     try:
-        projection_from_metadata(metadata)
+        projection = projection_from_metadata(metadata)
     except (ValueError, TypeError) as exc:
         raise ModelFileError(f"{path}: invalid projection metadata: {exc}") from exc
+    try:
+        spectrum = spectrum_from_metadata(metadata)
+        if spectrum is not None:
+            spectrum.check(projection.bandwidth)
+    except (ValueError, TypeError) as exc:
+        raise ModelFileError(f"{path}: invalid metadata 'ring_spectrum': {exc}") from exc
+
+
+def spectrum_from_metadata(metadata: dict) -> RingSpectrum | None:
+    """The ring spectrum a model file's metadata describes (None: none, as in files written before it existed)."""
+    value = metadata.get("ring_spectrum")
+    return None if value is None else RingSpectrum.from_dict(value)
 
 
 _PROJECTION_KEYS = tuple(f.name for f in dataclasses.fields(ProjectionConfig))
@@ -322,6 +357,7 @@ class LoadedModel:
         self.projection = projection_from_metadata(metadata)
         self.variant: str = str(metadata.get("variant", "official"))
         self.ring_key_weight = float(metadata.get("ring_key_weight", 0.0))
+        self.ring_spectrum = spectrum_from_metadata(metadata)
         # what makes descriptors comparable: the weights AND the projection (same weights, other radius: other space)
         p = self.projection
         settings = f"{self.sha256}|b={p.bandwidth}|r={p.radius!r}|{p.normalisation}"
@@ -335,6 +371,9 @@ class LoadedModel:
             settings += f"|signal={p.signal}|{p.height_offset!r}|{p.height_span!r}"
         if self.ring_key_weight:
             settings += f"|ring_key={self.ring_key_weight!r}"
+        if self.ring_spectrum is not None:
+            spectrum = self.ring_spectrum
+            settings += f"|ring_spectrum={spectrum.weight!r},{spectrum.rings},{spectrum.harmonics}"
         self.identity: str = hashlib.sha256(settings.encode()).hexdigest()
 
     def __repr__(self) -> str:
@@ -469,6 +508,7 @@ def rescript_model(src: str | Path, dst: str | Path | None = None) -> dict:
         projection=projection_from_metadata(meta),
         training=meta.get("training", {}),
         ring_key_weight=float(meta.get("ring_key_weight", 0.0)),
+        ring_spectrum=old.ring_spectrum,
     )
     if new["weights_sha256"] != meta["weights_sha256"]:
         raise ModelFileError(f"re-scripting {src} changed its weights: {meta['weights_sha256'][:12]} -> "

@@ -25,6 +25,7 @@ from spherevlad_ros.training.run import (
     export_of,
     load_data,
     ring_key_weight_of,
+    ring_spectrum_of,
     train_model,
     training_metadata,
 )
@@ -81,6 +82,7 @@ def train_default(
                 projection=projection,
                 training=training,
                 ring_key_weight=ring_key_weight_of(recipe, name),
+                ring_spectrum=ring_spectrum_of(recipe, name),
             )
             os.chmod(summary[name]["path"], 0o644)
             log(f"{name}: wrote {summary[name]['path']}")
@@ -116,5 +118,6 @@ def _reexport(loaded, path: Path, name: str, recipe: dict, training: dict) -> No
         projection=projection,
         training=training,
         ring_key_weight=ring_key_weight_of(recipe, name),
+        ring_spectrum=ring_spectrum_of(recipe, name),
     )
     os.chmod(path, 0o644)

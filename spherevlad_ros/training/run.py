@@ -16,6 +16,7 @@ import torch
 from spherevlad_ros.core.jsonsafe import json_safe
 from spherevlad_ros.model.network import build_model
 from spherevlad_ros.model.projection import ProjectionConfig
+from spherevlad_ros.model.ring_key import RingSpectrum
 from spherevlad_ros.training.augment import AugmentConfig, Augmenter
 from spherevlad_ros.training.recipe import TrainingData, collect_sources, merge
 from spherevlad_ros.training.trainer import TrainConfig, Trainer, TupleDataset
@@ -46,6 +47,15 @@ def ring_key_weight_of(recipe: dict, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(f"export.ring_key_weight should be a number or {{model: number}}, got {value!r}")
     return float(value)
+
+
+def ring_spectrum_of(recipe: dict, name: str) -> RingSpectrum | None:
+    """The ring spectrum a recipe ships `name` with (`export.ring_spectrum`: {weight, rings, harmonics} for every
+    model, or {model name: {...}}; absent, the default, ships none)."""
+    value = recipe.get("export", {}).get("ring_spectrum")
+    if isinstance(value, dict) and not value.keys() & {"weight", "rings", "harmonics"}:
+        value = value.get(name)
+    return None if value is None else RingSpectrum.from_dict(value)
 
 
 def variant_of(recipe: dict, name: str | None = None) -> str:

@@ -31,7 +31,7 @@ from torch.utils.data import DataLoader, Dataset
 from spherevlad_ros.core.allocator import retain_freed_memory
 from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.model.model_file import load_model
-from spherevlad_ros.model.ring_key import append_ring_key
+from spherevlad_ros.model.ring_key import RingSpectrum, append_ring_features
 from spherevlad_ros.training.augment import Augmenter
 from spherevlad_ros.training.loss import (
     REDUCTIONS,
@@ -88,6 +88,9 @@ class TrainConfig:
     """Train on the descriptor a model file with this `ring_key_weight` gives (the network's followed by the
     panorama's ring key, `model.ring_key`): mining, the cache and every loss term use it. 0 (default): the
     network's descriptor alone."""
+    ring_spectrum: dict | None = None
+    """{weight, rings, harmonics}: the ring spectrum as well, as a model file with this `ring_spectrum` appends it
+    (`model.ring_key.RingSpectrum`). None (default): none."""
     init_from: str | None = None
     """Checkpoint (a `last.pt`) or model file (a shipped `spherevlad_ros/models/<name>.pt`) whose network weights
     start a run that has no checkpoint of its own to resume; optimiser, scheduler and step count start fresh
@@ -128,6 +131,8 @@ class TrainConfig:
             raise ValueError("ordinal_weight needs mining 'cached'")
         if not math.isfinite(self.ring_key_weight) or self.ring_key_weight < 0.0:
             raise ValueError("ring_key_weight must be a finite number >= 0")
+        if self.ring_spectrum is not None:
+            RingSpectrum.from_dict(self.ring_spectrum)
 
 
 class TupleDataset(Dataset):
@@ -391,10 +396,16 @@ class Trainer:
         self.cache_step = self.step
 
     def _describe(self, net: nn.Module, panoramas: torch.Tensor) -> torch.Tensor:
-        """The descriptors training works with: the network's, with the ring key appended if configured."""
+        """The descriptors training works with: the network's, with the ring key and spectrum appended if configured."""
         out = net(panoramas)
         weight = self.config.ring_key_weight
-        return append_ring_key(out, panoramas, weight) if weight > 0.0 else out
+        spectrum = self.config.ring_spectrum
+        if weight <= 0.0 and spectrum is None:
+            return out
+        s = RingSpectrum.from_dict(spectrum) if spectrum is not None else None
+        if s is None:
+            return append_ring_features(out, panoramas, weight)
+        return append_ring_features(out, panoramas, weight, s.weight, s.rings, s.harmonics)
 
     def _lazy_inputs(
         self, indices: torch.Tensor, seeds: torch.Tensor, idx: torch.Tensor, extra: torch.Tensor | None
