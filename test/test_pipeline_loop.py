@@ -127,7 +127,8 @@ def test_spherevlad_backend_runs_end_to_end(frames):
         run(pipeline, frames[:25])
         stats = pipeline.stats()
         assert stats["backend"] == "spherevlad++" and stats["database_size"] == stats["submaps"] > 0
-        # the shipped file appends the ring key (512 + 64 values); the untrained stand-in has none
-        assert pipeline.pipeline.db.dim == (576 if pipeline.pipeline.trained else 512)
+        # the shipped file appends the ring key and the ring spectrum (512 + 64 + 16 x 8 values); the untrained
+        # stand-in has neither
+        assert pipeline.pipeline.db.dim == (704 if pipeline.pipeline.trained else 512)
         norms = np.linalg.norm(pipeline.pipeline.db.descriptors, axis=1)
         np.testing.assert_allclose(norms, 1.0, atol=1e-4)
