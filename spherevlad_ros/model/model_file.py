@@ -154,6 +154,26 @@ def _module_tensors(module: nn.Module) -> dict[str, torch.Tensor]:
     return tensors
 
 
+def _check_export(
+    model: nn.Module,
+    name: str,
+    projection: ProjectionConfig,
+    ring_key_weight: float,
+    ring_spectrum: RingSpectrum | None,
+) -> None:
+    """ValueError unless `export_model` can write these arguments as one consistent file."""
+    if not math.isfinite(ring_key_weight) or ring_key_weight < 0.0:
+        raise ValueError(f"ring_key_weight must be a finite number >= 0, got {ring_key_weight}")
+    if ring_spectrum is not None:
+        ring_spectrum.check(projection.bandwidth)
+    if name not in MODEL_NAMES:
+        raise ValueError(f"unknown model name {name!r}; choose one of {MODEL_NAMES}")
+    if getattr(model, "bandwidth", projection.bandwidth) != projection.bandwidth:
+        raise ValueError(f"projection bandwidth {projection.bandwidth} != model bandwidth {model.bandwidth}")
+    if bool(getattr(model, "use_attention", name == "spherevlad++")) != (name == "spherevlad++"):
+        raise ValueError(f"model name {name!r} does not match the network (spherevlad++ is the one with attention)")
+
+
 def export_model(
     model: SphereVLADNet,
     path: str | Path,
@@ -172,16 +192,7 @@ def export_model(
     """
     projection = projection or ProjectionConfig(bandwidth=getattr(model, "bandwidth", 32))
     ring_key_weight = float(ring_key_weight)
-    if not math.isfinite(ring_key_weight) or ring_key_weight < 0.0:
-        raise ValueError(f"ring_key_weight must be a finite number >= 0, got {ring_key_weight}")
-    if ring_spectrum is not None:
-        ring_spectrum.check(projection.bandwidth)
-    if name not in MODEL_NAMES:
-        raise ValueError(f"unknown model name {name!r}; choose one of {MODEL_NAMES}")
-    if getattr(model, "bandwidth", projection.bandwidth) != projection.bandwidth:
-        raise ValueError(f"projection bandwidth {projection.bandwidth} != model bandwidth {model.bandwidth}")
-    if bool(getattr(model, "use_attention", name == "spherevlad++")) != (name == "spherevlad++"):
-        raise ValueError(f"model name {name!r} does not match the network (spherevlad++ is the one with attention)")
+    _check_export(model, name, projection, ring_key_weight, ring_spectrum)
     net = copy.deepcopy(model).to("cpu").eval()
     if isinstance(net, SphereVLADNet):
         net = net.for_inference()
