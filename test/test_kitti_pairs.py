@@ -10,8 +10,9 @@ same way (the same kind of input as the pair), and the builder's accumulated sub
 The check: the 1500 submap's nearest neighbour among the 720 submap and the distractors is the 720 submap.
 
 Measured (descriptor distance from 1500 to 720, and to the nearest distractor): shipped SphereVLAD++ (round 7:
-SphereVLAD's weights fine-tuned with attention; height signal, invariant, 4-slice, canonical yaw) 0.283, 0.371
-(03/scan 5); shipped SphereVLAD 0.340, but 03/scan 6 at 0.302 (an expected failure); Scan Context 0.224, 0.346
+SphereVLAD's weights fine-tuned with attention; height signal, invariant, 4-slice, canonical yaw; the ring key and
+the ring spectrum appended) 0.309, 0.376 (03/scan 5); the same weights alone 0.283, 0.371, with the ring key only
+0.201, 0.265; shipped SphereVLAD 0.340, but 03/scan 6 at 0.302 (an expected failure); Scan Context 0.224, 0.346
 (03/submap 2); histogram 0.202, 0.324 (00/scan 7). Earlier files: round 6's SphereVLAD++ 0.306 against 0.322;
 the range-signal files SphereVLAD++ 0.170 against 0.198, SphereVLAD 0.493 against 0.587.
 The pair is for testing only, never for training.
