@@ -56,14 +56,15 @@ class SpatialAttention(nn.Module):
         return self.gamma * torch.stack(outs).view(b, c, h, w) + x
 
     def _infer(self, x: torch.Tensor) -> torch.Tensor:
-        """The forward without autograd, the same softmax in fewer passes over each N x N map.
+        """The forward without autograd, the same softmax in fewer passes over the N x N maps.
 
-        The three 1x1 convolutions are one matmul, which also emits a row of ones after V. Per sample the transposed
-        map S^T = K^T Q is exponentiated in place and V's product (its extra row: the column sums) is divided by the
-        sums afterwards, so the map is written once and read once in its own layout. The query is scaled by
-        log2(e) so the map is raised with exp2, which is cheaper than exp on CPU (2^(S log2 e) = e^S). exp2 is
-        applied without the column maximum when |S| log2(e) <= max ||q|| max ||k|| stays below 86 (no float32
-        overflow or underflow to zero): the same weights, one pass fewer.
+        The three 1x1 convolutions are one matmul, which also emits a row of ones after V. The transposed maps
+        S^T = K^T Q are formed for a block of queries of all samples at once, exponentiated in place, and V's
+        product (its extra row: the column sums) is divided by the sums afterwards, so a block is written once
+        and read once while it is in the CPU's cache. The query is scaled by log2(e) so the map is raised with
+        exp2, which is cheaper than exp on CPU (2^(S log2 e) = e^S). exp2 is applied without the column maximum
+        when |S| log2(e) <= max ||q|| max ||k|| stays below 86 for every sample (no float32 overflow or
+        underflow to zero): the same weights, one pass fewer.
         """
         b, c, h, w = x.shape
         n = h * w
@@ -78,14 +79,20 @@ class SpatialAttention(nn.Module):
         qkv = torch.matmul(weight, x.reshape(b, c, n)).add_(bias.view(1, -1, 1))  # [B, (q, k, v, 1), N]
         squares = qkv[:, : 2 * qk].square()
         bound = (squares[:, :qk].sum(1).amax(1) * squares[:, qk:].sum(1).amax(1)).sqrt()
+        shift = not bool((bound < 86.0).all())
+        query, key_t, value = qkv[:, :qk], qkv[:, qk : 2 * qk].transpose(1, 2), qkv[:, 2 * qk :]
         out = x.new_empty(b, c, n)
-        # one map and one product buffer for all samples: a fresh N x N tensor per sample costs its page faults
-        scores = x.new_empty(n, n)
-        product = x.new_empty(c + 1, n)
-        for i in range(b):
-            torch.mm(qkv[i, qk : 2 * qk].t(), qkv[i, :qk], out=scores)
-            if not bool(bound[i] < 86.0):
-                scores.sub_(scores.amax(0, keepdim=True))
-            torch.mm(qkv[i, 2 * qk :], scores.exp2_(), out=product)  # [C + 1, N]: V exp(S^T), then the column sums
-            torch.div(product[:c], product[c], out=out[i])
+        # 128 queries a block: a block of maps is 256 kB per sample; buffers reused, as fresh ones cost page faults
+        block = min(n, 128)
+        scores = x.new_empty(b, n, block)
+        product = x.new_empty(b, c + 1, block)
+        for j in range(0, n, block):
+            k = min(block, n - j)
+            s = scores[:, :, :k]
+            torch.bmm(key_t, query[:, :, j : j + k], out=s)
+            if shift:
+                s.sub_(s.amax(1, keepdim=True))
+            p = product[:, :, :k]
+            torch.bmm(value, s.exp2_(), out=p)  # [B, C + 1, k]: V exp(S^T), then the column sums
+            torch.div(p[:, :c], p[:, c:], out=out[:, :, j : j + k])
         return out.view(b, c, h, w).mul_(self.gamma).add_(x)
