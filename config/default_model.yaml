@@ -111,15 +111,15 @@ validation:
 
 # What ships (docs/model_card.md): the trained weights in the invariant variant (spherevlad_ros/model/network.py:
 # NetVLAD over the 8 column-rolled copies, the same descriptor for every column roll) with the training projection,
-# whose canonical turn (`canonical_yaw`) makes the descriptor the same at every yaw. SphereVLAD++ also appends the
+# whose canonical turn (`canonical_yaw`) makes the descriptor the same at every yaw. Both networks also append the
 # panorama's ring key (its mean height per range ring, Scan Context's ring key) and its ring spectrum (the
 # magnitudes of azimuthal harmonics 1..8 of 16 coarse rings), each at equal weight (model/ring_key.py,
 # docs/model_card.md "The ring key appended", "The ring spectrum appended"). None changes the weights.
 export:
   variant: invariant
   projection: {subcolumns: 4, canonical_yaw: true, signal: height}
-  ring_key_weight: {spherevlad++: 1.0}
-  ring_spectrum: {spherevlad++: {weight: 1.0, rings: 16, harmonics: 8}}
+  ring_key_weight: {spherevlad++: 1.0, spherevlad: 1.0}
+  ring_spectrum: {spherevlad++: {weight: 1.0, rings: 16, harmonics: 8}, spherevlad: {weight: 1.0, rings: 16, harmonics: 8}}
 
 output: {dir: spherevlad_ros/models, checkpoint_dir: runs/default_model, cache_dir: cache/submaps}
 

@@ -12,7 +12,8 @@ The check: the 1500 submap's nearest neighbour among the 720 submap and the dist
 Measured (descriptor distance from 1500 to 720, and to the nearest distractor): shipped SphereVLAD++ (round 7:
 SphereVLAD's weights fine-tuned with attention; height signal, invariant, 4-slice, canonical yaw; the ring key and
 the ring spectrum appended) 0.309, 0.376 (03/scan 5); the same weights alone 0.283, 0.371, with the ring key only
-0.201, 0.265; shipped SphereVLAD 0.340, but 03/scan 6 at 0.302 (an expected failure); Scan Context 0.224, 0.346
+0.201, 0.265; shipped SphereVLAD (round 6's weights; the ring key and the ring spectrum appended) 0.327,
+0.364 (03/scan 5), its weights alone 0.340, but 03/scan 6 at 0.302; Scan Context 0.224, 0.346
 (03/submap 2); histogram 0.202, 0.324 (00/scan 7). Earlier files: round 6's SphereVLAD++ 0.306 against 0.322;
 the range-signal files SphereVLAD++ 0.170 against 0.198, SphereVLAD 0.493 against 0.587.
 The pair is for testing only, never for training.
@@ -90,12 +91,7 @@ def _descriptor(name: str):
     "name",
     [
         "spherevlad++",
-        pytest.param(
-            "spherevlad",
-            marks=pytest.mark.xfail(
-                reason="the height-signal SphereVLAD (round 6) ranks 03/scan 6 (0.302) before 720 (0.340)", strict=True
-            ),
-        ),
+        "spherevlad",
         "scancontext",
         "histogram",
     ],
