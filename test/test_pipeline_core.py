@@ -263,6 +263,24 @@ def test_runner_applies_the_guard_rules_of_the_node(frames):
             assert expected <= set(warned)
 
 
+def test_an_idle_runner_answers_wait_idle_within_its_timeout(frames):
+    """The processing thread waits for clouds without holding the lock `wait_idle` needs, so a caller (the replay's
+    end) is never starved of it: each call returns within about its timeout."""
+    config = fast_config()
+    with ThreadedPipeline(PlaceRecognitionPipeline(config, descriptor=TinyDescriptor())) as pipeline:
+        runner = ScanRunner(pipeline, config.input, lambda *_: None, block_when_full=True)
+        for i, frame in enumerate(frames[:6]):
+            runner.submit(
+                lambda i=i: (1.0 + 0.1 * i, "lidar"), lambda f=frame, i=i: (Scan(1.0 + 0.1 * i, f.points), [])
+            )
+            start = time.monotonic()
+            assert runner.wait_idle(5.0), f"scan {i}"
+            # the contract: it returns within about its timeout (a starved caller waited tens of seconds)
+            assert time.monotonic() - start < 20.0, f"scan {i}: wait_idle(5.0) took {time.monotonic() - start:.0f} s"
+        runner.close()
+        assert runner.scans_processed == 6
+
+
 def test_runner_resets_on_a_backwards_time_jump_when_asked(frames):
     """input.reset_on_time_jump: a bag restarted (stamps 10 s back) resets the session and its clouds are used,
     counted; a small step back is still dropped, and the clouds behind a single far-ahead stamp are the guard's

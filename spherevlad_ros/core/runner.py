@@ -60,13 +60,19 @@ class IntakeQueue:
             return dropped
 
     def get(self, timeout: float) -> Scan | None:
-        """Oldest item, or None after `timeout` seconds."""
+        """Oldest item, or None after `timeout` seconds (0: at once)."""
         with self._cond:
-            if not self._items:
+            if not self._items and timeout > 0.0:
                 self._cond.wait(timeout)
             item = self._items.popleft() if self._items else None
             self._cond.notify_all()
             return item
+
+    def wait_for_item(self, timeout: float) -> None:
+        """Block until an item is queued, `wake` is called or `timeout` seconds pass."""
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout)
 
     def clear(self) -> int:
         with self._cond:
@@ -190,8 +196,10 @@ class ScanRunner:
 
     def _loop(self) -> None:
         while not self._stop.is_set():
+            # wait outside the idle lock: holding it while blocked would starve `wait_idle` of it
+            self.queue.wait_for_item(0.1)
             with self._idle:
-                scan = self.queue.get(timeout=0.1)
+                scan = self.queue.get(timeout=0.0)
                 self._busy = scan is not None
             if scan is None:
                 continue
