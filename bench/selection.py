@@ -13,7 +13,12 @@ score = mean of three R@1 figures (%), all on selection data, none held out:
 The rule that uses it: a candidate replaces the shipped file only with a lead of at least 0.5 points; held-out
 figures are computed after the choice. Prints a table (and with --json writes the figures).
 
+With --perturbed a fourth figure joins the mean: the same drives' perturbed queries (+-3 m, +-30 deg) and offset
+queries (0 / 1 / 2 / 3 m at a random yaw), at most 40 per set and drive, full submaps, pooled into one R@1 (the
+4-figure score is not comparable with the 3-figure one; docs/model_card.md says which rounds use it).
+
     .venv/bin/python bench/selection.py --model spherevlad_ros/models/spherevlad++.pt --model runs/x.pt [--json OUT]
+        [--perturbed]
 """
 
 from __future__ import annotations
@@ -60,6 +65,21 @@ def validation_revisits(models: list[Path]) -> dict[str, dict[str, list[int]]]:
     return out
 
 
+def validation_perturbed(models: list[Path]) -> dict[str, list[int]]:
+    """Per model: [found, queries] of the validation drives' perturbed and offset queries, pooled."""
+    config = ProtocolConfig(sets=("perturbed", "offset"), max_queries=40)
+    descriptors = {str(m): SphereVladDescriptor(m, device="cpu") for m in models}
+    out = {str(m): [0, 0] for m in models}
+    for preset, sensor, seed in VALIDATION_DRIVES:
+        src = sources.sim_source(preset, sensor, seed, 400.0, "both", 2.0)
+        data = prepare(src.frames, config, cache_dir=_default_cache(), fingerprint=src.fingerprint, progress=False)
+        for key, descriptor in descriptors.items():
+            for figures in evaluate_descriptor(descriptor, data, config)["sets"].values():
+                out[key][0] += round(figures["recall_at_1"] * figures["queries"])
+                out[key][1] += figures["queries"]
+    return out
+
+
 def kitti_density(model: Path) -> dict[str, float]:
     """R@1 (%) per density cell of the model on KITTI 00-02 queries (bench/place_recognition.py)."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -76,18 +96,28 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", type=Path, action="append", required=True, help="candidate model file (repeatable)")
     p.add_argument("--json", type=Path, default=None, help="write the figures here")
+    p.add_argument("--perturbed", action="store_true", help="add the perturbed and offset queries as a 4th figure")
     args = p.parse_args()
     set_torch_threads(1)
     revisits = validation_revisits(args.model)
+    perturbed = validation_perturbed(args.model) if args.perturbed else {}
     rows = {}
-    print(f"{'candidate':<60} {'same':>10} {'reverse':>10} {'00-02 density':>14} {'score':>7}")
+    extra = f" {'perturbed':>10}" if args.perturbed else ""
+    print(f"{'candidate':<60} {'same':>10} {'reverse':>10} {'00-02 density':>14}{extra} {'score':>7}")
     for model in args.model:
         (same, n_same), (rev, n_rev) = revisits[str(model)]["same"], revisits[str(model)]["reverse"]
         density = kitti_density(model)
         figures = [100.0 * same / max(n_same, 1), 100.0 * rev / max(n_rev, 1), sum(density.values()) / len(density)]
-        score = sum(figures) / 3.0
-        rows[str(model)] = {"same": [same, n_same], "reverse": [rev, n_rev], "density": density, "score": score}
-        print(f"{model!s:<60} {figures[0]:10.1f} {figures[1]:10.1f} {figures[2]:14.1f} {score:7.2f}", flush=True)
+        row: dict = {"same": [same, n_same], "reverse": [rev, n_rev], "density": density}
+        if args.perturbed:
+            found, queries = perturbed[str(model)]
+            figures.append(100.0 * found / max(queries, 1))
+            row["perturbed"] = [found, queries]
+        row["score"] = score = sum(figures) / len(figures)
+        rows[str(model)] = row
+        cells = " ".join(f"{f:10.1f}" for f in figures[:2]) + f" {figures[2]:14.1f}"
+        cells += f" {figures[3]:10.1f}" if args.perturbed else ""
+        print(f"{model!s:<60} {cells} {score:7.2f}", flush=True)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows, indent=2))
