@@ -28,6 +28,7 @@ import json
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -48,36 +49,35 @@ VALIDATION_DRIVES = (
 )
 
 
-def validation_revisits(models: list[Path]) -> dict[str, dict[str, list[int]]]:
-    """Per model: [found, queries] of the pooled same- and reverse-direction revisits of the validation drives."""
-    config = ProtocolConfig(sets=("revisits",))
+def _pooled(models: list[Path], config: ProtocolConfig, bucket: Callable[[str], str | None]) -> dict:
+    """Per model and bucket: [found, queries] over the validation drives; `bucket` maps a set name to its bucket
+    (None: not counted)."""
     descriptors = {str(m): SphereVladDescriptor(m, device="cpu") for m in models}
-    out = {str(m): {"same": [0, 0], "reverse": [0, 0]} for m in models}
+    out: dict[str, dict[str, list[int]]] = {str(m): {} for m in models}
     for preset, sensor, seed in VALIDATION_DRIVES:
         src = sources.sim_source(preset, sensor, seed, 400.0, "both", 2.0)
         data = prepare(src.frames, config, cache_dir=_default_cache(), fingerprint=src.fingerprint, progress=False)
         for key, descriptor in descriptors.items():
             for name, figures in evaluate_descriptor(descriptor, data, config)["sets"].items():
-                direction = name.removeprefix("revisits_")
-                if direction in out[key]:
-                    out[key][direction][0] += round(figures["recall_at_1"] * figures["queries"])
-                    out[key][direction][1] += figures["queries"]
+                target = bucket(name)
+                if target is not None:
+                    counts = out[key].setdefault(target, [0, 0])
+                    counts[0] += round(figures["recall_at_1"] * figures["queries"])
+                    counts[1] += figures["queries"]
     return out
+
+
+def validation_revisits(models: list[Path]) -> dict[str, dict[str, list[int]]]:
+    """Per model: [found, queries] of the pooled same- and reverse-direction revisits of the validation drives."""
+    directions = {"revisits_same": "same", "revisits_reverse": "reverse"}
+    out = _pooled(models, ProtocolConfig(sets=("revisits",)), directions.get)
+    return {key: {d: counts.get(d, [0, 0]) for d in ("same", "reverse")} for key, counts in out.items()}
 
 
 def validation_perturbed(models: list[Path]) -> dict[str, list[int]]:
     """Per model: [found, queries] of the validation drives' perturbed and offset queries, pooled."""
-    config = ProtocolConfig(sets=("perturbed", "offset"), max_queries=40)
-    descriptors = {str(m): SphereVladDescriptor(m, device="cpu") for m in models}
-    out = {str(m): [0, 0] for m in models}
-    for preset, sensor, seed in VALIDATION_DRIVES:
-        src = sources.sim_source(preset, sensor, seed, 400.0, "both", 2.0)
-        data = prepare(src.frames, config, cache_dir=_default_cache(), fingerprint=src.fingerprint, progress=False)
-        for key, descriptor in descriptors.items():
-            for figures in evaluate_descriptor(descriptor, data, config)["sets"].values():
-                out[key][0] += round(figures["recall_at_1"] * figures["queries"])
-                out[key][1] += figures["queries"]
-    return out
+    out = _pooled(models, ProtocolConfig(sets=("perturbed", "offset"), max_queries=40), lambda _name: "all")
+    return {key: counts.get("all", [0, 0]) for key, counts in out.items()}
 
 
 def kitti_density(model: Path) -> dict[str, float]:
