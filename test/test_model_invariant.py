@@ -105,14 +105,29 @@ def test_for_inference_folds_batch_norm_without_changing_outputs_or_weights(vari
         fast.train()
 
 
+def _cloud_with_a_cluster(seed: int) -> np.ndarray:
+    """8000 points: uniform clutter within 40 m and a dense cluster off the origin."""
+    rng = np.random.default_rng(seed)
+    return np.concatenate([rng.uniform(-40, 40, (6000, 3)), rng.normal([8, 3, 1], 2, (2000, 3))]).astype(np.float32)
+
+
+def _assert_unit_batched_and_roll_invariant(model, points: np.ndarray, d: np.ndarray) -> None:
+    """d (the model's descriptor of points) is a unit vector, equals the batched one and survives column rolls."""
+    assert abs(float(np.linalg.norm(d)) - 1.0) < 1e-5
+    np.testing.assert_allclose(model.encode_batch([points, points[::2]])[0], d, atol=1e-5)
+    pano = torch.from_numpy(model.project(points))[None, None]
+    for k in (1, 5, 31):
+        moved = model.encode_panoramas(torch.roll(pano, k, dims=3))
+        assert float((moved - model.encode_panoramas(pano)).norm()) < 1e-5, k
+
+
 @pytest.mark.parametrize("name", ["spherevlad++", "spherevlad"])
 def test_shipped_model_is_the_invariant_variant_and_exactly_roll_invariant(name: str) -> None:
     from spherevlad_ros.model import default_model_path
 
     loaded = load_model(default_model_path(name), device="cpu")
     assert loaded.variant == "invariant" and loaded.projection.subcolumns == 4
-    rng = np.random.default_rng(1)
-    points = np.concatenate([rng.uniform(-40, 40, (6000, 3)), rng.normal([8, 3, 1], 2, (2000, 3))]).astype(np.float32)
+    points = _cloud_with_a_cluster(1)
     pano = torch.from_numpy(loaded.project(points))[None, None]
     base = loaded.encode_panoramas(pano)
     for k in (1, 3, 8, 21, 63):
@@ -214,19 +229,13 @@ def test_ring_key_is_appended_at_its_weight_and_keeps_roll_invariance(tmp_path) 
     assert ring.dim == 512 + 32 and ring.metadata["ring_key_weight"] == 0.5 and ring.ring_key_weight == 0.5
     assert plain.dim == 512 and plain.ring_key_weight == 0.0 and ring.identity != plain.identity
     assert ring.sha256 == plain.sha256
-    rng = np.random.default_rng(2)
-    points = np.concatenate([rng.uniform(-40, 40, (6000, 3)), rng.normal([8, 3, 1], 2, (2000, 3))]).astype(np.float32)
+    points = _cloud_with_a_cluster(2)
     d, base = ring.encode_points(points), plain.encode_points(points)
     scale = 1.0 / np.sqrt(1.25)
     np.testing.assert_allclose(d[:512], base * scale, atol=1e-6)
     key = ring.project(points).mean(1)
     np.testing.assert_allclose(d[512:], 0.5 * scale * key / np.linalg.norm(key), atol=1e-6)
-    assert abs(float(np.linalg.norm(d)) - 1.0) < 1e-5
-    np.testing.assert_allclose(ring.encode_batch([points, points[::2]])[0], d, atol=1e-5)
-    pano = torch.from_numpy(ring.project(points))[None, None]
-    for k in (1, 5, 31):
-        moved = ring.encode_panoramas(torch.roll(pano, k, dims=3))
-        assert float((moved - ring.encode_panoramas(pano)).norm()) < 1e-5, k
+    _assert_unit_batched_and_roll_invariant(ring, points, d)
 
 
 def test_ring_key_weight_is_checked_and_kept_by_rescripting(tmp_path) -> None:
@@ -254,20 +263,14 @@ def test_ring_spectrum_is_appended_and_keeps_roll_invariance(tmp_path) -> None:
     assert spec.dim == 512 + 32 + 8 * 4 and spec.ring_spectrum == spectrum and ring.ring_spectrum is None
     assert spec.metadata["ring_spectrum"] == {"weight": 0.5, "rings": 8, "harmonics": 4}
     assert spec.sha256 == ring.sha256 and spec.identity != ring.identity
-    rng = np.random.default_rng(3)
-    points = np.concatenate([rng.uniform(-40, 40, (6000, 3)), rng.normal([8, 3, 1], 2, (2000, 3))]).astype(np.float32)
+    points = _cloud_with_a_cluster(3)
     d, base = spec.encode_points(points), ring.encode_points(points)
     scale = np.sqrt(2.0) / np.sqrt(2.25)  # [d, k] / sqrt(2) -> [d, k, 0.5 s] / sqrt(2.25)
     np.testing.assert_allclose(d[:544], base * scale, atol=1e-6)
     coarse = spec.project(points).reshape(8, 4, 32).mean(1)  # 8 coarse rings of 4 rows
     magnitudes = (np.abs(np.fft.rfft(coarse, axis=1))[:, 1:5] / 32).ravel()  # harmonics 1..4
     np.testing.assert_allclose(d[544:], 0.5 / np.sqrt(2.25) * magnitudes / np.linalg.norm(magnitudes), atol=1e-6)
-    assert abs(float(np.linalg.norm(d)) - 1.0) < 1e-5
-    np.testing.assert_allclose(spec.encode_batch([points, points[::2]])[0], d, atol=1e-5)
-    pano = torch.from_numpy(spec.project(points))[None, None]
-    for k in (1, 5, 31):
-        moved = spec.encode_panoramas(torch.roll(pano, k, dims=3))
-        assert float((moved - spec.encode_panoramas(pano)).norm()) < 1e-5, k
+    _assert_unit_batched_and_roll_invariant(spec, points, d)
 
 
 def test_ring_spectrum_is_checked_and_kept_by_rescripting(tmp_path) -> None:

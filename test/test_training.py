@@ -356,7 +356,7 @@ def test_ordinal_term_orders_the_positives_by_their_distance() -> None:
 
 
 def test_ring_key_weight_trains_on_the_model_files_descriptor() -> None:
-    from spherevlad_ros.model.ring_key import append_ring_key
+    from spherevlad_ros.model.ring_key import append_ring_features
 
     torch.manual_seed(0)
     ds = _toy_dataset()
@@ -366,7 +366,7 @@ def test_ring_key_weight_trains_on_the_model_files_descriptor() -> None:
     trainer.refresh_cache()
     assert trainer.cache.shape == (60, 8 + 8)  # the toy's 8 descriptor values and 8 panorama rows
     x = ds.panoramas[:3].unsqueeze(1)
-    ring = append_ring_key(torch.zeros(3, 8), x, 1.0)[:, 8:]  # the cache holds batch-statistics descriptors
+    ring = append_ring_features(torch.zeros(3, 8), x, 1.0)[:, 8:]  # the cache holds batch-statistics descriptors
     torch.testing.assert_close(trainer.cache[:3, 8:], ring)
     torch.testing.assert_close(trainer.cache.norm(dim=1), torch.ones(60))
     assert len(trainer.train()) == math.ceil(len(ds) / 4)

@@ -59,11 +59,9 @@ class IntakeQueue:
             self._cond.notify_all()
             return dropped
 
-    def get(self, timeout: float) -> Scan | None:
-        """Oldest item, or None after `timeout` seconds (0: at once)."""
+    def get(self) -> Scan | None:
+        """Oldest item, or None when there is none (no waiting: `wait_for_item` waits)."""
         with self._cond:
-            if not self._items and timeout > 0.0:
-                self._cond.wait(timeout)
             item = self._items.popleft() if self._items else None
             self._cond.notify_all()
             return item
@@ -199,7 +197,7 @@ class ScanRunner:
             # wait outside the idle lock: holding it while blocked would starve `wait_idle` of it
             self.queue.wait_for_item(0.1)
             with self._idle:
-                scan = self.queue.get(timeout=0.0)
+                scan = self.queue.get()
                 self._busy = scan is not None
             if scan is None:
                 continue

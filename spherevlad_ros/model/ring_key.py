@@ -93,9 +93,3 @@ def append_ring_features(
         parts.append(ring_spectrum(panoramas, rings, harmonics) * spectrum_weight)
         total += spectrum_weight * spectrum_weight
     return torch.cat(parts, 1) * (1.0 / math.sqrt(total))
-
-
-def append_ring_key(descriptors: torch.Tensor, panoramas: torch.Tensor, weight: float) -> torch.Tensor:
-    """[d, w k] / sqrt(1 + w^2) for unit descriptors d [B, D] of panoramas [B, 1, H, W] (k: unit ring keys [B, H]),
-    unit vectors of D + H values."""
-    return append_ring_features(descriptors, panoramas, weight)

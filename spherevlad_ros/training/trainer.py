@@ -277,6 +277,8 @@ class Trainer:
 
     def __init__(self, model: nn.Module, dataset: TupleDataset, config: TrainConfig | None = None):
         self.config = config or TrainConfig()
+        spectrum = self.config.ring_spectrum
+        self._ring_spectrum = RingSpectrum.from_dict(spectrum) if spectrum is not None else None
         cfg = self.config
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
         self.device = pick_device(cfg.device)
@@ -399,13 +401,12 @@ class Trainer:
         """The descriptors training works with: the network's, with the ring key and spectrum appended if configured."""
         out = net(panoramas)
         weight = self.config.ring_key_weight
-        spectrum = self.config.ring_spectrum
+        spectrum = self._ring_spectrum
         if weight <= 0.0 and spectrum is None:
             return out
-        s = RingSpectrum.from_dict(spectrum) if spectrum is not None else None
-        if s is None:
+        if spectrum is None:
             return append_ring_features(out, panoramas, weight)
-        return append_ring_features(out, panoramas, weight, s.weight, s.rings, s.harmonics)
+        return append_ring_features(out, panoramas, weight, spectrum.weight, spectrum.rings, spectrum.harmonics)
 
     def _lazy_inputs(
         self, indices: torch.Tensor, seeds: torch.Tensor, idx: torch.Tensor, extra: torch.Tensor | None
