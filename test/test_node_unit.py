@@ -159,7 +159,7 @@ def test_intake_queue_drops_the_oldest_when_full():
     assert q.put("a") is None and q.put("b") is None
     assert q.put("c") == "a"
     assert q.dropped == 1 and len(q) == 2
-    assert q.get(0.01) == "b" and q.get(0.01) == "c" and q.get(0.01) is None
+    assert q.get() == "b" and q.get() == "c" and q.get() is None
 
 
 def test_messages_from_a_candidate():
