@@ -67,16 +67,17 @@ def _pooled(models: list[Path], config: ProtocolConfig, bucket: Callable[[str], 
     return out
 
 
-def validation_revisits(models: list[Path]) -> dict[str, dict[str, list[int]]]:
+def validation_revisits(models: list[Path], shifted_m: float = 2.0) -> dict[str, dict[str, list[int]]]:
     """Per model: [found, queries] of the pooled same- and reverse-direction revisits of the validation drives."""
     directions = {"revisits_same": "same", "revisits_reverse": "reverse"}
-    out = _pooled(models, ProtocolConfig(sets=("revisits",)), directions.get)
+    out = _pooled(models, ProtocolConfig(sets=("revisits",), shifted_queries_m=shifted_m), directions.get)
     return {key: {d: counts.get(d, [0, 0]) for d in ("same", "reverse")} for key, counts in out.items()}
 
 
-def validation_perturbed(models: list[Path]) -> dict[str, list[int]]:
+def validation_perturbed(models: list[Path], shifted_m: float = 2.0) -> dict[str, list[int]]:
     """Per model: [found, queries] of the validation drives' perturbed and offset queries, pooled."""
-    out = _pooled(models, ProtocolConfig(sets=("perturbed", "offset"), max_queries=40), lambda _name: "all")
+    config = ProtocolConfig(sets=("perturbed", "offset"), max_queries=40, shifted_queries_m=shifted_m)
+    out = _pooled(models, config, lambda _name: "all")
     return {key: counts.get("all", [0, 0]) for key, counts in out.items()}
 
 
@@ -97,10 +98,13 @@ def main() -> None:
     p.add_argument("--model", type=Path, action="append", required=True, help="candidate model file (repeatable)")
     p.add_argument("--json", type=Path, default=None, help="write the figures here")
     p.add_argument("--perturbed", action="store_true", help="add the perturbed and offset queries as a 4th figure")
+    p.add_argument(
+        "--shifted-queries-m", type=float, default=2.0, help="queries' shifted centres, as the node (0: none)"
+    )
     args = p.parse_args()
     set_torch_threads(1)
-    revisits = validation_revisits(args.model)
-    perturbed = validation_perturbed(args.model) if args.perturbed else {}
+    revisits = validation_revisits(args.model, args.shifted_queries_m)
+    perturbed = validation_perturbed(args.model, args.shifted_queries_m) if args.perturbed else {}
     rows = {}
     extra = f" {'perturbed':>10}" if args.perturbed else ""
     print(f"{'candidate':<60} {'same':>10} {'reverse':>10} {'00-02 density':>14}{extra} {'score':>7}")

@@ -81,6 +81,10 @@
       # per submap, all stored): an entry's distance is the smallest over the nine pairs of views. A drive's first and
       # last submaps are one-sided, and a learned descriptor of the full submap misses them.
       one_sided_queries: true
+      # Also describe each new submap from centres this far (m) ahead of, behind, left and right of its key pose (four
+      # more descriptors, searched but not stored): a revisit in another lane or between two database key poses is
+      # then seen from a centre closer to the entry's. 0 disables. [range 0 .. 100]
+      shifted_queries_m: 2.0
       # Database search: 'exact' (numpy) or 'faiss' (flat L2 index, same results, faster for large maps). [one of:
       # 'exact', 'faiss']
       index: "exact"

@@ -11,6 +11,7 @@ from spherevlad_ros.core.geometry import yaw_of
 from spherevlad_ros.descriptors.base import L2Distances
 from spherevlad_ros.descriptors.histogram import HistogramDescriptor
 from spherevlad_ros.descriptors.scancontext import ScanContextDescriptor
+from spherevlad_ros.errors import ConfigError
 from spherevlad_ros.evaluation.metrics import (
     chance_recall,
     first_correct_ranks,
@@ -347,6 +348,7 @@ def test_revisit_queries_are_also_searched_with_their_one_sided_cuts(drive_data)
     assert len(data.query_cuts[0][1].scan_stamps) < len(data.database[1].scan_stamps)  # a cut, not the submap
 
     descriptor = HistogramDescriptor()
+    config = dataclasses.replace(config, shifted_queries_m=0.0)  # the cuts alone here; the shifts are tested below
     both = evaluate_descriptor(descriptor, data, config)["sets"]
     full = evaluate_descriptor(descriptor, dataclasses.replace(data, query_cuts=[]), config)["sets"]
     db = encode(descriptor, [s.points for s in data.database], 16)
@@ -363,6 +365,39 @@ def test_revisit_queries_are_also_searched_with_their_one_sided_cuts(drive_data)
         assert score(d, qs, db_positions(data), config) == both[qs.name]
     off = prepare(frames, dataclasses.replace(config, one_sided_queries=False, sets=("revisits",)), progress=False)
     assert off.query_cuts == [] and off.info["revisit_one_sided_queries"] is False
+
+
+def test_every_query_is_also_searched_from_its_shifted_centres(drive_data):
+    from spherevlad_ros.core.matching import shifted_views
+
+    _, config, data = drive_data
+    assert config.shifted_queries_m == 2.0  # the default, as the pipeline's matching.shifted_queries_m
+    descriptor = HistogramDescriptor()
+    shifted = evaluate_descriptor(descriptor, data, config)["sets"]
+    plain_config = dataclasses.replace(config, shifted_queries_m=0.0)
+    plain = evaluate_descriptor(descriptor, data, plain_config)["sets"]
+    db = encode(descriptor, [s.points for s in data.database], 16)
+    sides = [encode(descriptor, [c.points for c in cuts], 16) for cuts in data.query_cuts]
+    changed = 0
+    for qs in data.query_sets:
+        revisit = qs.reuse_database_descriptors
+        clouds = [data.database[i].points for i in qs.source] if revisit else qs.points
+        q = db[qs.source] if revisit else encode(descriptor, qs.points, 16)
+        d = distance_matrix(descriptor, q, db)
+        if revisit:
+            for a in [db, *sides]:
+                for b in [db, *sides]:
+                    d = np.minimum(d, distance_matrix(descriptor, a[qs.source], b))
+        assert score(d, qs, db_positions(data), plain_config) == plain[qs.name]
+        for k in range(4):  # each centre against the entries (and, for revisits, their cuts)
+            view = encode(descriptor, [shifted_views(c, 2.0)[k] for c in clouds], 16)
+            for b in [db, *sides] if revisit else [db]:
+                d = np.minimum(d, distance_matrix(descriptor, view, b))
+        assert score(d, qs, db_positions(data), config) == shifted[qs.name]
+        changed += shifted[qs.name] != plain[qs.name]
+    assert changed > 0  # the shifted centres find other entries for some queries of this drive
+    with pytest.raises(ConfigError, match="shifted_queries_m"):
+        ProtocolConfig(shifted_queries_m=-1.0)
 
 
 def db_positions(data) -> np.ndarray:

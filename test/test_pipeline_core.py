@@ -372,7 +372,7 @@ def test_one_sided_queries_encode_the_cuts_and_store_them_as_the_entrys_views():
     middle = pending[1]
     for enabled, calls in ((True, 3), (False, 1)):
         desc = TinyDescriptor()
-        config = PipelineConfig.from_dict({"matching.one_sided_queries": enabled})
+        config = PipelineConfig.from_dict({"matching.one_sided_queries": enabled, "matching.shifted_queries_m": 0.0})
         pipeline = PlaceRecognitionPipeline(config, descriptor=desc)
         pipeline.add_submap(middle)
         assert desc.calls == calls and len(pipeline.db) == 1
@@ -384,5 +384,61 @@ def test_one_sided_queries_encode_the_cuts_and_store_them_as_the_entrys_views():
         else:
             assert views is None
     desc = TinyDescriptor()
-    PlaceRecognitionPipeline(PipelineConfig(), descriptor=desc).add_submap(pending[0])  # the drive's start
+    config = PipelineConfig.from_dict({"matching.shifted_queries_m": 0.0})
+    PlaceRecognitionPipeline(config, descriptor=desc).add_submap(pending[0])  # the drive's start
     assert desc.calls == 2  # the full submap and its one-sided cut behind (the key scan only); ahead is all of it
+
+
+class PlanarDescriptor(TinyDescriptor):
+    """Mean x and y of a cloud (translation-sensitive, unlike the histogram): shows which centre a view has."""
+
+    def compute(self, points):
+        self.calls += 1
+        mean = np.asarray(points, np.float64)[:, :2].mean(0)
+        return np.array([*mean, 0, 0, 0, 0, 0, 1.0], np.float32)
+
+
+def test_shifted_queries_are_searched_from_four_centres_and_not_stored(monkeypatch):
+    from spherevlad_ros.core import pipeline as pipeline_module
+    from spherevlad_ros.core.matching import find_matches, shifted_views
+    from spherevlad_ros.core.submaps import SubmapBuilder, SubmapConfig
+
+    cloud = np.random.default_rng(1).normal(0, 3, (300, 4)).astype(np.float32)
+    views = shifted_views(cloud, 2.0)
+    assert len(views) == 4 and shifted_views(cloud, 0.0) == []
+    np.testing.assert_allclose([v[:, :2].mean(0) - cloud[:, :2].mean(0) for v in views],
+                               [[-2, 0], [2, 0], [0, -2], [0, 2]], atol=1e-5)  # fmt: skip
+    assert all(np.array_equal(v[:, 2:], cloud[:, 2:]) for v in views)
+
+    builder = SubmapBuilder(SubmapConfig(spacing=4.0, window=8.0, voxel_size=0.0), deferred=True)
+    pending = []
+    for k in range(14):
+        pose = np.eye(4)
+        pose[0, 3] = float(k)
+        pending += builder.add(cloud[:, :3], pose, float(k))
+    submap = pending[1]
+    points = submap.build().points
+    searched = []
+
+    def recording(db, descriptor, query, *args):
+        searched.append((np.asarray(query), find_matches(db, descriptor, query, *args)))
+        return searched[-1][1]
+
+    monkeypatch.setattr(pipeline_module, "find_matches", recording)
+    for shift, calls in ((2.0, 5), (0.0, 1)):
+        desc = PlanarDescriptor()
+        config = PipelineConfig.from_dict(
+            {"matching.one_sided_queries": False, "matching.shifted_queries_m": shift, "matching.max_distance": 1e-3,
+             "matching.exclude_recent_s": 0.0, "matching.exclude_recent_m": 0.0, "verification.enabled": False}
+        )  # fmt: skip
+        pipeline = PlaceRecognitionPipeline(config, descriptor=desc)
+        # an entry whose key pose lies 2 m to the left of the new submap's: only the left centre sees it as it is
+        entry = DatabaseEntry(stamp=-100.0, pose=np.eye(4), frame="", session="s", distance=-100.0)
+        pipeline.db.add(desc.compute(points - np.array([0.0, 2.0, 0.0], np.float32)), entry)
+        desc.calls = 0
+        pipeline.add_submap(submap)
+        assert desc.calls == calls and len(pipeline.db) == 2
+        assert pipeline.db.entries[1].views is None  # the shifted views are searched, never stored
+        views, matches = searched[-1]
+        assert len(views) == calls
+        assert [m.row for m in matches] == ([0] if shift else [])

@@ -103,6 +103,8 @@ def register(subparsers: Any) -> None:
         action="store_false",
         help="revisits: search with the full submap only (default: also its one-sided cuts, as the node does)",
     )
+    shifted = "also search every query from centres this far ahead, behind, left and right, as the node does"
+    q.add_argument("--shifted-queries-m", type=float, default=2.0, help=f"{shifted} (default 2, 0: not)")
     q.add_argument("--seed", type=int, default=0, help="seed of the query perturbations")
 
     o = p.add_argument_group("output")
@@ -190,6 +192,7 @@ def _config(args: argparse.Namespace) -> Any:
         revisit_exclude_m=args.exclude_m,
         revisit_exclude_s=args.exclude_s,
         one_sided_queries=args.one_sided_queries,
+        shifted_queries_m=args.shifted_queries_m,
         sets=tuple(s.strip() for s in args.sets.split(",") if s.strip()),
         seed=args.seed,
     )

@@ -139,6 +139,14 @@ class MatchingConfig:
         "descriptors per submap, all stored): an entry's distance is the smallest over the nine pairs of views. "
         "A drive's first and last submaps are one-sided, and a learned descriptor of the full submap misses them.",
     )
+    shifted_queries_m: float = param(
+        2.0,
+        "Also describe each new submap from centres this far (m) ahead of, behind, left and right of its key pose "
+        "(four more descriptors, searched but not stored): a revisit in another lane or between two database key "
+        "poses is then seen from a centre closer to the entry's. 0 disables.",
+        0.0,
+        100.0,
+    )
     index: str = param(
         "exact",
         "Database search: 'exact' (numpy) or 'faiss' (flat L2 index, same results, faster for large maps).",

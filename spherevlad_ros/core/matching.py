@@ -22,6 +22,24 @@ class Match:
     yaw: float | None = None
 
 
+SHIFT_DIRECTIONS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+"""Unit directions (x ahead, y left, in the submap frame) of the centres of `shifted_views`."""
+
+
+def shifted_views(points: np.ndarray, shift: float) -> list[np.ndarray]:
+    """The cloud (N, >=3) seen from centres `shift` metres ahead of, behind, left and right of its origin: one
+    translated copy per `SHIFT_DIRECTIONS` (none for `shift` <= 0), extra columns kept."""
+    if shift <= 0.0:
+        return []
+    views = []
+    for dx, dy in SHIFT_DIRECTIONS:
+        view = np.array(points, dtype=np.float32, copy=True)
+        view[:, 0] -= np.float32(dx * shift)
+        view[:, 1] -= np.float32(dy * shift)
+        views.append(view)
+    return views
+
+
 def recent_mask(
     db: DescriptorDatabase, stamp: float, distance: float, config: MatchingConfig, session_start: int = 0
 ) -> np.ndarray:
@@ -61,8 +79,9 @@ def find_matches(
 ) -> list[Match]:
     """Top-k database entries within `max_distance` of `query`, closest first, recent ones excluded.
 
-    `query` is one descriptor (D,) or several views of the same submap (V, D) (its one-sided cuts, see
-    `MatchingConfig.one_sided_queries`): an entry's distance is then the smallest over the views. A descriptor of
+    `query` is one descriptor (D,) or several views of the same submap (V, D) (its one-sided cuts and shifted
+    centres, see `MatchingConfig.one_sided_queries` and `shifted_queries_m`): an entry's distance is then the
+    smallest over the views. A descriptor of
     the "l2" metric is searched through the database's index; another (Scan Context) with its own
     `distance_and_yaw`, which may give a yaw per match.
     """

@@ -30,7 +30,7 @@ from spherevlad_ros.core.config import PipelineConfig
 from spherevlad_ros.core.consistency import ConsistencyFilter
 from spherevlad_ros.core.database import DatabaseEntry, DescriptorDatabase
 from spherevlad_ros.core.geometry import yaw_matrix
-from spherevlad_ros.core.matching import Match, find_matches
+from spherevlad_ros.core.matching import Match, find_matches, shifted_views
 from spherevlad_ros.core.odometry import GuardedOdometry
 from spherevlad_ros.core.submaps import SIDES, PendingSubmap, Submap, SubmapBuilder
 from spherevlad_ros.core.types import LoopCandidate, Scan, ScanResult
@@ -202,17 +202,21 @@ class PlaceRecognitionPipeline:
         """Encode, search, verify and store one completed submap; returns the loop closures it published.
 
         `completed`: the `time.perf_counter()` at which the submap was handed over (candidates' latency counts
-        from it; default now). `one_sided=False` skips the one-sided cuts (`matching.one_sided_queries`) for this
-        submap, counted as `one_sided_skipped` (a worker about to drop submaps). Never raises: a failure is logged
+        from it; default now). `one_sided=False` skips the extra views of this submap, its one-sided cuts
+        (`matching.one_sided_queries`) and shifted centres (`matching.shifted_queries_m`), counted as
+        `one_sided_skipped` (a worker about to drop submaps). Never raises: a failure is logged
         and counted (`worker_error`).
         """
         started = time.perf_counter()
         try:
             when = started if completed is None else completed
-            if not one_sided and self.config.matching.one_sided_queries:
+            matching = self.config.matching
+            if not one_sided and (matching.one_sided_queries or matching.shifted_queries_m > 0):
                 self.count_warning("one_sided_skipped")
             cuts = self._one_sided(submap) if one_sided else []
-            published = self._match(submap.build(), cuts, when)
+            built = submap.build()
+            shifted = shifted_views(built.points, matching.shifted_queries_m) if one_sided and len(built.points) else []
+            published = self._match(built, cuts, when, shifted)
         except Exception:  # a bug on one submap must not stop the stage (or the worker thread running it)
             self.log.exception("submap %d failed in the worker", submap.id)
             self.count_warning("worker_error")
@@ -230,16 +234,22 @@ class PlaceRecognitionPipeline:
         cuts = [submap.side(side) for side in SIDES]
         return [points for points in (cut.build().points for cut in cuts if cut is not None) if len(points)]
 
-    def _match(self, submap: Submap, one_sided: list[np.ndarray], completed: float) -> list[LoopCandidate]:
+    def _match(
+        self, submap: Submap, one_sided: list[np.ndarray], completed: float, shifted: list[np.ndarray] | None = None
+    ) -> list[LoopCandidate]:
+        """Encode the submap and its extra views (one-sided cuts: searched and stored; shifted centres: searched),
+        search, verify and store it."""
         t0 = time.perf_counter()
         desc = np.asarray(self.descriptor.compute(submap.points), dtype=np.float32).reshape(-1)
-        views = desc[None]
-        if one_sided and np.all(np.isfinite(desc)):
-            cuts = np.asarray(self.descriptor.compute_batch(one_sided), dtype=np.float32).reshape(len(one_sided), -1)
-            finite = np.all(np.isfinite(cuts), axis=1)
+        views, stored = desc[None], 0
+        extra = [*one_sided, *(shifted or [])]
+        if extra and np.all(np.isfinite(desc)):
+            more = np.asarray(self.descriptor.compute_batch(extra), dtype=np.float32).reshape(len(extra), -1)
+            finite = np.all(np.isfinite(more), axis=1)
             if not finite.all():
-                self.count_warning("descriptor_nonfinite", int((~finite).sum()))  # that cut is not searched
-            views = np.concatenate([views, cuts[finite]])
+                self.count_warning("descriptor_nonfinite", int((~finite).sum()))  # that view is not searched
+            stored = int(finite[: len(one_sided)].sum())
+            views = np.concatenate([views, more[finite]])
         encode_ms = (time.perf_counter() - t0) * 1000.0
         if not np.all(np.isfinite(desc)):
             self.count_warning("descriptor_nonfinite")
@@ -267,7 +277,7 @@ class PlaceRecognitionPipeline:
                 break
         with self._lock:
             if not self.localisation_only:
-                self.db.add(desc, self._entry(submap, cloud, views[1:] if len(views) > 1 else None))
+                self.db.add(desc, self._entry(submap, cloud, views[1 : 1 + stored] if stored else None))
             rejected = self._consistency.rejected
             published = self._consistency.submit(candidate, submap.id)
             if self._consistency.rejected > rejected:

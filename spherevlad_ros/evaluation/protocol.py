@@ -20,6 +20,9 @@ Query sets, each scored with Recall@1..25 and Recall@1% (`metrics.py`):
   database entries also have their cuts from the scans ahead of and behind their key pose; an entry's distance
   is the smallest over the nine pairs of views.
 
+Every query of every set is also searched from four centres `shifted_queries_m` (2 m) ahead of, behind, left and
+right of its own (the pipeline's `matching.shifted_queries_m`): against the entries and, for revisits, their cuts.
+
 Where perturbed queries come from (`query_source`):
 
 - "map" (default; any data): the map around the key pose, accumulated from the same scans as the database
@@ -45,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from spherevlad_ros.core.geometry import transform_points, yaw_matrix
+from spherevlad_ros.core.matching import SHIFT_DIRECTIONS, shifted_views
 from spherevlad_ros.core.submaps import (
     SIDES,
     Submap,
@@ -95,6 +99,9 @@ class ProtocolConfig:
     revisit_exclude_s: float = 0.0
     one_sided_queries: bool = True
     """Revisit queries are also searched with their one-sided cuts (the pipeline's `matching.one_sided_queries`)."""
+    shifted_queries_m: float = 2.0
+    """Every query is also searched from centres this far ahead, behind, left and right (the pipeline's
+    `matching.shifted_queries_m`; 0: not)."""
     same_direction_deg: float = 45.0
     reverse_direction_deg: float = 135.0
     max_n: int = MAX_N
@@ -115,6 +122,8 @@ class ProtocolConfig:
             raise ConfigError(f"unknown query sets {sorted(unknown)}; choose from {QUERY_SETS}")
         if not self.success_radius > 0:
             raise ConfigError("success_radius must be > 0")
+        if not 0.0 <= self.shifted_queries_m < float("inf"):
+            raise ConfigError(f"shifted_queries_m must be finite metres >= 0, got {self.shifted_queries_m!r}")
         self.sweep_yaws_deg = tuple(float(y) for y in self.sweep_yaws_deg)
         self.sets = tuple(self.sets)
 
@@ -559,6 +568,21 @@ def snr_report(descriptor: Descriptor, database: Sequence[Submap], config: Proto
     return model_statistics(model, [database[i].points for i in idx], batch_size=config.batch_size)
 
 
+def _shifted_descriptors(
+    descriptor: Descriptor, clouds: Sequence[np.ndarray], config: ProtocolConfig
+) -> list[np.ndarray]:
+    """Per shift direction, the (Q, D) descriptors of the queries seen from that shifted centre (a batch of
+    queries' shifted copies at a time: raw density queries hold millions of points)."""
+    per = len(SHIFT_DIRECTIONS)
+    out = np.zeros((len(clouds), per, int(descriptor.dim)), np.float32)
+    step = max(1, config.batch_size // per)
+    for start in range(0, len(clouds), step):
+        views = [v for cloud in clouds[start : start + step] for v in shifted_views(cloud, config.shifted_queries_m)]
+        found = np.asarray(descriptor.compute_batch(views), np.float32)
+        out[start : start + step] = found.reshape(-1, per, out.shape[2])
+    return [out[:, k] for k in range(per)]
+
+
 def evaluate_descriptor(descriptor: Descriptor, data: ProtocolData, config: ProtocolConfig) -> dict[str, Any]:
     """All query sets of `data` scored for one descriptor, with encode and search timings."""
     t0 = time.perf_counter()
@@ -586,9 +610,16 @@ def evaluate_descriptor(descriptor: Descriptor, data: ProtocolData, config: Prot
             q = encode(descriptor, qs.points, config.batch_size, f"{descriptor.name} {qs.name}")
             encode_s += time.perf_counter() - t
             encoded += len(q)
+        shifted: list[np.ndarray] = []
+        if config.shifted_queries_m > 0:
+            t = time.perf_counter()
+            clouds = [data.database[i].points for i in qs.source] if qs.reuse_database_descriptors else qs.points
+            shifted = _shifted_descriptors(descriptor, clouds, config)
+            encode_s, encoded = encode_s + time.perf_counter() - t, encoded + len(qs) * len(shifted)
+            pairs += [(view, b) for view in shifted for b in ([db, *cuts] if qs.reuse_database_descriptors else [db])]
         t = time.perf_counter()
         d = distance_matrix(descriptor, q, db)
-        for a, b in pairs:  # one-sided cuts: an entry's distance is the smallest over the pairs of views
+        for a, b in pairs:  # extra views: an entry's distance is the smallest over the pairs of views
             d = np.minimum(d, distance_matrix(descriptor, a, b))
         search_s += time.perf_counter() - t
         searched += len(q)
