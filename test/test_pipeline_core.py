@@ -143,6 +143,7 @@ def test_a_backlog_skips_the_one_sided_cuts_before_dropping(frames):
     assert pipeline.wait_idle(30)
     stats = pipeline.stats()
     assert stats["warnings.one_sided_skipped"] > 0  # popped with half of the queue waiting
+    assert stats["warnings.shifted_skipped"] >= stats["warnings.one_sided_skipped"]  # the first to go: any waiting
     assert stats["database_size"] + stats["submaps_dropped"] == stats["submaps"]
     pipeline.close()
 
@@ -157,6 +158,7 @@ def test_blocking_queue_drops_nothing(frames):
         stats = pipeline.stats()
         assert stats["submaps_dropped"] == 0 and stats["database_size"] == stats["submaps"] == 8
         assert "warnings.one_sided_skipped" not in stats  # offline: every submap searched with its cuts
+        assert "warnings.shifted_skipped" not in stats  # and its shifted centres
 
 
 def test_callback_errors_do_not_stop_the_pipeline(frames):

@@ -197,26 +197,30 @@ class PlaceRecognitionPipeline:
 
     # ------------------------------------------------------------------ submap stage
     def add_submap(
-        self, submap: PendingSubmap, completed: float | None = None, one_sided: bool = True
+        self, submap: PendingSubmap, completed: float | None = None, one_sided: bool = True, shifted: bool = True
     ) -> list[LoopCandidate]:
         """Encode, search, verify and store one completed submap; returns the loop closures it published.
 
         `completed`: the `time.perf_counter()` at which the submap was handed over (candidates' latency counts
-        from it; default now). `one_sided=False` skips the extra views of this submap, its one-sided cuts
-        (`matching.one_sided_queries`) and shifted centres (`matching.shifted_queries_m`), counted as
-        `one_sided_skipped` (a worker about to drop submaps). Never raises: a failure is logged
+        from it; default now). A worker falling behind skips this submap's extra views: `shifted=False` its
+        shifted centres (`matching.shifted_queries_m`, counted as `shifted_skipped`), `one_sided=False` its
+        one-sided cuts as well (`matching.one_sided_queries`, counted as `one_sided_skipped`). Never raises: a failure
+        is logged
         and counted (`worker_error`).
         """
         started = time.perf_counter()
         try:
             when = started if completed is None else completed
             matching = self.config.matching
-            if not one_sided and (matching.one_sided_queries or matching.shifted_queries_m > 0):
+            shifted = shifted and one_sided
+            if not one_sided and matching.one_sided_queries:
                 self.count_warning("one_sided_skipped")
+            if not shifted and matching.shifted_queries_m > 0:
+                self.count_warning("shifted_skipped")
             cuts = self._one_sided(submap) if one_sided else []
             built = submap.build()
-            shifted = shifted_views(built.points, matching.shifted_queries_m) if one_sided and len(built.points) else []
-            published = self._match(built, cuts, when, shifted)
+            centres = shifted_views(built.points, matching.shifted_queries_m) if shifted and len(built.points) else []
+            published = self._match(built, cuts, when, centres)
         except Exception:  # a bug on one submap must not stop the stage (or the worker thread running it)
             self.log.exception("submap %d failed in the worker", submap.id)
             self.count_warning("worker_error")

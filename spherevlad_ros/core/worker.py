@@ -93,13 +93,14 @@ class ThreadedPipeline:
                     return
                 job = self._queue.popleft()
                 worker = self.pipeline.config.worker
-                # half the queue waiting: this submap skips its one-sided cuts (two encodings) to catch up before
-                # the queue drops submaps
-                behind = not worker.block_when_full and len(self._queue) >= max(1, worker.queue_size // 2)
+                # another submap waiting: this one skips its shifted centres (four encodings); half the queue
+                # waiting: its one-sided cuts too (two more), to catch up before the queue drops submaps
+                waiting = 0 if worker.block_when_full else len(self._queue)
+                behind = waiting >= max(1, worker.queue_size // 2)
                 self._busy = True
                 self._cv.notify_all()  # a producer may be waiting for room
             try:
-                self.pipeline.add_submap(job.submap, job.enqueued, one_sided=not behind)  # never raises
+                self.pipeline.add_submap(job.submap, job.enqueued, one_sided=not behind, shifted=not waiting)
             finally:
                 with self._cv:
                     self._busy = False
