@@ -15,7 +15,9 @@ figures are computed after the choice. Prints a table (and with --json writes th
 
 With --perturbed a fourth figure joins the mean: the same drives' perturbed queries (+-3 m, +-30 deg) and offset
 queries (0 / 1 / 2 / 3 m at a random yaw), at most 40 per set and drive, full submaps, pooled into one R@1 (the
-4-figure score is not comparable with the 3-figure one; docs/model_card.md says which rounds use it).
+4-figure score is not comparable with the 3-figure one; docs/model_card.md says which rounds use it). With --render
+a fifth: the same drives' perturbed and 0 / 2 / 4 / 5 m offset queries ray cast again by the simulator from the
+moved poses (a new beam pattern and occlusions), pooled (round 25 on).
 
     .venv/bin/python bench/selection.py --model spherevlad_ros/models/spherevlad++.pt --model runs/x.pt [--json OUT]
         [--perturbed]
@@ -56,7 +58,14 @@ def _pooled(models: list[Path], config: ProtocolConfig, bucket: Callable[[str], 
     out: dict[str, dict[str, list[int]]] = {str(m): {} for m in models}
     for preset, sensor, seed in VALIDATION_DRIVES:
         src = sources.sim_source(preset, sensor, seed, 400.0, "both", 2.0)
-        data = prepare(src.frames, config, cache_dir=_default_cache(), fingerprint=src.fingerprint, progress=False)
+        data = prepare(
+            src.frames,
+            config,
+            cache_dir=_default_cache(),
+            fingerprint=src.fingerprint,
+            progress=False,
+            renderer_factory=src.renderer_factory,
+        )
         for key, descriptor in descriptors.items():
             for name, figures in evaluate_descriptor(descriptor, data, config)["sets"].items():
                 target = bucket(name)
@@ -81,6 +90,21 @@ def validation_perturbed(models: list[Path], shifted_m: float = 2.0) -> dict[str
     return {key: counts.get("all", [0, 0]) for key, counts in out.items()}
 
 
+def validation_rendered(models: list[Path], shifted_m: float = 2.0) -> dict[str, list[int]]:
+    """Per model: [found, queries] of the validation drives' perturbed and 0 / 2 / 4 / 5 m offset queries ray cast
+    again from the moved poses (query_source "render"), pooled."""
+    config = ProtocolConfig(
+        sets=("perturbed", "offset"),
+        max_queries=40,
+        shifted_queries_m=shifted_m,
+        query_source="render",
+        offset_sweep_m=(0.0, 2.0, 4.0, 5.0),
+        snr_submaps=0,
+    )
+    out = _pooled(models, config, lambda _name: "all")
+    return {key: counts.get("all", [0, 0]) for key, counts in out.items()}
+
+
 def kitti_density(model: Path) -> dict[str, float]:
     """R@1 (%) per density cell of the model on KITTI 00-02 queries (bench/place_recognition.py)."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -98,15 +122,20 @@ def main() -> None:
     p.add_argument("--model", type=Path, action="append", required=True, help="candidate model file (repeatable)")
     p.add_argument("--json", type=Path, default=None, help="write the figures here")
     p.add_argument("--perturbed", action="store_true", help="add the perturbed and offset queries as a 4th figure")
+    p.add_argument("--render", action="store_true", help="add the re-rendered perturbed and offset queries (5th)")
     p.add_argument(
         "--shifted-queries-m", type=float, default=2.0, help="queries' shifted centres, as the node (0: none)"
     )
     args = p.parse_args()
+    if args.render and not args.perturbed:
+        p.error("--render is the fifth figure: give --perturbed too")
     set_torch_threads(1)
     revisits = validation_revisits(args.model, args.shifted_queries_m)
     perturbed = validation_perturbed(args.model, args.shifted_queries_m) if args.perturbed else {}
+    rendered = validation_rendered(args.model, args.shifted_queries_m) if args.render else {}
     rows = {}
     extra = f" {'perturbed':>10}" if args.perturbed else ""
+    extra += f" {'rendered':>10}" if args.render else ""
     print(f"{'candidate':<60} {'same':>10} {'reverse':>10} {'00-02 density':>14}{extra} {'score':>7}")
     for model in args.model:
         (same, n_same), (rev, n_rev) = revisits[str(model)]["same"], revisits[str(model)]["reverse"]
@@ -117,10 +146,14 @@ def main() -> None:
             found, queries = perturbed[str(model)]
             figures.append(100.0 * found / max(queries, 1))
             row["perturbed"] = [found, queries]
+        if args.render:
+            found, queries = rendered[str(model)]
+            figures.append(100.0 * found / max(queries, 1))
+            row["rendered"] = [found, queries]
         row["score"] = score = sum(figures) / len(figures)
         rows[str(model)] = row
         cells = " ".join(f"{f:10.1f}" for f in figures[:2]) + f" {figures[2]:14.1f}"
-        cells += f" {figures[3]:10.1f}" if args.perturbed else ""
+        cells += "".join(f" {f:10.1f}" for f in figures[3:])
         print(f"{model!s:<60} {cells} {score:7.2f}", flush=True)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
