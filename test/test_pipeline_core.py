@@ -143,7 +143,8 @@ def test_a_backlog_skips_the_one_sided_cuts_before_dropping(frames):
     assert pipeline.wait_idle(30)
     stats = pipeline.stats()
     assert stats["warnings.one_sided_skipped"] > 0  # popped with half of the queue waiting
-    assert stats["warnings.shifted_skipped"] >= stats["warnings.one_sided_skipped"]  # the first to go: any waiting
+    # the first to go: with a quarter of the queue (one submap) waiting
+    assert stats["warnings.shifted_skipped"] >= stats["warnings.one_sided_skipped"]
     assert stats["database_size"] + stats["submaps_dropped"] == stats["submaps"]
     pipeline.close()
 

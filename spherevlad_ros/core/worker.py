@@ -93,14 +93,16 @@ class ThreadedPipeline:
                     return
                 job = self._queue.popleft()
                 worker = self.pipeline.config.worker
-                # another submap waiting: this one skips its shifted centres (four encodings); half the queue
-                # waiting: its one-sided cuts too (two more), to catch up before the queue drops submaps
+                # a quarter of the queue waiting (one submap at the default 4): this one skips its shifted centres
+                # (four encodings); half of it: its one-sided cuts too (two more), to catch up before the queue
+                # drops submaps
                 waiting = 0 if worker.block_when_full else len(self._queue)
                 behind = waiting >= max(1, worker.queue_size // 2)
+                hurry = waiting >= max(1, worker.queue_size // 4)
                 self._busy = True
                 self._cv.notify_all()  # a producer may be waiting for room
             try:
-                self.pipeline.add_submap(job.submap, job.enqueued, one_sided=not behind, shifted=not waiting)
+                self.pipeline.add_submap(job.submap, job.enqueued, one_sided=not behind, shifted=not hurry)
             finally:
                 with self._cv:
                     self._busy = False
