@@ -20,7 +20,7 @@ a fifth: the same drives' perturbed and 0 / 2 / 4 / 5 m offset queries ray cast 
 moved poses (a new beam pattern and occlusions), pooled (round 25 on).
 
     .venv/bin/python bench/selection.py --model spherevlad_ros/models/spherevlad++.pt --model runs/x.pt [--json OUT]
-        [--perturbed]
+        [--perturbed [--render]] [--shifted-queries-m M]
 """
 
 from __future__ import annotations
@@ -76,6 +76,12 @@ def _pooled(models: list[Path], config: ProtocolConfig, bucket: Callable[[str], 
     return out
 
 
+def _pooled_all(models: list[Path], config: ProtocolConfig) -> dict[str, list[int]]:
+    """Per model: [found, queries] of every query set of `config` on the validation drives, pooled into one."""
+    out = _pooled(models, config, lambda _name: "all")
+    return {key: counts.get("all", [0, 0]) for key, counts in out.items()}
+
+
 def validation_revisits(models: list[Path], shifted_m: float = 2.0) -> dict[str, dict[str, list[int]]]:
     """Per model: [found, queries] of the pooled same- and reverse-direction revisits of the validation drives."""
     directions = {"revisits_same": "same", "revisits_reverse": "reverse"}
@@ -86,8 +92,7 @@ def validation_revisits(models: list[Path], shifted_m: float = 2.0) -> dict[str,
 def validation_perturbed(models: list[Path], shifted_m: float = 2.0) -> dict[str, list[int]]:
     """Per model: [found, queries] of the validation drives' perturbed and offset queries, pooled."""
     config = ProtocolConfig(sets=("perturbed", "offset"), max_queries=40, shifted_queries_m=shifted_m)
-    out = _pooled(models, config, lambda _name: "all")
-    return {key: counts.get("all", [0, 0]) for key, counts in out.items()}
+    return _pooled_all(models, config)
 
 
 def validation_rendered(models: list[Path], shifted_m: float = 2.0) -> dict[str, list[int]]:
@@ -101,8 +106,7 @@ def validation_rendered(models: list[Path], shifted_m: float = 2.0) -> dict[str,
         offset_sweep_m=(0.0, 2.0, 4.0, 5.0),
         snr_submaps=0,
     )
-    out = _pooled(models, config, lambda _name: "all")
-    return {key: counts.get("all", [0, 0]) for key, counts in out.items()}
+    return _pooled_all(models, config)
 
 
 def kitti_density(model: Path) -> dict[str, float]:

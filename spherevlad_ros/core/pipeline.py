@@ -204,9 +204,8 @@ class PlaceRecognitionPipeline:
         `completed`: the `time.perf_counter()` at which the submap was handed over (candidates' latency counts
         from it; default now). A worker falling behind skips this submap's extra views: `shifted=False` its
         shifted centres (`matching.shifted_queries_m`, counted as `shifted_skipped`), `one_sided=False` its
-        one-sided cuts as well (`matching.one_sided_queries`, counted as `one_sided_skipped`). Never raises: a failure
-        is logged
-        and counted (`worker_error`).
+        one-sided cuts as well (`matching.one_sided_queries`, counted as `one_sided_skipped`). Never raises: a
+        failure is logged and counted (`worker_error`).
         """
         started = time.perf_counter()
         try:
@@ -239,14 +238,14 @@ class PlaceRecognitionPipeline:
         return [points for points in (cut.build().points for cut in cuts if cut is not None) if len(points)]
 
     def _match(
-        self, submap: Submap, one_sided: list[np.ndarray], completed: float, shifted: list[np.ndarray] | None = None
+        self, submap: Submap, one_sided: list[np.ndarray], completed: float, shifted: list[np.ndarray]
     ) -> list[LoopCandidate]:
         """Encode the submap and its extra views (one-sided cuts: searched and stored; shifted centres: searched),
         search, verify and store it."""
         t0 = time.perf_counter()
         desc = np.asarray(self.descriptor.compute(submap.points), dtype=np.float32).reshape(-1)
         views, stored = desc[None], 0
-        extra = [*one_sided, *(shifted or [])]
+        extra = [*one_sided, *shifted]
         if extra and np.all(np.isfinite(desc)):
             more = np.asarray(self.descriptor.compute_batch(extra), dtype=np.float32).reshape(len(extra), -1)
             finite = np.all(np.isfinite(more), axis=1)
