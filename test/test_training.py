@@ -741,3 +741,29 @@ def test_half_windows_cut_each_key_pose_from_one_side_only(tmp_path) -> None:
     assert np.array_equal(full[0].scan_stamps, ahead[0].scan_stamps)
     with pytest.raises(ValueError, match="side"):
         build_one_sided_submaps([], cfg, "left")
+
+
+def test_rendered_views_ray_cast_each_submap_again_from_a_moved_pose(tmp_path) -> None:
+    from spherevlad_ros.core.submaps import SubmapCache, SubmapConfig
+    from spherevlad_ros.training.recipe import RENDERED_ID, RenderedViews, sim_source
+
+    spec = {"preset": "village", "sensor": "vlp16", "seed": 5, "length": 40.0, "revisit": "none", "scan_spacing": 2.0}
+    cfg = SubmapConfig(spacing=5.0, window=20.0, radius=40.0, voxel_size=0.4, max_scans=20)
+    views = RenderedViews(views=2, max_translation=4.0, scans=3)
+    cache = SubmapCache(tmp_path)
+    src = sim_source(spec, cfg, cache, rendered=views)
+    n = len(src.submaps) // 3
+    full, rendered = src.submaps[:n], src.submaps[n:]
+    assert n > 2 and len(rendered) == 2 * n
+    for k, r in enumerate(rendered):
+        f = full[k // 2]
+        offset = np.linalg.norm(r.position[:2] - f.position[:2])
+        assert 0.0 < offset <= 4.0 + 1e-9 and r.id >= RENDERED_ID
+        assert np.allclose(r.pose[2, :3], [0.0, 0.0, 1.0])  # still gravity aligned, turned about z only
+        assert 0 < len(r.points) < len(f.points)  # three scans of the twenty
+    again = sim_source(spec, cfg, cache, rendered=views)  # from the cache
+    assert [len(s.points) for s in again.submaps] == [len(s.points) for s in src.submaps]
+    assert RenderedViews.from_recipe({}) is None
+    for bad in ({"views": 0}, {"scans": 1.5}, {"max_translation": -1.0}, {"spread": 2}):
+        with pytest.raises(ValueError, match="rendered_views"):
+            RenderedViews.from_recipe(bad)

@@ -9,6 +9,11 @@ occasional continuous-yaw / translation re-projection.
 `data.half_windows` ("ahead", "behind") with only the scans on that side of each key pose, so training sees places
 from fewer scans too, as a drive's first and last submaps are.
 
+`data.rendered_views` ({views, max_translation, scans}) adds, per simulated submap, `views` submaps whose scans the
+simulator ray casts again from poses moved by up to `max_translation` metres at a random yaw (`scans` of them,
+evenly spaced), as the evaluator's re-rendered queries are: a second visit's beam pattern and occlusions, not only
+the same points seen from elsewhere. They join the drive's place group at their moved poses.
+
 Place groups: every simulated drive is its own world (a seed makes a town), and every KITTI sequence is its
 own place, so submaps of different sources are negatives of each other and never positives.
 
@@ -23,8 +28,9 @@ import copy
 import hashlib
 import json
 import logging
+import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -33,7 +39,7 @@ import numpy as np
 import torch
 import yaml
 
-from spherevlad_ros.core.geometry import gravity_aligned, transform_points
+from spherevlad_ros.core.geometry import gravity_aligned, transform_points, yaw_matrix
 from spherevlad_ros.core.submaps import (
     SIDES,
     Submap,
@@ -49,6 +55,9 @@ from spherevlad_ros.model.projection import ProjectionConfig, project_numpy
 
 LOG = logging.getLogger(__name__)
 
+RENDERED_ID = 1_000_000
+"""Re-rendered submaps' ids start here, clear of the drive's own."""
+
 DEFAULT_RECIPE: dict[str, Any] = {
     "seed": 0,
     "models": ["spherevlad++", "spherevlad"],
@@ -61,6 +70,7 @@ DEFAULT_RECIPE: dict[str, Any] = {
         "reproject_max_points": 20000,
         "extra_windows": [],
         "half_windows": [],
+        "rendered_views": {},
     },
     "tuples": {"positive_radius": 8.0, "negative_radius": 16.0, "num_positives": 2, "num_negatives": 18},
     "augment": {"roll": True, "reproject_probability": 0.2, "max_translation": 1.0},
@@ -101,11 +111,60 @@ class Source:
         return {"kind": self.kind, **self.spec, "submaps": len(self.submaps)}
 
 
-def sim_frames(spec: dict) -> Any:
-    """The frames of the simulated drive a recipe entry describes (keys as `simulate_drive`'s arguments)."""
+def sim_drive(spec: dict) -> Any:
+    """The simulated drive a recipe entry describes (keys as `simulate_drive`'s arguments)."""
     from spherevlad_ros.sim.simulation import simulate_drive  # the simulator (trimesh, networkx): seconds to import
 
-    return simulate_drive(**spec).frames
+    return simulate_drive(**spec)
+
+
+@dataclass(frozen=True)
+class RenderedViews:
+    """`views` re-rendered submaps per simulated submap: `scans` of its scans ray cast again from poses moved by up to
+    `max_translation` metres (uniform over the disc) at a uniform random yaw."""
+
+    views: int = 1
+    max_translation: float = 5.0
+    scans: int = 5
+
+    def __post_init__(self) -> None:
+        for key in ("views", "scans"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"data.rendered_views {key} must be a positive integer, got {value!r}")
+        move = self.max_translation
+        if isinstance(move, bool) or not isinstance(move, (int, float)) or not 0.0 <= move < 1e3:
+            raise ValueError(f"data.rendered_views max_translation must be metres in [0, 1000), got {move!r}")
+
+    @classmethod
+    def from_recipe(cls, value: object) -> RenderedViews | None:
+        """From the recipe's mapping (None when empty or absent)."""
+        if not value:
+            return None
+        if not isinstance(value, dict) or set(value) - {"views", "max_translation", "scans"}:
+            raise ValueError(f"data.rendered_views takes a mapping of views, max_translation and scans, got {value!r}")
+        return cls(**value)
+
+
+def rendered_submaps(
+    drive: Any, config: SubmapConfig, *, submaps: Sequence[Submap], views: RenderedViews, seed: int
+) -> list[Submap]:
+    """`submaps` of `drive` (a simulated drive) re-rendered from moved poses, `views.views` per submap."""
+    from spherevlad_ros.evaluation.protocol import Renderer  # the simulator: seconds to import
+
+    poses = {float(f.stamp): f.pose for f in drive.frames}
+    renderer = Renderer(drive.world, drive.sensor, poses, scans=views.scans, seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in submaps:
+        for k in range(views.views):
+            radius = views.max_translation * math.sqrt(rng.random())
+            heading = rng.uniform(0.0, 2.0 * math.pi)
+            T = yaw_matrix(rng.uniform(0.0, 2.0 * math.pi))
+            T[:2, 3] = radius * math.cos(heading), radius * math.sin(heading)
+            points = renderer.query(replace(s, id=s.id * views.views + k), T, config)
+            out.append(replace(s, id=RENDERED_ID + s.id * views.views + k, pose=s.pose @ T, points=points))
+    return out
 
 
 def window_config(submap_cfg: SubmapConfig, window: float) -> SubmapConfig:
@@ -122,23 +181,27 @@ def sim_source(
     cache: SubmapCache | None,
     extra_windows: Sequence[float] = (),
     half_windows: Sequence[str] = (),
+    rendered: RenderedViews | None = None,
 ) -> Source:
     """Submaps of one simulated drive (cached by its arguments and the simulator's code).
 
     With `extra_windows` the drive is also cut with those (shorter, centred) windows at the same key poses, and with
     `half_windows` ("ahead", "behind") from the scans of one side of each key pose only, as a drive's first and last
     submaps are: the same places seen from fewer scans, added to the same place group so they are each other's
-    positives.
+    positives. With `rendered`, re-rendered views of the first cut's submaps (`rendered_submaps`) are added too.
     """
     from spherevlad_ros.sim.simulation import code_fingerprint  # the simulator: seconds to import
 
     fingerprint = "sim:" + json.dumps({**spec, "code": code_fingerprint()}, sort_keys=True)
-    frames: list[Any] = []
+    simulated: list[Any] = []
 
-    def drive() -> list[Any]:  # simulated once for all windows, only on a cache miss
-        if not frames:
-            frames.extend(sim_frames(spec))
-        return frames
+    def simulation() -> Any:  # simulated once for all cuts, only on a cache miss
+        if not simulated:
+            simulated.append(sim_drive(spec))
+        return simulated[0]
+
+    def drive() -> list[Any]:
+        return simulation().frames
 
     # (settings, cache key, builder) of every cut of the drive
     cuts: list[tuple[SubmapConfig, str, Callable[[Any, SubmapConfig], list[Submap]]]] = [
@@ -148,13 +211,20 @@ def sim_source(
     cuts += [
         (submap_cfg, f"{fingerprint}:{side}", partial(build_one_sided_submaps, side=side)) for side in half_windows
     ]
-    submaps: list[Submap] = []
+    per_cut: list[list[Submap]] = []
     for cfg, key, build in cuts:
         if cache is None:
-            submaps.extend(build(drive(), cfg))
+            per_cut.append(build(drive(), cfg))
         else:
-            submaps.extend(cache.get_or_build(drive, cfg, fingerprint=key, progress=False, build=build))
-    return Source("sim", dict(spec), submaps)
+            per_cut.append(cache.get_or_build(drive, cfg, fingerprint=key, progress=False, build=build))
+    if rendered is not None:
+        render = partial(rendered_submaps, submaps=per_cut[0], views=rendered, seed=int(spec.get("seed", 0)))
+        key = f"{fingerprint}:rendered:" + json.dumps(asdict(rendered), sort_keys=True)
+        if cache is None:
+            per_cut.append(render(simulation(), submap_cfg))
+        else:
+            per_cut.append(cache.get_or_build(simulation, submap_cfg, fingerprint=key, progress=False, build=render))
+    return Source("sim", dict(spec), [s for cut in per_cut for s in cut])
 
 
 def kitti_sources(spec: dict, submap_cfg: SubmapConfig) -> list[Source]:
@@ -203,8 +273,9 @@ def collect_sources(recipe: dict, key: str = "data", *, log: Callable[[str], Non
     half_windows = [str(side) for side in section.get("half_windows", [])]
     if any(side not in SIDES for side in half_windows):
         raise ValueError(f"data.half_windows takes {SIDES}, got {half_windows}")
+    rendered = RenderedViews.from_recipe(section.get("rendered_views"))
     for spec in section.get("sim", []):
-        src = sim_source(spec, submap_cfg, cache, extra_windows, half_windows)
+        src = sim_source(spec, submap_cfg, cache, extra_windows, half_windows, rendered)
         log(f"{key}: sim {spec} -> {len(src.submaps)} submaps")
         sources.append(src)
     for spec in section.get("datasets", []):
