@@ -767,3 +767,26 @@ def test_rendered_views_ray_cast_each_submap_again_from_a_moved_pose(tmp_path) -
     for bad in ({"views": 0}, {"scans": 1.5}, {"max_translation": -1.0}, {"spread": 2}):
         with pytest.raises(ValueError, match="rendered_views"):
             RenderedViews.from_recipe(bad)
+
+
+@pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+def test_trained_weights_are_exported_as_the_recipe_ships_them(tmp_path) -> None:
+    from spherevlad_ros.model import build_model, load_model
+    from spherevlad_ros.training.recipe import DEFAULT_RECIPE, merge
+    from spherevlad_ros.training.run import export_shipped
+
+    recipe = merge(DEFAULT_RECIPE, {
+        "projection": {"bandwidth": 8, "subcolumns": 1},
+        "network": {"variant": "official"},
+        "export": {"variant": "invariant", "projection": {"subcolumns": 4, "signal": "height"}, "ring_key_weight": 1.0,
+                   "ring_spectrum": {"weight": 1.0, "rings": 4, "harmonics": 2}},
+    })  # fmt: skip
+    torch.manual_seed(0)
+    net = build_model("spherevlad", 8, variant="official")  # trained as the official variant
+    meta = export_shipped(net, tmp_path / "m.pt", "spherevlad", recipe, {"command": "test"})
+    model = load_model(tmp_path / "m.pt", device="cpu")
+    assert model.metadata["weights_sha256"] == meta["weights_sha256"] and model.metadata["variant"] == "invariant"
+    assert model.projection.subcolumns == 4 and model.projection.signal == "height"
+    assert model.dim == 512 + 16 + 4 * 2  # the network's, the ring key's 2b rows and the ring spectrum's
+    points = np.random.default_rng(0).uniform(-20, 20, (3000, 3)).astype(np.float32)
+    assert model.encode_points(points).shape == (model.dim,)

@@ -18,7 +18,7 @@ from spherevlad_ros.model import ProjectionConfig, build_model, export_model
 from spherevlad_ros.model.ring_key import RingSpectrum
 from spherevlad_ros.training.default_model import train_default
 from spherevlad_ros.training.recipe import load_recipe
-from spherevlad_ros.training.run import load_data, projection_of, train_model, training_metadata
+from spherevlad_ros.training.run import export_shipped, load_data, train_model, training_metadata
 from spherevlad_ros.training.trainer import load_checkpoint
 
 LOG = logging.getLogger("spherevlad.train")
@@ -59,13 +59,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         if len(sys.argv) > 2
         else f"spherevlad train --config {args.config}"
     )
-    meta = export_model(
-        net,
-        output,
-        name=args.model,
-        projection=projection_of(recipe),
-        training=training_metadata(recipe, data, record, command),
-    )
+    # as the recipe's `export` section ships it, so the file is the descriptor that `train-default` would ship
+    meta = export_shipped(net, output, args.model, recipe, training_metadata(recipe, data, record, command))
     _log(f"wrote {output} (weights {meta['weights_sha256'][:12]})")
     return 0
 

@@ -17,18 +17,11 @@ from pathlib import Path
 
 from spherevlad_ros.core.jsonsafe import json_safe
 from spherevlad_ros.core.threads import set_torch_threads
-from spherevlad_ros.model.model_file import export_model, load_model
+from spherevlad_ros.model.model_file import load_model
 from spherevlad_ros.model.network import build_model
 from spherevlad_ros.training.recipe import load_recipe
 from spherevlad_ros.training.report import evaluate_models
-from spherevlad_ros.training.run import (
-    export_of,
-    load_data,
-    ring_key_weight_of,
-    ring_spectrum_of,
-    train_model,
-    training_metadata,
-)
+from spherevlad_ros.training.run import export_of, export_shipped, load_data, train_model, training_metadata
 
 LOG = logging.getLogger(__name__)
 
@@ -71,19 +64,7 @@ def train_default(
         log(f"data: {len(data)} training submaps, {n_val} validation ({time.time() - t0:.0f} s)")
         for name in names:
             net, record = train_model(name, recipe, data, val, resume=resume, log=log, overrides=overrides)
-            training = training_metadata(recipe, data, record, command)
-            projection, variant = export_of(recipe, name)
-            shipped = build_model(name, projection.bandwidth, variant=variant)
-            shipped.load_state_dict(net.state_dict())
-            export_model(
-                shipped,
-                summary[name]["path"],
-                name=name,
-                projection=projection,
-                training=training,
-                ring_key_weight=ring_key_weight_of(recipe, name),
-                ring_spectrum=ring_spectrum_of(recipe, name),
-            )
+            export_shipped(net, summary[name]["path"], name, recipe, training_metadata(recipe, data, record, command))
             os.chmod(summary[name]["path"], 0o644)
             log(f"{name}: wrote {summary[name]['path']}")
     if evaluate and recipe.get("evaluation"):
@@ -111,13 +92,5 @@ def _reexport(loaded, path: Path, name: str, recipe: dict, training: dict) -> No
     net = build_model(name, projection.bandwidth, variant=variant)
     scripted = loaded.module.state_dict()
     net.load_state_dict({k: scripted[f"net.{k}"] for k in net.state_dict()})
-    export_model(
-        net.eval(),
-        path,
-        name=name,
-        projection=projection,
-        training=training,
-        ring_key_weight=ring_key_weight_of(recipe, name),
-        ring_spectrum=ring_spectrum_of(recipe, name),
-    )
+    export_shipped(net, path, name, recipe, training)
     os.chmod(path, 0o644)

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from spherevlad_ros.core.jsonsafe import json_safe
+from spherevlad_ros.model.model_file import export_model
 from spherevlad_ros.model.network import build_model
 from spherevlad_ros.model.projection import ProjectionConfig
 from spherevlad_ros.model.ring_key import RingSpectrum
@@ -56,6 +57,23 @@ def ring_spectrum_of(recipe: dict, name: str) -> RingSpectrum | None:
     if isinstance(value, dict) and not value.keys() & {"weight", "rings", "harmonics"}:
         value = value.get(name)
     return None if value is None else RingSpectrum.from_dict(value)
+
+
+def export_shipped(net: torch.nn.Module, path: str | Path, name: str, recipe: dict, training: dict) -> dict:
+    """Export `net`'s weights as the recipe ships `name` (its `export` section: projection, variant, ring key and
+    ring spectrum) with `training` metadata; the weights do not depend on the variant. Returns the metadata."""
+    projection, variant = export_of(recipe, name)
+    shipped = build_model(name, projection.bandwidth, variant=variant)
+    shipped.load_state_dict(net.state_dict())
+    return export_model(
+        shipped.eval(),
+        path,
+        name=name,
+        projection=projection,
+        training=training,
+        ring_key_weight=ring_key_weight_of(recipe, name),
+        ring_spectrum=ring_spectrum_of(recipe, name),
+    )
 
 
 def variant_of(recipe: dict, name: str | None = None) -> str:
