@@ -43,10 +43,8 @@ class FoldedBatchNorm3d(nn.BatchNorm3d):
 
 
 def _block(conv: nn.Module, features: int, batch_norm: bool) -> nn.Sequential:
-    from spherevlad_ros.sphere.norm import ConvBlock
-
     # In place: the block's output is the largest tensor of the network and nothing keeps its input.
-    return ConvBlock(conv, nn.BatchNorm3d(features) if batch_norm else nn.Identity(), nn.ReLU(inplace=True))
+    return nn.Sequential(conv, nn.BatchNorm3d(features) if batch_norm else nn.Identity(), nn.ReLU(inplace=True))
 
 
 class SphereVLADNet(nn.Module):
@@ -119,8 +117,8 @@ class SphereVLADNet(nn.Module):
         # copy s is the network applied to the panorama rolled by s columns; alpha is dim 3 of every SO(3) grid;
         # conv2 and conv3 make their rolled copies in the alpha synthesis (with_roll): one analysis for both
         y = self.conv1(torch.cat([x, torch.roll(x, 1, dims=3)], 0))  # copies 0, 1
-        y = self.conv2.activate(self.conv2[0](y, True))  # copies 0..3 (2 = roll of 0, 3 = roll of 1)
-        y = self.conv3.activate(self.conv3[0](y, True))  # copies 0..7
+        y = self.conv2[2](self.conv2[1](self.conv2[0](y, True)))  # copies 0..3 (2 = roll of 0, 3 = roll of 1)
+        y = self.conv3[2](self.conv3[1](self.conv3[0](y, True)))  # copies 0..7
         return self.conv4(y)
 
     def local_features(self, x: torch.Tensor) -> torch.Tensor:

@@ -14,7 +14,6 @@ from torch import nn
 
 from .convolution import S2Convolution, SO3Convolution
 from .grids import check_bandwidth, s2_near_identity_grid, so3_near_identity_grid
-from .norm import ConvBlock
 
 
 def official_block_specs(bandwidth: int = 32) -> list[dict]:
@@ -36,8 +35,7 @@ def official_block_specs(bandwidth: int = 32) -> list[dict]:
 
 
 def official_conv_blocks(bandwidth: int = 32, batch_norm: bool = True) -> nn.ModuleList:
-    """conv1..conv4 of SphereVLAD(++) as ConvBlock(conv, BatchNorm3d, ReLU) (an nn.Sequential whose training BatchNorm
-    and ReLU are fused on CPU; BatchNorm omitted if batch_norm=False).
+    """conv1..conv4 of SphereVLAD(++) as nn.Sequential(conv, BatchNorm3d, ReLU) (BatchNorm omitted if batch_norm=False).
 
     Input [B, 1, 2b, 2b]; output of the last block [B, 16, b/4, b/4, b/4].
     """
@@ -49,7 +47,7 @@ def official_conv_blocks(bandwidth: int = 32, batch_norm: bool = True) -> nn.Mod
         if batch_norm:
             parts.append(nn.BatchNorm3d(s["nfeature_out"]))
         parts.append(nn.ReLU(inplace=True))  # the block's output is the largest tensor; nothing keeps its input
-        blocks.append(ConvBlock(*parts) if batch_norm else nn.Sequential(*parts))
+        blocks.append(nn.Sequential(*parts))
     return nn.ModuleList(blocks)
 
 
