@@ -162,8 +162,9 @@ def rendered_submaps(
             heading = rng.uniform(0.0, 2.0 * math.pi)
             T = yaw_matrix(rng.uniform(0.0, 2.0 * math.pi))
             T[:2, 3] = radius * math.cos(heading), radius * math.sin(heading)
-            points = renderer.query(replace(s, id=s.id * views.views + k), T, config)
-            out.append(replace(s, id=RENDERED_ID + s.id * views.views + k, pose=s.pose @ T, points=points))
+            view = s.id * views.views + k  # the renderer seeds its scans' noise from the id
+            points = renderer.query(replace(s, id=view), T, config)
+            out.append(replace(s, id=RENDERED_ID + view, pose=s.pose @ T, points=points))
     return out
 
 
