@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -218,6 +219,42 @@ def test_inference_blocks_fold_batch_norm_and_cache_spectra() -> None:
     assert not conv.frozen
     with pytest.raises(ValueError, match="features"):
         fold_batch_norm(blocks[0][0], torch.nn.BatchNorm3d(3))
+
+
+@pytest.mark.parametrize(("momentum", "affine"), [(0.1, True), (None, False)])
+def test_s2_block_training_batch_norm_from_the_gemm_factor_equals_batch_norm(
+    momentum: float | None, affine: bool
+) -> None:
+    torch.manual_seed(0)
+    block = official_conv_blocks(8)[0].double().train()
+    block[1] = torch.nn.BatchNorm3d(8, momentum=momentum, affine=affine).double()
+    with torch.no_grad():
+        block[0].bias.uniform_(-0.5, 0.5)
+        if affine:
+            block[1].weight.uniform_(0.5, 1.5)
+            block[1].bias.uniform_(-0.3, 0.3)
+    assert block._fused()
+    reference = torch.nn.Sequential(*[copy.deepcopy(m) for m in block])  # conv, BatchNorm3d, ReLU one by one
+    for step in range(2):
+        x = torch.randn(3, 1, 16, 16, dtype=torch.float64, requires_grad=True)
+        x_ref = x.detach().clone().requires_grad_()
+        out, ref = block(x), reference(x_ref)
+        assert _rel(out, ref) < 1e-12
+        weights = torch.randn_like(ref)
+        (out * weights).sum().backward()
+        (ref * weights).sum().backward()
+        assert _rel(x.grad, x_ref.grad) < 1e-12
+        for (name, p), q in zip(block.named_parameters(), reference.parameters(), strict=True):
+            scale = max(float(q.grad.abs().max()), 1.0)  # the conv bias's true gradient is 0 (BatchNorm removes it)
+            assert float((p.grad - q.grad).abs().max()) < 1e-10 * scale, (name, step)
+        for name in ("running_mean", "running_var", "num_batches_tracked"):
+            assert torch.allclose(getattr(block[1], name), getattr(reference[1], name), rtol=1e-12, atol=1e-14), name
+    with torch.no_grad():  # evaluation and no-grad passes take the plain path
+        block.eval()
+        reference.eval()
+        assert not block._fused()
+        x = torch.randn(2, 1, 16, 16, dtype=torch.float64)
+        assert _rel(block(x), reference(x)) < 1e-12
 
 
 def test_so3_convolution_with_roll_equals_the_rolled_input() -> None:

@@ -43,8 +43,10 @@ class FoldedBatchNorm3d(nn.BatchNorm3d):
 
 
 def _block(conv: nn.Module, features: int, batch_norm: bool) -> nn.Sequential:
+    from spherevlad_ros.sphere import ConvBlock
+
     # In place: the block's output is the largest tensor of the network and nothing keeps its input.
-    return nn.Sequential(conv, nn.BatchNorm3d(features) if batch_norm else nn.Identity(), nn.ReLU(inplace=True))
+    return ConvBlock(conv, nn.BatchNorm3d(features) if batch_norm else nn.Identity(), nn.ReLU(inplace=True))
 
 
 class SphereVLADNet(nn.Module):

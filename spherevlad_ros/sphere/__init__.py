@@ -4,7 +4,7 @@ Same mathematics, parameters and conventions as s2cnn (Cohen et al., Spherical C
 per-degree Python loops, and exportable with TorchScript and torch.export.
 """
 
-from .blocks import fold_batch_norm, inference_blocks, official_block_specs, official_conv_blocks
+from .blocks import ConvBlock, fold_batch_norm, inference_blocks, official_block_specs, official_conv_blocks
 from .convolution import S2Convolution, SO3Convolution, so3_integrate
 from .fourier import s2_fft, s2_ifft, so3_fft, so3_ifft
 from .grids import (
@@ -21,6 +21,7 @@ from .grids import (
 from .wigner import wigner_D_matrix, wigner_d_matrix
 
 __all__ = [
+    "ConvBlock",
     "S2Convolution",
     "SO3Convolution",
     "fold_batch_norm",

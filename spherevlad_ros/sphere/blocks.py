@@ -4,8 +4,6 @@ Same structure, grids and parameter names as the official code (conv1..conv4, ea
 so an official state_dict's `convK.*` entries load into `official_conv_blocks()[K - 1]` after stripping `convK.`.
 """
 
-from __future__ import annotations
-
 import copy
 
 import numpy as np
@@ -14,6 +12,33 @@ from torch import nn
 
 from .convolution import S2Convolution, SO3Convolution
 from .grids import check_bandwidth, s2_near_identity_grid, so3_near_identity_grid
+
+
+class ConvBlock(nn.Sequential):
+    """nn.Sequential(conv, BatchNorm3d or Identity, activation): the same modules, state_dict and outputs; an S2
+    block in training mode computes its BatchNorm from the GEMM's small factor (`S2Convolution.forward_batch_norm`)
+    instead of two more passes over its large output."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training and torch.is_grad_enabled() and self._fused():
+            return self._train_forward(x)
+        for module in self:
+            x = module(x)
+        return x
+
+    @torch.jit.unused
+    def _fused(self) -> bool:
+        return (
+            len(self) == 3
+            and isinstance(self[0], S2Convolution)
+            and type(self[1]) is nn.BatchNorm3d
+            and self[1].training
+            and not torch.jit.is_tracing()
+        )
+
+    @torch.jit.unused
+    def _train_forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self[2](self[0].forward_batch_norm(x, self[1]))
 
 
 def official_block_specs(bandwidth: int = 32) -> list[dict]:
@@ -47,7 +72,7 @@ def official_conv_blocks(bandwidth: int = 32, batch_norm: bool = True) -> nn.Mod
         if batch_norm:
             parts.append(nn.BatchNorm3d(s["nfeature_out"]))
         parts.append(nn.ReLU(inplace=True))  # the block's output is the largest tensor; nothing keeps its input
-        blocks.append(nn.Sequential(*parts))
+        blocks.append(ConvBlock(*parts))
     return nn.ModuleList(blocks)
 
 
@@ -100,4 +125,11 @@ def inference_blocks(blocks: nn.ModuleList) -> nn.ModuleList:
     return nn.ModuleList(out)
 
 
-__all__ = ["batch_norm_affine", "fold_batch_norm", "inference_blocks", "official_block_specs", "official_conv_blocks"]
+__all__ = [
+    "ConvBlock",
+    "batch_norm_affine",
+    "fold_batch_norm",
+    "inference_blocks",
+    "official_block_specs",
+    "official_conv_blocks",
+]

@@ -428,7 +428,9 @@ class S2Convolution(_SphericalConvolution):
         phase = self.g_phase.reshape(len(self.grid), -1, b2)  # [g, (ring, n, re/im), gamma]
         return torch.einsum("iog,gkc->ikoc", kernel, phase).reshape(fi * phase.shape[1], fo * b2)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def _synthesis_rows(self, x: torch.Tensor) -> torch.Tensor:
+        """The signal's factor of the last GEMM: [B, (beta, alpha), (I, ring, n, re/im)]; the output is
+        rows @ spectrum_of(kernel) + bias."""
         b2 = 2 * self.b_in
         if not torch.jit.is_tracing() and (
             x.dim() != 4 or x.shape[1] != self.nfeature_in or x.shape[2] != b2 or x.shape[3] != b2
@@ -437,7 +439,7 @@ class S2Convolution(_SphericalConvolution):
         n_l = self.b_out
         bo2 = 2 * n_l
         nb = x.shape[0]
-        fi, fo = self.nfeature_in, self.nfeature_out
+        fi = self.nfeature_in
         bi = nb * fi
         xf = torch.mm(x.reshape(bi * b2, b2), self.e_alpha)  # [(B, I, beta), (m, re/im)]
         xf = xf.reshape(bi, b2, n_l, 2).permute(2, 0, 3, 1).reshape(n_l, bi * 2, b2)  # [m, (B, I, re/im), beta]
@@ -449,7 +451,11 @@ class S2Convolution(_SphericalConvolution):
         g = g.reshape(n_l, bi, 2, 2, kp).permute(1, 0, 2, 3, 4).reshape(bi, 4 * n_l, kp)
         a = torch.bmm(self.a_synthesis.expand(bi, 4 * n_l, 4 * n_l), g)  # [(B, I), (alpha, re/im), (ring, n, beta)]
         rings = kp // ((n_l + 1) * bo2)
-        a = a.reshape(nb, fi, bo2, 2, rings, n_l + 1, bo2).permute(0, 6, 2, 1, 4, 5, 3).reshape(nb, bo2 * bo2, -1)
+        return a.reshape(nb, fi, bo2, 2, rings, n_l + 1, bo2).permute(0, 6, 2, 1, 4, 5, 3).reshape(nb, bo2 * bo2, -1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = self._synthesis_rows(x)
+        nb, fo, bo2 = x.shape[0], self.nfeature_out, 2 * self.b_out
         w = self.frozen_spectrum if self.frozen else self.kernel_spectrum()  # [(I, ring, n, re/im), (O, gamma)]
         bias = self.frozen_bias if self.frozen else self.bias
         k = w.shape[0]
@@ -468,6 +474,46 @@ class S2Convolution(_SphericalConvolution):
         for i in range(nb):
             torch.bmm(a[i].expand(fo, bo2 * bo2, k), w3, out=out[i])
         return out.view(nb, fo, bo2, bo2, bo2).add_(bias)
+
+    def forward_batch_norm(self, x: torch.Tensor, norm: nn.BatchNorm3d) -> torch.Tensor:
+        """norm(self(x)) for a BatchNorm3d in training mode, with its batch statistics (and running statistics)
+        computed from the GEMM's small factor instead of the output.
+
+        The output is rows @ W + bias, linear in rows [R, K] (K = 34 at b = 32): per channel o its mean is
+        mean(rows) . mean_gamma(W_o) + bias_o and its variance mean_gamma(W_og^T C W_og + (mean(rows) . W_og -
+        mean_o)^2) with C the rows' centred covariance. So BatchNorm's scale and shift fold into W and the bias
+        row, and neither the forward nor the backward pass reads the output an extra time: at batch 22 it is
+        23 MB, and those passes are bound by memory bandwidth.
+        """
+        fo, bo2 = self.nfeature_out, 2 * self.b_out
+        rows = self._synthesis_rows(x)
+        nb, k = rows.shape[0], rows.shape[2]
+        rows = rows.reshape(-1, k)
+        w = self.kernel_spectrum()  # [K, (O, gamma)]
+        mean_rows = rows.mean(0)
+        centred = rows - mean_rows
+        cov = torch.mm(centred.t(), centred) / rows.shape[0]
+        lin = torch.mv(w.t(), mean_rows).view(fo, bo2)  # mean(rows) . W_og
+        lin_mean = lin.mean(1)
+        spread = (w * torch.mm(cov, w)).sum(0).view(fo, bo2)  # W_og^T C W_og
+        var = (spread + (lin - lin_mean[:, None]).square()).mean(1)
+        mean = lin_mean + self.bias.reshape(fo)
+        if norm.track_running_stats and norm.running_mean is not None and norm.running_var is not None:
+            with torch.no_grad():
+                norm.num_batches_tracked.add_(1)
+                factor = norm.momentum if norm.momentum is not None else 1.0 / float(norm.num_batches_tracked)
+                count = rows.shape[0] * bo2
+                norm.running_mean.mul_(1.0 - factor).add_(mean.detach(), alpha=factor)
+                norm.running_var.mul_(1.0 - factor).add_(var.detach() * (count / max(count - 1, 1)), alpha=factor)
+        scale = torch.rsqrt(var + norm.eps)
+        shift = (self.bias.reshape(fo) - mean) * scale  # the bias cancels: its gradient is 0, as BatchNorm's
+        if norm.affine:
+            scale, shift = scale * norm.weight, shift * norm.weight + norm.bias
+        w = (w.view(k, fo, bo2) * scale.view(1, fo, 1)).reshape(k, fo * bo2)
+        w = torch.cat([w, shift.view(1, fo, 1).expand(1, fo, bo2).reshape(1, fo * bo2)], 0)
+        rows = torch.cat([rows, rows.new_ones(rows.shape[0], 1)], 1)
+        out = torch.mm(rows, w).reshape(nb, bo2, bo2, fo, bo2).permute(0, 3, 1, 2, 4)
+        return out.contiguous()
 
 
 class SO3Convolution(_SphericalConvolution):
