@@ -5,6 +5,7 @@ encoder (panorama -> descriptor) and end-to-end latency; batch throughput; model
 same on CUDA when available. Uses the shipped model file if present, else an untrained one (same cost).
 
     .venv/bin/python bench/descriptor.py [--model PATH] [--points 100000] [--repeats 50] [--threads 1]
+        [--default-allocator]
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from spherevlad_ros.core.allocator import INFERENCE_HEAP_KEPT, retain_freed_memory
 from spherevlad_ros.core.threads import set_torch_threads
 from spherevlad_ros.model import default_model_path, export_untrained_model, load_model
 
@@ -89,8 +91,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument(
+        "--default-allocator", action="store_true", help="leave glibc's malloc as it is (the node keeps freed memory)"
+    )
     args = parser.parse_args()
     set_torch_threads(args.threads)
+    retained = not args.default_allocator and retain_freed_memory(INFERENCE_HEAP_KEPT)
+    print(f"allocator: {'freed memory kept for reuse, as the node and the CLI run' if retained else 'glibc default'}")
     with tempfile.TemporaryDirectory() as tmp:
         path = args.model or default_model_path()
         if not path.is_file():

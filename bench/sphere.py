@@ -185,11 +185,14 @@ def main() -> None:
     # Calibration, to compare figures across machines and loads: a 512^3 float32 GEMM and a 64 MiB copy.
     torch.set_num_threads(1)
     a, big = torch.randn(512, 512), torch.randn(16 * 2**20)
+    target = torch.empty_like(big)
     gemm = _time(lambda: a @ a, 10)[1]
-    copy = _time(lambda: big.clone(), 5)[1]
+    copy = _time(lambda: target.copy_(big), 5)[1]
+    fresh = _time(lambda: big.clone(), 5)[1]  # into new pages: what a fresh allocation of that size costs
     print(
         f"calibration (1 thread, min): 512^3 sgemm {gemm:.2f} ms = {2 * 512**3 / gemm / 1e6:.0f} GFLOP/s, "
-        f"64 MiB copy {copy:.1f} ms = {2 * 64 / 1024 / copy * 1e3:.1f} GiB/s (read + write)"
+        f"64 MiB copy {copy:.1f} ms = {2 * 64 / 1024 / copy * 1e3:.1f} GiB/s (read + write), "
+        f"into fresh pages {fresh:.1f} ms = {2 * 64 / 1024 / fresh * 1e3:.1f} GiB/s"
     )
     retained = False if args.default_allocator else retain_freed_memory()
     print(f"allocator: {'freed memory kept for reuse, as training runs' if retained else 'glibc default'}")

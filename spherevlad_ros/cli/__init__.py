@@ -13,6 +13,8 @@ import pkgutil
 import sys
 from collections.abc import Sequence
 
+from spherevlad_ros.core.allocator import INFERENCE_HEAP_KEPT, retain_freed_memory
+
 
 def build_parser() -> argparse.ArgumentParser:
     """Parser with every discovered subcommand."""
@@ -35,6 +37,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0 if args.command is None else 2
+    retain_freed_memory(INFERENCE_HEAP_KEPT)
     return int(args.func(args) or 0)
 
 

@@ -15,6 +15,11 @@ from __future__ import annotations
 import ctypes
 import sys
 
+INFERENCE_HEAP_KEPT = 256 << 20
+"""Free heap the node and the command line keep (`retain_freed_memory`): every descriptor's activations are
+allocated afresh, and on virtual machines a page faulted in again costs about as much as computing on it (the
+64 MiB copy of `bench/sphere.py`: 40 GiB/s into reused memory, 4.5 GiB/s into fresh pages)."""
+
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
 
@@ -38,4 +43,4 @@ def retain_freed_memory(trim_threshold: int = 1 << 30) -> bool:
     return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, trim))
 
 
-__all__ = ["retain_freed_memory"]
+__all__ = ["INFERENCE_HEAP_KEPT", "retain_freed_memory"]

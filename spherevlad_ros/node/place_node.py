@@ -19,6 +19,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from spherevlad_ros.core.allocator import INFERENCE_HEAP_KEPT, retain_freed_memory
 from spherevlad_ros.core.config import PipelineConfig
 from spherevlad_ros.core.extrinsics import Extrinsics
 from spherevlad_ros.core.pacing import Pacer
@@ -89,6 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         set_logger_level("rcl", LoggingSeverity.UNSET)
     signals = ShutdownSignals(NODE_NAME)  # also when started with SIGINT ignored
+    retain_freed_memory(INFERENCE_HEAP_KEPT)
     node = None
     code = 0
     try:
