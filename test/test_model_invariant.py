@@ -25,13 +25,15 @@ def _trained_like(name: str, variant: str, bandwidth: int = 16) -> torch.nn.Modu
 
 @pytest.mark.parametrize("name", ["spherevlad++", "spherevlad"])
 def test_every_column_roll_gives_the_same_descriptor(name: str) -> None:
-    net = _trained_like(name, "invariant")
-    x = torch.rand(2, 1, 32, 32) * 2 - 1
+    # in float64 the construction's exactness shows apart from float32 rounding, which depends on the weights (the
+    # shipped float32 files: test_shipped_model_is_the_invariant_variant_and_exactly_roll_invariant)
+    net = _trained_like(name, "invariant").double()
+    x = torch.rand(2, 1, 32, 32, dtype=torch.float64) * 2 - 1
     with torch.no_grad():
         base = net(x)
         for k in range(32):
             moved = net(torch.roll(x, k, dims=3))
-            assert float(((moved - base).norm(dim=1) / base.norm(dim=1)).max()) < 1e-5, k
+            assert float(((moved - base).norm(dim=1) / base.norm(dim=1)).max()) < 1e-12, k
 
 
 def test_official_variant_is_not_roll_invariant_but_shares_the_weights() -> None:

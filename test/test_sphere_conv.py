@@ -249,8 +249,11 @@ def test_s2_block_training_batch_norm_from_the_gemm_factor_equals_batch_norm(
             assert float((p.grad - q.grad).abs().max()) < 1e-10 * scale, (name, step)
         for name in ("running_mean", "running_var", "num_batches_tracked"):
             assert torch.allclose(getattr(block[1], name), getattr(reference[1], name), rtol=1e-12, atol=1e-14), name
-    with torch.no_grad():  # evaluation and no-grad passes take the plain path
-        block.eval()
+    with torch.no_grad():  # without autograd too (a descriptor cache's refresh), as one GEMM per panorama
+        x = torch.randn(3, 1, 16, 16, dtype=torch.float64)
+        assert _rel(block(x), reference(x)) < 1e-12
+        assert torch.allclose(block[1].running_var, reference[1].running_var, rtol=1e-12, atol=1e-14)
+        block.eval()  # evaluation takes the plain path
         reference.eval()
         assert not block._fused()
         x = torch.randn(2, 1, 16, 16, dtype=torch.float64)

@@ -20,7 +20,7 @@ class ConvBlock(nn.Sequential):
     instead of two more passes over its large output."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.training and torch.is_grad_enabled() and self._fused():
+        if self.training and self._fused():
             return self._train_forward(x)
         for module in self:
             x = module(x)

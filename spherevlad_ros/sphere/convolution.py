@@ -509,10 +509,16 @@ class S2Convolution(_SphericalConvolution):
         shift = (self.bias.reshape(fo) - mean) * scale  # the bias cancels: its gradient is 0, as BatchNorm's
         if norm.affine:
             scale, shift = scale * norm.weight, shift * norm.weight + norm.bias
-        w = (w.view(k, fo, bo2) * scale.view(1, fo, 1)).reshape(k, fo * bo2)
-        w = torch.cat([w, shift.view(1, fo, 1).expand(1, fo, bo2).reshape(1, fo * bo2)], 0)
+        w = torch.cat([w.view(k, fo, bo2) * scale.view(1, fo, 1), shift.view(1, fo, 1).expand(1, fo, bo2)], 0)
         rows = torch.cat([rows, rows.new_ones(rows.shape[0], 1)], 1)
-        out = torch.mm(rows, w).reshape(nb, bo2, bo2, fo, bo2).permute(0, 3, 1, 2, 4)
+        if not torch.is_grad_enabled():  # as the forward without autograd: each panorama's GEMM in place
+            w3 = w.permute(1, 0, 2).contiguous()
+            rows = rows.view(nb, -1, k + 1)
+            out = x.new_empty(nb, fo, rows.shape[1], bo2)
+            for i in range(nb):
+                torch.bmm(rows[i].expand(fo, -1, -1), w3, out=out[i])
+            return out.view(nb, fo, bo2, bo2, bo2)
+        out = torch.mm(rows, w.reshape(k + 1, fo * bo2)).reshape(nb, bo2, bo2, fo, bo2).permute(0, 3, 1, 2, 4)
         return out.contiguous()
 
 
