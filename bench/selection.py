@@ -20,7 +20,7 @@ a fifth: the same drives' perturbed and 0 / 2 / 4 / 5 m offset queries ray cast 
 moved poses (a new beam pattern and occlusions), pooled (round 25 on).
 
     .venv/bin/python bench/selection.py --model spherevlad_ros/models/spherevlad++.pt --model runs/x.pt [--json OUT]
-        [--perturbed [--render]] [--shifted-queries-m M]
+        [--perturbed [--render]] [--shifted-queries-m M] [--shifted-rings N]
 """
 
 from __future__ import annotations
@@ -82,26 +82,31 @@ def _pooled_all(models: list[Path], config: ProtocolConfig) -> dict[str, list[in
     return {key: counts.get("all", [0, 0]) for key, counts in out.items()}
 
 
-def validation_revisits(models: list[Path], shifted_m: float = 2.0) -> dict[str, dict[str, list[int]]]:
+def validation_revisits(models: list[Path], shifted_m: float = 2.0, rings: int = 1) -> dict[str, dict[str, list[int]]]:
     """Per model: [found, queries] of the pooled same- and reverse-direction revisits of the validation drives."""
     directions = {"revisits_same": "same", "revisits_reverse": "reverse"}
-    out = _pooled(models, ProtocolConfig(sets=("revisits",), shifted_queries_m=shifted_m), directions.get)
+    out = _pooled(
+        models, ProtocolConfig(sets=("revisits",), shifted_queries_m=shifted_m, shifted_rings=rings), directions.get
+    )
     return {key: {d: counts.get(d, [0, 0]) for d in ("same", "reverse")} for key, counts in out.items()}
 
 
-def validation_perturbed(models: list[Path], shifted_m: float = 2.0) -> dict[str, list[int]]:
+def validation_perturbed(models: list[Path], shifted_m: float = 2.0, rings: int = 1) -> dict[str, list[int]]:
     """Per model: [found, queries] of the validation drives' perturbed and offset queries, pooled."""
-    config = ProtocolConfig(sets=("perturbed", "offset"), max_queries=40, shifted_queries_m=shifted_m)
+    config = ProtocolConfig(
+        sets=("perturbed", "offset"), max_queries=40, shifted_queries_m=shifted_m, shifted_rings=rings
+    )
     return _pooled_all(models, config)
 
 
-def validation_rendered(models: list[Path], shifted_m: float = 2.0) -> dict[str, list[int]]:
+def validation_rendered(models: list[Path], shifted_m: float = 2.0, rings: int = 1) -> dict[str, list[int]]:
     """Per model: [found, queries] of the validation drives' perturbed and 0 / 2 / 4 / 5 m offset queries ray cast
     again from the moved poses (query_source "render"), pooled."""
     config = ProtocolConfig(
         sets=("perturbed", "offset"),
         max_queries=40,
         shifted_queries_m=shifted_m,
+        shifted_rings=rings,
         query_source="render",
         offset_sweep_m=(0.0, 2.0, 4.0, 5.0),
         snr_submaps=0,
@@ -130,13 +135,14 @@ def main() -> None:
     p.add_argument(
         "--shifted-queries-m", type=float, default=2.0, help="queries' shifted centres, as the node (0: none)"
     )
+    p.add_argument("--shifted-rings", type=int, default=1, help="rings of shifted centres, as the node's (default 1)")
     args = p.parse_args()
     if args.render and not args.perturbed:
         p.error("--render is the fifth figure: give --perturbed too")
     set_torch_threads(1)
-    revisits = validation_revisits(args.model, args.shifted_queries_m)
-    perturbed = validation_perturbed(args.model, args.shifted_queries_m) if args.perturbed else {}
-    rendered = validation_rendered(args.model, args.shifted_queries_m) if args.render else {}
+    revisits = validation_revisits(args.model, args.shifted_queries_m, args.shifted_rings)
+    perturbed = validation_perturbed(args.model, args.shifted_queries_m, args.shifted_rings) if args.perturbed else {}
+    rendered = validation_rendered(args.model, args.shifted_queries_m, args.shifted_rings) if args.render else {}
     rows = {}
     extra = f" {'perturbed':>10}" if args.perturbed else ""
     extra += f" {'rendered':>10}" if args.render else ""

@@ -85,6 +85,9 @@
       # more descriptors, searched but not stored): a revisit in another lane or between two database key poses is
       # then seen from a centre closer to the entry's. 0 disables. [range 0 .. 100]
       shifted_queries_m: 2.0
+      # Rings of shifted centres: ring k lies k * shifted_queries_m from the key pose (four more descriptors a ring).
+      # A second ring finds revisits 4-5 m from an entry's key pose, which the first leaves 3 m away. [range 1 .. 5]
+      shifted_rings: 1
       # Database search: 'exact' (numpy) or 'faiss' (flat L2 index, same results, faster for large maps). [one of:
       # 'exact', 'faiss']
       index: "exact"

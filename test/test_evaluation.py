@@ -398,6 +398,9 @@ def test_every_query_is_also_searched_from_its_shifted_centres(drive_data):
     assert changed > 0  # the shifted centres find other entries for some queries of this drive
     with pytest.raises(ConfigError, match="shifted_queries_m"):
         ProtocolConfig(shifted_queries_m=-1.0)
+    for rings in (0, 1.5, True):
+        with pytest.raises(ConfigError, match="shifted_rings"):
+            ProtocolConfig(shifted_rings=rings)
 
 
 def db_positions(data) -> np.ndarray:

@@ -18,6 +18,7 @@ from spherevlad_ros.core.types import Scan
 from spherevlad_ros.core.verification import bev_translation, panorama_yaws, prepare_cloud, verify
 from spherevlad_ros.core.worker import ThreadedPipeline
 from spherevlad_ros.descriptors.base import L2Distances, default_panorama
+from spherevlad_ros.errors import ConfigError
 from spherevlad_ros.evaluation.pose_graph import LoopConstraint, absolute_trajectory_error, optimise_pose_graph
 
 
@@ -399,6 +400,50 @@ class PlanarDescriptor(TinyDescriptor):
         self.calls += 1
         mean = np.asarray(points, np.float64)[:, :2].mean(0)
         return np.array([*mean, 0, 0, 0, 0, 0, 1.0], np.float32)
+
+
+def test_a_second_ring_of_shifted_centres_finds_an_entry_twice_as_far(monkeypatch):
+    from spherevlad_ros.core import pipeline as pipeline_module
+    from spherevlad_ros.core.matching import find_matches, shifted_views
+    from spherevlad_ros.core.submaps import SubmapBuilder, SubmapConfig
+
+    cloud = np.random.default_rng(1).normal(0, 3, (300, 4)).astype(np.float32)
+    views = shifted_views(cloud, 2.0, rings=2)
+    assert len(views) == 8
+    np.testing.assert_allclose([v[:, :2].mean(0) - cloud[:, :2].mean(0) for v in views],
+                               [[-2, 0], [2, 0], [0, -2], [0, 2], [-4, 0], [4, 0], [0, -4], [0, 4]],
+                               atol=1e-5)  # fmt: skip
+    builder = SubmapBuilder(SubmapConfig(spacing=4.0, window=8.0, voxel_size=0.0), deferred=True)
+    pending = []
+    for k in range(14):
+        pose = np.eye(4)
+        pose[0, 3] = float(k)
+        pending += builder.add(cloud[:, :3], pose, float(k))
+    submap = pending[1]
+    points = submap.build().points
+    searched = []
+
+    def recording(db, descriptor, query, *args):
+        searched.append(find_matches(db, descriptor, query, *args))
+        return searched[-1]
+
+    monkeypatch.setattr(pipeline_module, "find_matches", recording)
+    with pytest.raises(ConfigError):
+        PipelineConfig.from_dict({"matching.shifted_rings": 0})
+    for rings, calls, found in ((1, 5, []), (2, 9, [0])):
+        desc = PlanarDescriptor()
+        config = PipelineConfig.from_dict(
+            {"matching.one_sided_queries": False, "matching.shifted_rings": rings, "matching.max_distance": 1e-3,
+             "matching.exclude_recent_s": 0.0, "matching.exclude_recent_m": 0.0, "verification.enabled": False}
+        )  # fmt: skip
+        pipeline = PlaceRecognitionPipeline(config, descriptor=desc)
+        # an entry 4 m to the left of the new submap's key pose: only the second ring's left centre sees it
+        entry = DatabaseEntry(stamp=-100.0, pose=np.eye(4), frame="", session="s", distance=-100.0)
+        pipeline.db.add(desc.compute(points - np.array([0.0, 4.0, 0.0], np.float32)), entry)
+        desc.calls = 0
+        pipeline.add_submap(submap)
+        assert desc.calls == calls
+        assert [m.row for m in searched[-1]] == found
 
 
 def test_shifted_queries_are_searched_from_four_centres_and_not_stored(monkeypatch):

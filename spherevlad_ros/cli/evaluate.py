@@ -105,6 +105,9 @@ def register(subparsers: Any) -> None:
     )
     shifted = "also search every query from centres this far ahead, behind, left and right, as the node does"
     q.add_argument("--shifted-queries-m", type=float, default=2.0, help=f"{shifted} (default 2, 0: not)")
+    q.add_argument(
+        "--shifted-rings", type=int, default=1, help="rings of shifted centres, ring k at k times that (default 1)"
+    )
     q.add_argument("--seed", type=int, default=0, help="seed of the query perturbations")
 
     o = p.add_argument_group("output")
@@ -193,6 +196,7 @@ def _config(args: argparse.Namespace) -> Any:
         revisit_exclude_s=args.exclude_s,
         one_sided_queries=args.one_sided_queries,
         shifted_queries_m=args.shifted_queries_m,
+        shifted_rings=args.shifted_rings,
         sets=tuple(s.strip() for s in args.sets.split(",") if s.strip()),
         seed=args.seed,
     )

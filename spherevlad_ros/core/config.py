@@ -147,6 +147,13 @@ class MatchingConfig:
         0.0,
         100.0,
     )
+    shifted_rings: int = param(
+        1,
+        "Rings of shifted centres: ring k lies k * shifted_queries_m from the key pose (four more descriptors a "
+        "ring). A second ring finds revisits 4-5 m from an entry's key pose, which the first leaves 3 m away.",
+        1,
+        5,
+    )
     index: str = param(
         "exact",
         "Database search: 'exact' (numpy) or 'faiss' (flat L2 index, same results, faster for large maps).",

@@ -26,17 +26,18 @@ SHIFT_DIRECTIONS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
 """Unit directions (x ahead, y left, in the submap frame) of the centres of `shifted_views`."""
 
 
-def shifted_views(points: np.ndarray, shift: float) -> list[np.ndarray]:
-    """The cloud (N, >=3) seen from centres `shift` metres ahead of, behind, left and right of its origin: one
-    translated copy per `SHIFT_DIRECTIONS` (none for `shift` <= 0), extra columns kept."""
+def shifted_views(points: np.ndarray, shift: float, rings: int = 1) -> list[np.ndarray]:
+    """The cloud (N, >=3) seen from centres k * `shift` metres ahead of, behind, left and right of its origin for k =
+    1..`rings`: one translated copy per ring and `SHIFT_DIRECTIONS` (none for `shift` <= 0), extra columns kept."""
     if shift <= 0.0:
         return []
     views = []
-    for dx, dy in SHIFT_DIRECTIONS:
-        view = np.array(points, dtype=np.float32, copy=True)
-        view[:, 0] -= np.float32(dx * shift)
-        view[:, 1] -= np.float32(dy * shift)
-        views.append(view)
+    for ring in range(1, rings + 1):
+        for dx, dy in SHIFT_DIRECTIONS:
+            view = np.array(points, dtype=np.float32, copy=True)
+            view[:, 0] -= np.float32(dx * shift * ring)
+            view[:, 1] -= np.float32(dy * shift * ring)
+            views.append(view)
     return views
 
 

@@ -218,7 +218,11 @@ class PlaceRecognitionPipeline:
                 self.count_warning("shifted_skipped")
             cuts = self._one_sided(submap) if one_sided else []
             built = submap.build()
-            centres = shifted_views(built.points, matching.shifted_queries_m) if shifted and len(built.points) else []
+            centres = (
+                shifted_views(built.points, matching.shifted_queries_m, matching.shifted_rings)
+                if shifted and len(built.points)
+                else []
+            )
             published = self._match(built, cuts, when, centres)
         except Exception:  # a bug on one submap must not stop the stage (or the worker thread running it)
             self.log.exception("submap %d failed in the worker", submap.id)

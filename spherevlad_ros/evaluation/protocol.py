@@ -102,6 +102,8 @@ class ProtocolConfig:
     shifted_queries_m: float = 2.0
     """Every query is also searched from centres this far ahead, behind, left and right (the pipeline's
     `matching.shifted_queries_m`; 0: not)."""
+    shifted_rings: int = 1
+    """Rings of shifted centres, ring k at k * shifted_queries_m (the pipeline's `matching.shifted_rings`)."""
     same_direction_deg: float = 45.0
     reverse_direction_deg: float = 135.0
     max_n: int = MAX_N
@@ -124,6 +126,8 @@ class ProtocolConfig:
             raise ConfigError("success_radius must be > 0")
         if not 0.0 <= self.shifted_queries_m < float("inf"):
             raise ConfigError(f"shifted_queries_m must be finite metres >= 0, got {self.shifted_queries_m!r}")
+        if isinstance(self.shifted_rings, bool) or not isinstance(self.shifted_rings, int) or self.shifted_rings < 1:
+            raise ConfigError(f"shifted_rings must be an integer >= 1, got {self.shifted_rings!r}")
         self.sweep_yaws_deg = tuple(float(y) for y in self.sweep_yaws_deg)
         self.sets = tuple(self.sets)
 
@@ -573,11 +577,12 @@ def _shifted_descriptors(
 ) -> list[np.ndarray]:
     """Per shift direction, the (Q, D) descriptors of the queries seen from that shifted centre (a batch of
     queries' shifted copies at a time: raw density queries hold millions of points)."""
-    per = len(SHIFT_DIRECTIONS)
+    per = len(SHIFT_DIRECTIONS) * config.shifted_rings
     out = np.zeros((len(clouds), per, int(descriptor.dim)), np.float32)
     step = max(1, config.batch_size // per)
     for start in range(0, len(clouds), step):
-        views = [v for cloud in clouds[start : start + step] for v in shifted_views(cloud, config.shifted_queries_m)]
+        batch = clouds[start : start + step]
+        views = [v for cloud in batch for v in shifted_views(cloud, config.shifted_queries_m, config.shifted_rings)]
         found = np.asarray(descriptor.compute_batch(views), np.float32)
         out[start : start + step] = found.reshape(-1, per, out.shape[2])
     return [out[:, k] for k in range(per)]
