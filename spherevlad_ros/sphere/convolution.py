@@ -483,8 +483,7 @@ class S2Convolution(_SphericalConvolution):
         mean(rows) . mean_gamma(W_o) + bias_o and its variance mean_gamma(W_og^T C W_og + (mean(rows) . W_og -
         mean_o)^2) with C the rows' centred covariance. So BatchNorm's scale and shift fold into W and the bias
         row, and neither the forward nor the backward pass reads the output an extra time: at batch 22 it is
-        23 MB, and those passes are bound by memory bandwidth.
-        """
+        23 MB, and each pass over it costs about as much as the GEMM that writes it."""
         fo, bo2 = self.nfeature_out, 2 * self.b_out
         rows = self._synthesis_rows(x)
         nb, k = rows.shape[0], rows.shape[2]
