@@ -6,7 +6,8 @@ shared machine); per layer the forward's GEMM FLOPs (torch.profiler), the achiev
 time spent outside GEMMs; the invariant network's encoder (8 rolled copies, see model/network.py) and both
 networks end to end at batch 1; above batch 8 the invariant SphereVLAD++'s training pass (forward + backward, the
 shipped network's training cost) with its minor page faults per pass; and the peak resident-memory increase of
-each whole-encoder run (fresh process).
+each whole-encoder run (fresh process). Rows "as deployed" run the inference form (BatchNorm folded, spectra
+cached) scripted with TorchScript under inference_mode, as the model files do.
 With --baseline REV the same encoder figures of spherevlad_ros/sphere at git revision REV are measured in the same
 run, with the ratios. Freed memory is kept for reuse, as training does (`core/allocator.py`; --default-allocator
 leaves glibc's malloc as it is).
@@ -24,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -70,6 +72,19 @@ def _forward(module: nn.Module, x: torch.Tensor) -> Callable[[], object]:
     def run() -> object:
         with torch.no_grad():
             return module(x)
+
+    return run
+
+
+def _deployed(module: nn.Module, x: torch.Tensor) -> Callable[[], object]:
+    """module scripted and run under inference_mode, as a model file runs its network (model/model_file.py)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit is deprecated upstream, still supported
+        scripted = torch.jit.script(module)
+
+    def run() -> object:
+        with torch.inference_mode():
+            return scripted(x)
 
     return run
 
@@ -221,6 +236,7 @@ def main() -> None:
             rows.append(("encoder (4 blocks + BN + ReLU)", fwd, bwd))
             fast = nn.Sequential(*inference_blocks(encoder.eval()))
             rows.append(("encoder, inference_blocks (BN folded)", _time(_forward(fast, xs[0]), repeats), (0.0, 0.0)))
+            rows.append(("encoder, as deployed (+ TorchScript)", _time(_deployed(fast, xs[0]), repeats), (0.0, 0.0)))
             if baseline is not None:
                 old = nn.Sequential(*baseline(BANDWIDTH))
                 old.load_state_dict(whole.state_dict())
@@ -248,6 +264,12 @@ def main() -> None:
                             _forward(_Grid(net), x0), repeats), (0.0, 0.0)))  # fmt: skip
                     rows.append((f"SphereVLAD++ {variant}, batch 1, descriptor", _time(
                         _forward(net, x0), repeats), (0.0, 0.0)))  # fmt: skip
+                    deployed = net.for_inference()
+                    if variant == "invariant":
+                        rows.append(("  the same encoder, as deployed", _time(
+                            _deployed(_Grid(deployed), x0), repeats), (0.0, 0.0)))  # fmt: skip
+                    rows.append(("  the same descriptor, as deployed", _time(
+                        _deployed(deployed, x0), repeats), (0.0, 0.0)))  # fmt: skip
             mem_f = mem_b = float("nan")
             if not args.no_memory:
                 mem_f = _peak_memory(threads, batch, backward=False)
