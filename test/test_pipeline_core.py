@@ -402,62 +402,14 @@ class PlanarDescriptor(TinyDescriptor):
         return np.array([*mean, 0, 0, 0, 0, 0, 1.0], np.float32)
 
 
-def test_a_second_ring_of_shifted_centres_finds_an_entry_twice_as_far(monkeypatch):
+def _shifted_search(monkeypatch, entry_offset: tuple[float, float], settings: dict):
+    """Yields, per settings dict, (descriptor calls, pipeline, views searched, matches) of one submap added to a
+    pipeline holding one entry whose key pose lies `entry_offset` (x, y) from the submap's."""
     from spherevlad_ros.core import pipeline as pipeline_module
-    from spherevlad_ros.core.matching import find_matches, shifted_views
+    from spherevlad_ros.core.matching import find_matches
     from spherevlad_ros.core.submaps import SubmapBuilder, SubmapConfig
 
     cloud = np.random.default_rng(1).normal(0, 3, (300, 4)).astype(np.float32)
-    views = shifted_views(cloud, 2.0, rings=2)
-    assert len(views) == 8
-    np.testing.assert_allclose([v[:, :2].mean(0) - cloud[:, :2].mean(0) for v in views],
-                               [[-2, 0], [2, 0], [0, -2], [0, 2], [-4, 0], [4, 0], [0, -4], [0, 4]],
-                               atol=1e-5)  # fmt: skip
-    builder = SubmapBuilder(SubmapConfig(spacing=4.0, window=8.0, voxel_size=0.0), deferred=True)
-    pending = []
-    for k in range(14):
-        pose = np.eye(4)
-        pose[0, 3] = float(k)
-        pending += builder.add(cloud[:, :3], pose, float(k))
-    submap = pending[1]
-    points = submap.build().points
-    searched = []
-
-    def recording(db, descriptor, query, *args):
-        searched.append(find_matches(db, descriptor, query, *args))
-        return searched[-1]
-
-    monkeypatch.setattr(pipeline_module, "find_matches", recording)
-    with pytest.raises(ConfigError):
-        PipelineConfig.from_dict({"matching.shifted_rings": 0})
-    for rings, calls, found in ((1, 5, []), (2, 9, [0])):
-        desc = PlanarDescriptor()
-        config = PipelineConfig.from_dict(
-            {"matching.one_sided_queries": False, "matching.shifted_rings": rings, "matching.max_distance": 1e-3,
-             "matching.exclude_recent_s": 0.0, "matching.exclude_recent_m": 0.0, "verification.enabled": False}
-        )  # fmt: skip
-        pipeline = PlaceRecognitionPipeline(config, descriptor=desc)
-        # an entry 4 m to the left of the new submap's key pose: only the second ring's left centre sees it
-        entry = DatabaseEntry(stamp=-100.0, pose=np.eye(4), frame="", session="s", distance=-100.0)
-        pipeline.db.add(desc.compute(points - np.array([0.0, 4.0, 0.0], np.float32)), entry)
-        desc.calls = 0
-        pipeline.add_submap(submap)
-        assert desc.calls == calls
-        assert [m.row for m in searched[-1]] == found
-
-
-def test_shifted_queries_are_searched_from_four_centres_and_not_stored(monkeypatch):
-    from spherevlad_ros.core import pipeline as pipeline_module
-    from spherevlad_ros.core.matching import find_matches, shifted_views
-    from spherevlad_ros.core.submaps import SubmapBuilder, SubmapConfig
-
-    cloud = np.random.default_rng(1).normal(0, 3, (300, 4)).astype(np.float32)
-    views = shifted_views(cloud, 2.0)
-    assert len(views) == 4 and shifted_views(cloud, 0.0) == []
-    np.testing.assert_allclose([v[:, :2].mean(0) - cloud[:, :2].mean(0) for v in views],
-                               [[-2, 0], [2, 0], [0, -2], [0, 2]], atol=1e-5)  # fmt: skip
-    assert all(np.array_equal(v[:, 2:], cloud[:, 2:]) for v in views)
-
     builder = SubmapBuilder(SubmapConfig(spacing=4.0, window=8.0, voxel_size=0.0), deferred=True)
     pending = []
     for k in range(14):
@@ -473,20 +425,53 @@ def test_shifted_queries_are_searched_from_four_centres_and_not_stored(monkeypat
         return searched[-1][1]
 
     monkeypatch.setattr(pipeline_module, "find_matches", recording)
-    for shift, calls in ((2.0, 5), (0.0, 1)):
+    for extra in settings:
         desc = PlanarDescriptor()
         config = PipelineConfig.from_dict(
-            {"matching.one_sided_queries": False, "matching.shifted_queries_m": shift, "matching.max_distance": 1e-3,
-             "matching.exclude_recent_s": 0.0, "matching.exclude_recent_m": 0.0, "verification.enabled": False}
+            {"matching.one_sided_queries": False, "matching.max_distance": 1e-3, "matching.exclude_recent_s": 0.0,
+             "matching.exclude_recent_m": 0.0, "verification.enabled": False, **extra}
         )  # fmt: skip
         pipeline = PlaceRecognitionPipeline(config, descriptor=desc)
-        # an entry whose key pose lies 2 m to the left of the new submap's: only the left centre sees it as it is
         entry = DatabaseEntry(stamp=-100.0, pose=np.eye(4), frame="", session="s", distance=-100.0)
-        pipeline.db.add(desc.compute(points - np.array([0.0, 2.0, 0.0], np.float32)), entry)
+        pipeline.db.add(desc.compute(points - np.array([*entry_offset, 0.0], np.float32)), entry)
         desc.calls = 0
         pipeline.add_submap(submap)
-        assert desc.calls == calls and len(pipeline.db) == 2
+        yield desc.calls, pipeline, *searched[-1]
+
+
+def test_a_second_ring_of_shifted_centres_finds_an_entry_twice_as_far(monkeypatch):
+    from spherevlad_ros.core.matching import shifted_views
+
+    cloud = np.random.default_rng(1).normal(0, 3, (300, 4)).astype(np.float32)
+    views = shifted_views(cloud, 2.0, rings=2)
+    assert len(views) == 8
+    np.testing.assert_allclose([v[:, :2].mean(0) - cloud[:, :2].mean(0) for v in views],
+                               [[-2, 0], [2, 0], [0, -2], [0, 2], [-4, 0], [4, 0], [0, -4], [0, 4]],
+                               atol=1e-5)  # fmt: skip
+    with pytest.raises(ConfigError):
+        PipelineConfig.from_dict({"matching.shifted_rings": 0})
+    # an entry 4 m to the left of the new submap's key pose: only the second ring's left centre sees it
+    runs = _shifted_search(monkeypatch, (0.0, 4.0), [{"matching.shifted_rings": rings} for rings in (1, 2)])
+    for (calls, _, _, matches), expected_calls, found in zip(runs, (5, 9), ([], [0]), strict=True):
+        assert calls == expected_calls
+        assert [m.row for m in matches] == found
+
+
+def test_shifted_queries_are_searched_from_four_centres_and_not_stored(monkeypatch):
+    from spherevlad_ros.core.matching import shifted_views
+
+    cloud = np.random.default_rng(1).normal(0, 3, (300, 4)).astype(np.float32)
+    views = shifted_views(cloud, 2.0)
+    assert len(views) == 4 and shifted_views(cloud, 0.0) == []
+    np.testing.assert_allclose([v[:, :2].mean(0) - cloud[:, :2].mean(0) for v in views],
+                               [[-2, 0], [2, 0], [0, -2], [0, 2]], atol=1e-5)  # fmt: skip
+    assert all(np.array_equal(v[:, 2:], cloud[:, 2:]) for v in views)
+
+    # an entry whose key pose lies 2 m to the left of the new submap's: only the left centre sees it as it is
+    shifts = (2.0, 0.0)
+    runs = _shifted_search(monkeypatch, (0.0, 2.0), [{"matching.shifted_queries_m": shift} for shift in shifts])
+    for (calls, pipeline, views, matches), shift, expected_calls in zip(runs, shifts, (5, 1), strict=True):
+        assert calls == expected_calls and len(pipeline.db) == 2
         assert pipeline.db.entries[1].views is None  # the shifted views are searched, never stored
-        views, matches = searched[-1]
         assert len(views) == calls
         assert [m.row for m in matches] == ([0] if shift else [])
