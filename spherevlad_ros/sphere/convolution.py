@@ -454,11 +454,12 @@ class S2Convolution(_SphericalConvolution):
         return a.reshape(nb, fi, bo2, 2, rings, n_l + 1, bo2).permute(0, 6, 2, 1, 4, 5, 3).reshape(nb, bo2 * bo2, -1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        a = self._synthesis_rows(x)
-        nb, fo, bo2 = x.shape[0], self.nfeature_out, 2 * self.b_out
         w = self.frozen_spectrum if self.frozen else self.kernel_spectrum()  # [(I, ring, n, re/im), (O, gamma)]
-        bias = self.frozen_bias if self.frozen else self.bias
-        k = w.shape[0]
+        return self._product(self._synthesis_rows(x), w, self.frozen_bias if self.frozen else self.bias)
+
+    def _product(self, a: torch.Tensor, w: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        """The last GEMM: a [B, (beta, alpha), K] @ w [K, (O, gamma)] + bias (O values) as the layer's output."""
+        nb, k, fo, bo2 = a.shape[0], w.shape[0], self.nfeature_out, 2 * self.b_out
         if torch.is_grad_enabled() or torch.jit.is_tracing() or torch.compiler.is_compiling():
             # the bias rides in the GEMM as a row of w against a column of ones: no pass over the large output
             # to add it, nor one to sum its gradient
@@ -470,10 +471,10 @@ class S2Convolution(_SphericalConvolution):
         # Eager without autograd: each panorama's GEMM writes its output in place, one output channel per batch entry
         # (a trace or export would fix the loop's length, so they take the branch above).
         w3 = w.reshape(k, fo, bo2).permute(1, 0, 2).contiguous()
-        out = x.new_empty(nb, fo, bo2 * bo2, bo2)
+        out = a.new_empty(nb, fo, bo2 * bo2, bo2)
         for i in range(nb):
             torch.bmm(a[i].expand(fo, bo2 * bo2, k), w3, out=out[i])
-        return out.view(nb, fo, bo2, bo2, bo2).add_(bias)
+        return out.view(nb, fo, bo2, bo2, bo2).add_(bias.reshape(1, fo, 1, 1, 1))
 
     def forward_batch_norm(self, x: torch.Tensor, norm: nn.BatchNorm3d) -> torch.Tensor:
         """norm(self(x)) for a BatchNorm3d in training mode, with its batch statistics (and running statistics)
@@ -508,17 +509,8 @@ class S2Convolution(_SphericalConvolution):
         shift = (self.bias.reshape(fo) - mean) * scale  # the bias cancels: its gradient is 0, as BatchNorm's
         if norm.affine:
             scale, shift = scale * norm.weight, shift * norm.weight + norm.bias
-        w = torch.cat([w.view(k, fo, bo2) * scale.view(1, fo, 1), shift.view(1, fo, 1).expand(1, fo, bo2)], 0)
-        rows = torch.cat([rows, rows.new_ones(rows.shape[0], 1)], 1)
-        if not torch.is_grad_enabled():  # as the forward without autograd: each panorama's GEMM in place
-            w3 = w.permute(1, 0, 2).contiguous()
-            rows = rows.view(nb, -1, k + 1)
-            out = x.new_empty(nb, fo, rows.shape[1], bo2)
-            for i in range(nb):
-                torch.bmm(rows[i].expand(fo, -1, -1), w3, out=out[i])
-            return out.view(nb, fo, bo2, bo2, bo2)
-        out = torch.mm(rows, w.reshape(k + 1, fo * bo2)).reshape(nb, bo2, bo2, fo, bo2).permute(0, 3, 1, 2, 4)
-        return out.contiguous()
+        w = (w.view(k, fo, bo2) * scale.view(1, fo, 1)).reshape(k, fo * bo2)
+        return self._product(rows.view(nb, -1, k), w, shift)
 
 
 class SO3Convolution(_SphericalConvolution):
